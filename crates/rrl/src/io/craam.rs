@@ -1,0 +1,71 @@
+//! CRAAM CSV models: `idstatefrom,idaction,idstateto,probability,reward`, 0-based, header
+//! optional. Every listed row enters the pattern, even one with probability 0 (SPEC §3).
+
+use crate::model::{Mdp, MdpBuilder, ModelError, Sense};
+
+/// A CRAAM file that could not be read; `line` is 1-based.
+#[derive(Debug, thiserror::Error)]
+pub enum CraamError {
+    #[error("line {line}: {message}")]
+    Parse { line: usize, message: String },
+    #[error("the file has no transitions")]
+    Empty,
+    #[error(transparent)]
+    Model(#[from] ModelError),
+}
+
+/// Parses CRAAM CSV text into a reward-sense MDP with the given discount and uniform initial
+/// distribution.
+pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
+    let mut rows: Vec<(usize, usize, usize, f64, f64)> = Vec::new();
+    for (i, raw) in text.lines().enumerate() {
+        let line = i + 1;
+        let l = raw.trim();
+        if l.is_empty() {
+            continue;
+        }
+        let fields: Vec<&str> = l.split(',').map(str::trim).collect();
+        if i == 0 && fields.iter().any(|f| f.starts_with("id")) {
+            if fields.iter().any(|f| *f == "idoutcome") {
+                return Err(CraamError::Parse {
+                    line,
+                    message: "column idoutcome: outcome-based (robust) CRAAM files are not supported; \
+                              give plain MDP rows idstatefrom,idaction,idstateto,probability,reward"
+                        .into(),
+                });
+            }
+            continue;
+        }
+        if fields.len() != 5 {
+            return Err(CraamError::Parse {
+                line,
+                message: format!("expected 5 fields (idstatefrom,idaction,idstateto,probability,reward), got {}", fields.len()),
+            });
+        }
+        let names = ["idstatefrom", "idaction", "idstateto"];
+        let mut ids = [0usize; 3];
+        for (j, name) in names.iter().enumerate() {
+            ids[j] = fields[j].parse().map_err(|_| CraamError::Parse {
+                line,
+                message: format!("field {name}: {:?} is not a non-negative integer", fields[j]),
+            })?;
+        }
+        let num = |j: usize, name: &str| -> Result<f64, CraamError> {
+            fields[j].parse::<f64>().map_err(|_| CraamError::Parse {
+                line,
+                message: format!("field {name}: {:?} is not a number", fields[j]),
+            })
+        };
+        rows.push((ids[0], ids[1], ids[2], num(3, "probability")?, num(4, "reward")?));
+    }
+    if rows.is_empty() {
+        return Err(CraamError::Empty);
+    }
+    let n_states = rows.iter().map(|r| r.0.max(r.2)).max().unwrap_or(0) + 1;
+    let n_actions = rows.iter().map(|r| r.1).max().unwrap_or(0) + 1;
+    let mut b = MdpBuilder::new(n_states, n_actions, Sense::Reward).gamma(gamma);
+    for &(s, a, t, p, r) in &rows {
+        b.add_transition_with_cost(s, a, t, p, r);
+    }
+    Ok(b.build()?)
+}

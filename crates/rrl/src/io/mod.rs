@@ -1,0 +1,3 @@
+//! Reading and writing models: CRAAM CSV.
+
+pub mod craam;

@@ -1,0 +1,22 @@
+//! rrl: robust reinforcement learning with general utility.
+//!
+//! `min_θ max_{ξ∈Ξ} f(λ_{θ,ξ})`: an agent picks a policy, nature picks a transition kernel from
+//! an ambiguity set around a nominal model, and the agent minimizes a utility of the discounted
+//! state-action occupancy under the worst kernel. See `SPEC.md` for the mathematics.
+//!
+//! Modules, bottom to top: [`model`] and [`utility`]; [`policy`], [`kernel`], [`ambiguity`];
+//! [`eval`] (exact occupancy and Theorem-1 gradients); [`sample`] (trajectory estimators);
+//! [`solve`] (the driver loop and the algorithms); [`io`] (model files).
+
+pub mod ambiguity;
+pub mod eval;
+pub mod io;
+pub mod kernel;
+pub mod model;
+pub mod policy;
+pub mod sample;
+pub mod solve;
+pub mod utility;
+
+/// The crate version, recorded in results.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

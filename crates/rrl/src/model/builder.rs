@@ -1,0 +1,202 @@
+//! Building an [`Mdp`] from row lists, with validation that names the offending place.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use super::{check_gamma, check_initial, Kernel, Mdp, ModelError, Pattern, Sense};
+
+/// Collects transitions row by row, then validates them into an [`Mdp`].
+///
+/// Numbers are read in the model's sense (a reward model takes rewards). Repeated
+/// `(s, a, s')` entries add up. Costs on transitions (`add_transition_with_cost`) are reduced to
+/// their expectation `c(s, a) = Σ_{s'} p(s'|s,a) c(s,a,s')`. A state that never appears becomes
+/// absorbing with zero cost; a state that lists some actions must list all of them.
+#[derive(Clone, Debug)]
+pub struct MdpBuilder {
+    n_states: usize,
+    n_actions: usize,
+    sense: Sense,
+    gamma: f64,
+    initial: Option<Vec<f64>>,
+    row_tolerance: f64,
+    rows: Vec<BTreeMap<usize, f64>>,
+    cost: Vec<f64>,
+    transition_cost: Vec<f64>,
+    declared: Vec<bool>,
+    index_error: Option<ModelError>,
+}
+
+impl MdpBuilder {
+    pub fn new(n_states: usize, n_actions: usize, sense: Sense) -> Self {
+        MdpBuilder {
+            n_states,
+            n_actions,
+            sense,
+            gamma: 0.95,
+            initial: None,
+            row_tolerance: 1e-9,
+            rows: vec![BTreeMap::new(); n_states * n_actions],
+            cost: vec![0.0; n_states * n_actions],
+            transition_cost: vec![0.0; n_states * n_actions],
+            declared: vec![false; n_states * n_actions],
+            index_error: None,
+        }
+    }
+
+    /// Discount factor (default 0.95).
+    pub fn gamma(mut self, gamma: f64) -> Self {
+        self.gamma = gamma;
+        self
+    }
+    /// Initial distribution (default uniform).
+    pub fn initial(mut self, initial: Vec<f64>) -> Self {
+        self.initial = Some(initial);
+        self
+    }
+    /// Relative tolerance on row sums (default 1e-9).
+    pub fn row_tolerance(mut self, tol: f64) -> Self {
+        self.row_tolerance = tol;
+        self
+    }
+
+    fn slot(&mut self, s: usize, a: usize, next: usize) -> Option<usize> {
+        let bad = if s >= self.n_states {
+            Some(("state", self.n_states))
+        } else if a >= self.n_actions {
+            Some(("action", self.n_actions))
+        } else if next >= self.n_states {
+            Some(("next state", self.n_states))
+        } else {
+            None
+        };
+        if let Some((what, limit)) = bad {
+            self.index_error.get_or_insert(ModelError::Index {
+                state: s,
+                action: a,
+                next,
+                what,
+                limit,
+            });
+            return None;
+        }
+        let r = s * self.n_actions + a;
+        self.declared[r] = true;
+        Some(r)
+    }
+
+    /// Adds probability `p` to the transition `(s, a) -> next`.
+    pub fn add_transition(&mut self, s: usize, a: usize, next: usize, p: f64) -> &mut Self {
+        if let Some(r) = self.slot(s, a, next) {
+            *self.rows[r].entry(next).or_insert(0.0) += p;
+        }
+        self
+    }
+
+    /// Adds a transition with a cost (or reward) on it; the row's cost becomes the expectation.
+    pub fn add_transition_with_cost(&mut self, s: usize, a: usize, next: usize, p: f64, c: f64) -> &mut Self {
+        if let Some(r) = self.slot(s, a, next) {
+            *self.rows[r].entry(next).or_insert(0.0) += p;
+            self.transition_cost[r] += p * c;
+        }
+        self
+    }
+
+    /// Sets the cost (or reward) of `(s, a)`.
+    pub fn set_cost(&mut self, s: usize, a: usize, c: f64) -> &mut Self {
+        if let Some(r) = self.slot(s, a, 0) {
+            self.cost[r] = c;
+        }
+        self
+    }
+
+    pub fn build(&self) -> Result<Mdp, ModelError> {
+        let (ns, na) = (self.n_states, self.n_actions);
+        if ns == 0 {
+            return Err(ModelError::NoStates);
+        }
+        if na == 0 {
+            return Err(ModelError::NoActions);
+        }
+        if let Some(e) = &self.index_error {
+            return Err(e.clone());
+        }
+        check_gamma(self.gamma)?;
+        let initial = self
+            .initial
+            .clone()
+            .unwrap_or_else(|| vec![1.0 / ns as f64; ns]);
+        check_initial(&initial, ns)?;
+
+        let mut row_ptr = Vec::with_capacity(ns * na + 1);
+        row_ptr.push(0);
+        let mut cols = Vec::new();
+        let mut values = Vec::new();
+        let mut cost = vec![0.0; ns * na];
+        for s in 0..ns {
+            let rows = &self.declared[s * na..(s + 1) * na];
+            let absorbing = rows.iter().all(|d| !d);
+            if !absorbing {
+                if let Some(action) = rows.iter().position(|d| !d) {
+                    return Err(ModelError::MissingAction {
+                        state: s,
+                        action,
+                        n_actions: na,
+                    });
+                }
+            }
+            for a in 0..na {
+                let r = s * na + a;
+                if absorbing {
+                    cols.push(s as u32);
+                    values.push(1.0);
+                    row_ptr.push(cols.len());
+                    continue;
+                }
+                let start = values.len();
+                let mut sum = 0.0;
+                for (&next, &p) in &self.rows[r] {
+                    if !(p.is_finite() && p >= 0.0) {
+                        return Err(ModelError::Probability {
+                            state: s,
+                            action: a,
+                            next,
+                            value: p,
+                        });
+                    }
+                    sum += p;
+                    cols.push(next as u32);
+                    values.push(p);
+                }
+                if !((sum - 1.0).abs() <= self.row_tolerance) {
+                    return Err(ModelError::RowSum {
+                        state: s,
+                        action: a,
+                        sum,
+                    });
+                }
+                // Rows within tolerance are renormalized so that identities hold exactly.
+                for v in &mut values[start..] {
+                    *v /= sum;
+                }
+                let c = self.cost[r] + self.transition_cost[r] / sum;
+                if !c.is_finite() {
+                    return Err(ModelError::Cost {
+                        state: s,
+                        action: a,
+                        value: c,
+                    });
+                }
+                cost[r] = self.sense.sign() * c;
+                row_ptr.push(cols.len());
+            }
+        }
+        let pattern = Arc::new(Pattern::new(ns, na, row_ptr, cols));
+        Ok(Mdp {
+            gamma: self.gamma,
+            initial,
+            kernel: Kernel::new(pattern, values),
+            cost,
+            sense: self.sense,
+        })
+    }
+}

@@ -1,0 +1,78 @@
+//! Model generators: Garnet and the paper's Appendix-A nominal kernel.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use super::{Mdp, MdpBuilder, Sense};
+
+/// The nominal kernel of the paper's experiment (SPEC §7), drawn with NumPy's `RandomState(1)`
+/// and shipped as a CRAAM file so that results are comparable across implementations.
+pub const PAPER_APPENDIX_A_CSV: &str = include_str!("../../data/paper-appendix-a-nominal-kernel.csv");
+
+/// The paper's Appendix-A model: 10 states, 5 actions, γ = 0.95, uniform ρ, zero costs, with
+/// the shipped nominal kernel.
+pub fn paper_appendix_a() -> Mdp {
+    let mdp = crate::io::craam::parse(PAPER_APPENDIX_A_CSV, 0.95).expect("the shipped kernel is valid");
+    debug_assert_eq!((mdp.n_states(), mdp.n_actions()), (10, 5));
+    mdp
+}
+
+/// A model drawn like the paper's (`ξ⁰(s,a,·) ∝ |10 + N(0,1)|` per entry) from rrl's own
+/// generator with the given seed; other sizes allowed.
+pub fn paper_like(n_states: usize, n_actions: usize, gamma: f64, seed: u64) -> Mdp {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut b = MdpBuilder::new(n_states, n_actions, Sense::Cost).gamma(gamma);
+    for s in 0..n_states {
+        for a in 0..n_actions {
+            let w: Vec<f64> = (0..n_states)
+                .map(|_| {
+                    let z: f64 = StandardNormal.sample(&mut rng);
+                    (10.0 + z).abs()
+                })
+                .collect();
+            let total: f64 = w.iter().sum();
+            for (t, x) in w.iter().enumerate() {
+                b.add_transition(s, a, t, x / total);
+            }
+            b.set_cost(s, a, 0.0);
+        }
+    }
+    b.build().expect("generated rows are valid")
+}
+
+/// A Garnet MDP: every `(s, a)` row has `branching` distinct next states chosen uniformly, with
+/// probabilities from uniform weights; cost `c(s, a) ~ U[0, 1)`. Cost sense, uniform ρ.
+pub fn garnet(n_states: usize, n_actions: usize, branching: usize, gamma: f64, seed: u64) -> Mdp {
+    assert!(branching >= 1 && branching <= n_states, "need 1 <= branching <= states");
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut b = MdpBuilder::new(n_states, n_actions, Sense::Cost).gamma(gamma);
+    let mut chosen = Vec::with_capacity(branching);
+    for s in 0..n_states {
+        for a in 0..n_actions {
+            chosen.clear();
+            if branching == n_states {
+                chosen.extend(0..n_states);
+            } else {
+                while chosen.len() < branching {
+                    let t = (uniform(&mut rng) * n_states as f64) as usize;
+                    if !chosen.contains(&t) {
+                        chosen.push(t);
+                    }
+                }
+            }
+            let w: Vec<f64> = (0..branching).map(|_| 1.0 - uniform(&mut rng)).collect();
+            let total: f64 = w.iter().sum();
+            for (&t, x) in chosen.iter().zip(&w) {
+                b.add_transition(s, a, t, x / total);
+            }
+            b.set_cost(s, a, uniform(&mut rng));
+        }
+    }
+    b.build().expect("generated rows are valid")
+}
+
+/// A uniform draw in [0, 1) with 53 random bits.
+pub(crate) fn uniform<R: Rng>(rng: &mut R) -> f64 {
+    (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+}

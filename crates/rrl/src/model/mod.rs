@@ -1,0 +1,369 @@
+//! The tabular MDP (SPEC §1): validated data with sparse transition rows.
+//!
+//! A kernel is stored row by row in compressed form: row `s * n_actions + a` lists the next
+//! states of `(s, a)` (sorted, distinct) and their probabilities. The list of next states is the
+//! kernel's *pattern*; parameterizations and ambiguity sets work on the values over a pattern.
+
+mod builder;
+pub mod generators;
+
+use std::sync::{Arc, OnceLock};
+
+pub use builder::MdpBuilder;
+
+/// Whether the model's numbers are costs (the agent minimizes) or rewards (the agent maximizes).
+///
+/// Internally rrl always minimizes a cost; a reward model is solved with cost = -reward and every
+/// value is reported back in reward terms (SPEC §1).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Sense {
+    Cost,
+    Reward,
+}
+
+impl Sense {
+    /// Factor that maps a model-sense number to an internal cost and back (`±1`).
+    pub fn sign(self) -> f64 {
+        match self {
+            Sense::Cost => 1.0,
+            Sense::Reward => -1.0,
+        }
+    }
+}
+
+/// Errors found while building or validating a model. Each names the offending place.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ModelError {
+    #[error("gamma = {0} is outside [0, 1)")]
+    Gamma(f64),
+    #[error("the model has no states")]
+    NoStates,
+    #[error("the model has no actions")]
+    NoActions,
+    #[error("{what}: expected {expected} entries, got {got}")]
+    Dimension {
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error("initial distribution: entry for state {state} is {value}, not a finite non-negative number")]
+    InitialEntry { state: usize, value: f64 },
+    #[error("initial distribution sums to {sum}, not 1")]
+    InitialSum { sum: f64 },
+    #[error("transition (s={state}, a={action}) -> s'={next}: probability {value} is negative or not finite")]
+    Probability {
+        state: usize,
+        action: usize,
+        next: usize,
+        value: f64,
+    },
+    #[error("row (s={state}, a={action}) sums to {sum}, not 1")]
+    RowSum {
+        state: usize,
+        action: usize,
+        sum: f64,
+    },
+    #[error("cost of (s={state}, a={action}) is {value}, not finite")]
+    Cost {
+        state: usize,
+        action: usize,
+        value: f64,
+    },
+    #[error("transition (s={state}, a={action}) -> s'={next}: {what} index out of range (the model has {limit})")]
+    Index {
+        state: usize,
+        action: usize,
+        next: usize,
+        what: &'static str,
+        limit: usize,
+    },
+    #[error("state {state} lists actions but not action {action}; a state with actions must have all {n_actions}")]
+    MissingAction {
+        state: usize,
+        action: usize,
+        n_actions: usize,
+    },
+}
+
+/// The sparsity pattern of a kernel: for every row `(s, a)`, its sorted, distinct next states.
+#[derive(Debug)]
+pub struct Pattern {
+    n_states: usize,
+    n_actions: usize,
+    row_ptr: Vec<usize>,
+    cols: Vec<u32>,
+    transpose: OnceLock<Transpose>,
+}
+
+/// For each next state `s'`, the entries `k` of the pattern that lead to it, with their source
+/// state: used for products with `P_πᵀ` without a scatter.
+#[derive(Debug)]
+pub(crate) struct Transpose {
+    pub ptr: Vec<usize>,
+    pub entry: Vec<u32>,
+    pub source: Vec<u32>,
+}
+
+impl Pattern {
+    /// A pattern from row pointers and columns; rows must be sorted and distinct.
+    pub(crate) fn new(n_states: usize, n_actions: usize, row_ptr: Vec<usize>, cols: Vec<u32>) -> Self {
+        debug_assert_eq!(row_ptr.len(), n_states * n_actions + 1);
+        Pattern {
+            n_states,
+            n_actions,
+            row_ptr,
+            cols,
+            transpose: OnceLock::new(),
+        }
+    }
+
+    /// The dense pattern: every next state in every row.
+    pub fn dense(n_states: usize, n_actions: usize) -> Self {
+        let rows = n_states * n_actions;
+        let row_ptr = (0..=rows).map(|r| r * n_states).collect();
+        let cols = (0..rows).flat_map(|_| 0..n_states as u32).collect();
+        Pattern::new(n_states, n_actions, row_ptr, cols)
+    }
+
+    pub fn n_states(&self) -> usize {
+        self.n_states
+    }
+    pub fn n_actions(&self) -> usize {
+        self.n_actions
+    }
+    /// Number of stored entries (over all rows).
+    pub fn nnz(&self) -> usize {
+        self.cols.len()
+    }
+    /// Range of entries of row `(s, a)`.
+    #[inline]
+    pub fn row(&self, s: usize, a: usize) -> std::ops::Range<usize> {
+        let r = s * self.n_actions + a;
+        self.row_ptr[r]..self.row_ptr[r + 1]
+    }
+    /// Range of entries of all rows of state `s`.
+    #[inline]
+    pub fn state_rows(&self, s: usize) -> std::ops::Range<usize> {
+        self.row_ptr[s * self.n_actions]..self.row_ptr[(s + 1) * self.n_actions]
+    }
+    #[inline]
+    pub fn row_ptr(&self) -> &[usize] {
+        &self.row_ptr
+    }
+    /// Next state of every entry.
+    #[inline]
+    pub fn cols(&self) -> &[u32] {
+        &self.cols
+    }
+    /// Position of `next` in row `(s, a)`, if the pattern has it.
+    pub fn find(&self, s: usize, a: usize, next: usize) -> Option<usize> {
+        let range = self.row(s, a);
+        self.cols[range.clone()]
+            .binary_search(&(next as u32))
+            .ok()
+            .map(|i| range.start + i)
+    }
+
+    pub(crate) fn transpose(&self) -> &Transpose {
+        self.transpose.get_or_init(|| {
+            let n = self.n_states;
+            let mut ptr = vec![0usize; n + 1];
+            for &c in &self.cols {
+                ptr[c as usize + 1] += 1;
+            }
+            for i in 0..n {
+                ptr[i + 1] += ptr[i];
+            }
+            let mut fill = ptr.clone();
+            let mut entry = vec![0u32; self.cols.len()];
+            let mut source = vec![0u32; self.cols.len()];
+            for s in 0..n {
+                for k in self.state_rows(s) {
+                    let c = self.cols[k] as usize;
+                    entry[fill[c]] = k as u32;
+                    source[fill[c]] = s as u32;
+                    fill[c] += 1;
+                }
+            }
+            Transpose { ptr, entry, source }
+        })
+    }
+}
+
+/// A transition kernel: probabilities over a shared [`Pattern`].
+#[derive(Clone, Debug)]
+pub struct Kernel {
+    pattern: Arc<Pattern>,
+    values: Vec<f64>,
+}
+
+impl Kernel {
+    pub fn new(pattern: Arc<Pattern>, values: Vec<f64>) -> Self {
+        assert_eq!(pattern.nnz(), values.len(), "kernel values must match the pattern");
+        Kernel { pattern, values }
+    }
+    pub fn pattern(&self) -> &Arc<Pattern> {
+        &self.pattern
+    }
+    pub fn values(&self) -> &[f64] {
+        &self.values
+    }
+    pub fn values_mut(&mut self) -> &mut [f64] {
+        &mut self.values
+    }
+    /// `p(next | s, a)`, zero off the pattern.
+    pub fn prob(&self, s: usize, a: usize, next: usize) -> f64 {
+        self.pattern.find(s, a, next).map_or(0.0, |k| self.values[k])
+    }
+    /// The kernel as a dense array `[s][a][s']`, flattened.
+    pub fn to_dense(&self) -> Vec<f64> {
+        let (ns, na) = (self.pattern.n_states, self.pattern.n_actions);
+        let mut out = vec![0.0; ns * na * ns];
+        for s in 0..ns {
+            for a in 0..na {
+                for k in self.pattern.row(s, a) {
+                    out[(s * na + a) * ns + self.pattern.cols[k] as usize] += self.values[k];
+                }
+            }
+        }
+        out
+    }
+    /// The same kernel on a larger pattern (zeros where the old one had no entry).
+    pub fn on_pattern(&self, pattern: Arc<Pattern>) -> Kernel {
+        let mut values = vec![0.0; pattern.nnz()];
+        let p = &self.pattern;
+        for s in 0..p.n_states {
+            for a in 0..p.n_actions {
+                for k in p.row(s, a) {
+                    let j = pattern
+                        .find(s, a, p.cols[k] as usize)
+                        .expect("target pattern must contain the kernel's pattern");
+                    values[j] = self.values[k];
+                }
+            }
+        }
+        Kernel { pattern, values }
+    }
+}
+
+/// A validated tabular MDP (SPEC §1).
+#[derive(Clone, Debug)]
+pub struct Mdp {
+    gamma: f64,
+    initial: Vec<f64>,
+    kernel: Kernel,
+    /// Internal cost (model sense applied), `[s][a]`.
+    cost: Vec<f64>,
+    sense: Sense,
+}
+
+impl Mdp {
+    /// Builds an MDP from dense arrays: `transitions[s][a][s']` and `costs[s][a]` flattened, the
+    /// numbers in `costs` read in the model's `sense`. Positive probabilities form the pattern.
+    pub fn from_dense(
+        n_states: usize,
+        n_actions: usize,
+        gamma: f64,
+        initial: Vec<f64>,
+        transitions: &[f64],
+        costs: &[f64],
+        sense: Sense,
+    ) -> Result<Mdp, ModelError> {
+        if transitions.len() != n_states * n_actions * n_states {
+            return Err(ModelError::Dimension {
+                what: "transitions",
+                expected: n_states * n_actions * n_states,
+                got: transitions.len(),
+            });
+        }
+        if costs.len() != n_states * n_actions {
+            return Err(ModelError::Dimension {
+                what: "costs",
+                expected: n_states * n_actions,
+                got: costs.len(),
+            });
+        }
+        let mut b = MdpBuilder::new(n_states, n_actions, sense);
+        for s in 0..n_states {
+            for a in 0..n_actions {
+                b.set_cost(s, a, costs[s * n_actions + a]);
+                for t in 0..n_states {
+                    let p = transitions[(s * n_actions + a) * n_states + t];
+                    if p != 0.0 {
+                        b.add_transition(s, a, t, p);
+                    }
+                }
+            }
+        }
+        b.gamma(gamma).initial(initial).build()
+    }
+
+    pub fn n_states(&self) -> usize {
+        self.kernel.pattern.n_states
+    }
+    pub fn n_actions(&self) -> usize {
+        self.kernel.pattern.n_actions
+    }
+    pub fn gamma(&self) -> f64 {
+        self.gamma
+    }
+    pub fn initial(&self) -> &[f64] {
+        &self.initial
+    }
+    /// The nominal kernel `ξ⁰`.
+    pub fn kernel(&self) -> &Kernel {
+        &self.kernel
+    }
+    /// Internal cost `c(s, a)` (for a reward model: minus the reward), flattened `[s][a]`.
+    pub fn cost(&self) -> &[f64] {
+        &self.cost
+    }
+    pub fn sense(&self) -> Sense {
+        self.sense
+    }
+    /// A copy with another discount factor.
+    pub fn with_gamma(&self, gamma: f64) -> Result<Mdp, ModelError> {
+        check_gamma(gamma)?;
+        Ok(Mdp {
+            gamma,
+            ..self.clone()
+        })
+    }
+    /// A copy with another initial distribution.
+    pub fn with_initial(&self, initial: Vec<f64>) -> Result<Mdp, ModelError> {
+        check_initial(&initial, self.n_states())?;
+        Ok(Mdp {
+            initial,
+            ..self.clone()
+        })
+    }
+}
+
+pub(crate) fn check_gamma(gamma: f64) -> Result<(), ModelError> {
+    if (0.0..1.0).contains(&gamma) {
+        Ok(())
+    } else {
+        Err(ModelError::Gamma(gamma))
+    }
+}
+
+pub(crate) fn check_initial(initial: &[f64], n_states: usize) -> Result<(), ModelError> {
+    if initial.len() != n_states {
+        return Err(ModelError::Dimension {
+            what: "initial distribution",
+            expected: n_states,
+            got: initial.len(),
+        });
+    }
+    for (state, &value) in initial.iter().enumerate() {
+        if !(value.is_finite() && value >= 0.0) {
+            return Err(ModelError::InitialEntry { state, value });
+        }
+    }
+    let sum: f64 = initial.iter().sum();
+    if (sum - 1.0).abs() > 1e-9 {
+        return Err(ModelError::InitialSum { sum });
+    }
+    Ok(())
+}

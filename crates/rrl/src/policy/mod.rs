@@ -1,0 +1,214 @@
+//! Policy parameterizations (SPEC §2): `direct`, `softmax`, `log-linear`.
+
+use crate::utility::Shape;
+
+/// A differentiable policy `π_θ(a|s)` over a parameter set `Θ` with a Euclidean projection.
+pub trait PolicyParameterization: Send + Sync {
+    fn name(&self) -> &'static str;
+    fn shape(&self) -> Shape;
+    /// Length of `θ`.
+    fn n_params(&self) -> usize;
+    /// Writes `π(a|s)` (layout `[s * n_actions + a]`).
+    fn policy(&self, theta: &[f64], pi: &mut [f64]);
+    /// Euclidean projection onto `Θ`, in place.
+    fn project(&self, theta: &mut [f64]);
+    /// `θ` of the uniform policy.
+    fn uniform(&self) -> Vec<f64>;
+    /// Exact gradient (SPEC §5) from `λ(s,a) = d(s)π(a|s)`, `d`, `Q^r` and `V^r`.
+    fn gradient(&self, theta: &[f64], pi: &[f64], grad: GradientInputs<'_>, out: &mut [f64]);
+    /// `out += w ∇_θ log π_θ(a|s)`.
+    fn add_score(&self, theta: &[f64], pi: &[f64], s: usize, a: usize, w: f64, out: &mut [f64]);
+}
+
+/// The pieces of an exact evaluation that policy gradients need.
+#[derive(Clone, Copy)]
+pub struct GradientInputs<'a> {
+    pub occupancy: &'a [f64],
+    pub state_occupancy: &'a [f64],
+    pub q: &'a [f64],
+    pub v: &'a [f64],
+}
+
+/// `θ_{s,a} = π(a|s)`, `Θ = Π_s Δ(A)` with an optional floor `π ≥ floor`.
+#[derive(Clone, Debug)]
+pub struct Direct {
+    shape: Shape,
+    floor: f64,
+}
+
+impl Direct {
+    pub fn new(shape: Shape, floor: f64) -> Self {
+        assert!(
+            floor >= 0.0 && floor * shape.n_actions as f64 <= 1.0,
+            "the policy floor {floor} times {} actions exceeds 1",
+            shape.n_actions
+        );
+        Direct { shape, floor }
+    }
+}
+
+impl PolicyParameterization for Direct {
+    fn name(&self) -> &'static str {
+        "direct"
+    }
+    fn shape(&self) -> Shape {
+        self.shape
+    }
+    fn n_params(&self) -> usize {
+        self.shape.len()
+    }
+    fn policy(&self, theta: &[f64], pi: &mut [f64]) {
+        pi.copy_from_slice(theta);
+    }
+    fn project(&self, theta: &mut [f64]) {
+        let mut scratch = Vec::with_capacity(self.shape.n_actions);
+        for row in theta.chunks_mut(self.shape.n_actions) {
+            crate::ambiguity::simplex::project_floor(row, self.floor, 1.0, &mut scratch);
+        }
+    }
+    fn uniform(&self) -> Vec<f64> {
+        vec![1.0 / self.shape.n_actions as f64; self.shape.len()]
+    }
+    fn gradient(&self, _theta: &[f64], _pi: &[f64], g: GradientInputs<'_>, out: &mut [f64]) {
+        let na = self.shape.n_actions;
+        for (i, o) in out.iter_mut().enumerate() {
+            *o = g.state_occupancy[i / na] * g.q[i];
+        }
+    }
+    fn add_score(&self, theta: &[f64], _pi: &[f64], s: usize, a: usize, w: f64, out: &mut [f64]) {
+        let i = s * self.shape.n_actions + a;
+        out[i] += w / theta[i];
+    }
+}
+
+/// `π(a|s) ∝ exp(θ_{s,a})`, `Θ = [−R, R]^{S×A}`.
+#[derive(Clone, Debug)]
+pub struct Softmax {
+    shape: Shape,
+    bound: f64,
+}
+
+impl Softmax {
+    pub fn new(shape: Shape, bound: f64) -> Self {
+        assert!(bound > 0.0, "the softmax bound must be positive");
+        Softmax { shape, bound }
+    }
+}
+
+fn softmax_rows(logits: &[f64], pi: &mut [f64], na: usize) {
+    for (l, p) in logits.chunks(na).zip(pi.chunks_mut(na)) {
+        let m = l.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let mut z = 0.0;
+        for (pi, li) in p.iter_mut().zip(l) {
+            *pi = (li - m).exp();
+            z += *pi;
+        }
+        p.iter_mut().for_each(|x| *x /= z);
+    }
+}
+
+impl PolicyParameterization for Softmax {
+    fn name(&self) -> &'static str {
+        "softmax"
+    }
+    fn shape(&self) -> Shape {
+        self.shape
+    }
+    fn n_params(&self) -> usize {
+        self.shape.len()
+    }
+    fn policy(&self, theta: &[f64], pi: &mut [f64]) {
+        softmax_rows(theta, pi, self.shape.n_actions);
+    }
+    fn project(&self, theta: &mut [f64]) {
+        theta.iter_mut().for_each(|t| *t = t.clamp(-self.bound, self.bound));
+    }
+    fn uniform(&self) -> Vec<f64> {
+        vec![0.0; self.shape.len()]
+    }
+    fn gradient(&self, _theta: &[f64], _pi: &[f64], g: GradientInputs<'_>, out: &mut [f64]) {
+        let na = self.shape.n_actions;
+        for (i, o) in out.iter_mut().enumerate() {
+            *o = g.occupancy[i] * (g.q[i] - g.v[i / na]);
+        }
+    }
+    fn add_score(&self, _theta: &[f64], pi: &[f64], s: usize, a: usize, w: f64, out: &mut [f64]) {
+        let na = self.shape.n_actions;
+        for b in 0..na {
+            out[s * na + b] -= w * pi[s * na + b];
+        }
+        out[s * na + a] += w;
+    }
+}
+
+/// `π(a|s) ∝ exp(θ·φ(s,a))` with user features `φ`, `Θ = [−R, R]^d`.
+#[derive(Clone, Debug)]
+pub struct LogLinear {
+    shape: Shape,
+    dim: usize,
+    /// `features[(s * n_actions + a) * dim + j]`.
+    features: Vec<f64>,
+    bound: f64,
+}
+
+impl LogLinear {
+    pub fn new(shape: Shape, dim: usize, features: Vec<f64>, bound: f64) -> Self {
+        assert_eq!(features.len(), shape.len() * dim, "features must be [s][a][dim]");
+        assert!(bound > 0.0, "the log-linear bound must be positive");
+        LogLinear {
+            shape,
+            dim,
+            features,
+            bound,
+        }
+    }
+    fn phi(&self, i: usize) -> &[f64] {
+        &self.features[i * self.dim..(i + 1) * self.dim]
+    }
+}
+
+impl PolicyParameterization for LogLinear {
+    fn name(&self) -> &'static str {
+        "log-linear"
+    }
+    fn shape(&self) -> Shape {
+        self.shape
+    }
+    fn n_params(&self) -> usize {
+        self.dim
+    }
+    fn policy(&self, theta: &[f64], pi: &mut [f64]) {
+        let logits: Vec<f64> = (0..self.shape.len())
+            .map(|i| self.phi(i).iter().zip(theta).map(|(f, t)| f * t).sum())
+            .collect();
+        softmax_rows(&logits, pi, self.shape.n_actions);
+    }
+    fn project(&self, theta: &mut [f64]) {
+        theta.iter_mut().for_each(|t| *t = t.clamp(-self.bound, self.bound));
+    }
+    fn uniform(&self) -> Vec<f64> {
+        vec![0.0; self.dim]
+    }
+    fn gradient(&self, _theta: &[f64], _pi: &[f64], g: GradientInputs<'_>, out: &mut [f64]) {
+        out.fill(0.0);
+        let na = self.shape.n_actions;
+        for i in 0..self.shape.len() {
+            let w = g.occupancy[i] * (g.q[i] - g.v[i / na]);
+            for (o, f) in out.iter_mut().zip(self.phi(i)) {
+                *o += w * f;
+            }
+        }
+    }
+    fn add_score(&self, _theta: &[f64], pi: &[f64], s: usize, a: usize, w: f64, out: &mut [f64]) {
+        let na = self.shape.n_actions;
+        for (o, f) in out.iter_mut().zip(self.phi(s * na + a)) {
+            *o += w * f;
+        }
+        for b in 0..na {
+            let wb = w * pi[s * na + b];
+            for (o, f) in out.iter_mut().zip(self.phi(s * na + b)) {
+                *o -= wb * f;
+            }
+        }
+    }
+}

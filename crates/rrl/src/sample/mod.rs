@@ -1,0 +1,1 @@
+//! Trajectory sampling and estimators (SPEC §6).

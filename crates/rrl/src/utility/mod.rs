@@ -1,0 +1,125 @@
+//! Utilities `f(λ)` of the occupancy measure (SPEC §4) behind one trait.
+//!
+//! A utility gives its value, its pseudo-cost `r = ∇_λ f(λ)`, a domain check that returns a
+//! clear error (never a NaN) and whether it is convex. Implement [`Utility`] for a utility of
+//! your own and every solver accepts it.
+
+mod constrained;
+mod distance;
+mod entropy;
+mod entropy_regularized;
+mod kl;
+mod linear;
+mod sum;
+
+pub use constrained::{Constrained, ConstraintForm};
+pub use distance::Distance;
+pub use entropy::{StateActionEntropy, StateEntropy};
+pub use entropy_regularized::EntropyRegularized;
+pub use kl::KlImitation;
+pub use linear::Linear;
+pub use sum::Sum;
+
+/// Sizes of the occupancy array `λ[s * n_actions + a]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shape {
+    pub n_states: usize,
+    pub n_actions: usize,
+}
+
+impl Shape {
+    pub fn new(n_states: usize, n_actions: usize) -> Self {
+        Shape { n_states, n_actions }
+    }
+    pub fn len(&self) -> usize {
+        self.n_states * self.n_actions
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Why a utility cannot be evaluated at an occupancy.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum UtilityError {
+    #[error("utility {utility}: λ(s={state}{}) = {value:e}: {reason}", action.map(|a| format!(", a={a}")).unwrap_or_default())]
+    Domain {
+        utility: &'static str,
+        state: usize,
+        action: Option<usize>,
+        value: f64,
+        reason: &'static str,
+    },
+    #[error("utility {utility}: constraint {index} is violated or active (slack τ − ⟨c, λ⟩ = {slack:e}); the log barrier needs a strictly feasible point")]
+    Infeasible {
+        utility: &'static str,
+        index: usize,
+        slack: f64,
+    },
+    #[error("utility {utility}: {what} has {got} entries, the model needs {expected}")]
+    Dimension {
+        utility: &'static str,
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error("utility {utility}: {message}")]
+    Invalid { utility: &'static str, message: String },
+}
+
+/// A utility of the occupancy measure (SPEC §4). The agent minimizes it.
+pub trait Utility: Send + Sync {
+    /// The SPEC name (`linear`, `state-entropy`, ...).
+    fn name(&self) -> &'static str;
+    /// `f(λ)`.
+    fn value(&self, shape: Shape, lambda: &[f64]) -> Result<f64, UtilityError>;
+    /// `r = ∇_λ f(λ)`, written into `out` (same layout as `λ`).
+    fn pseudo_cost(&self, shape: Shape, lambda: &[f64], out: &mut [f64]) -> Result<(), UtilityError>;
+    /// Whether `f` is convex in `λ`.
+    fn is_convex(&self) -> bool;
+    /// The cost vector when `f` is linear, `f(λ) = ⟨c, λ⟩` (enables exact robust DP).
+    fn linear_cost(&self) -> Option<&[f64]> {
+        None
+    }
+    /// Checks that `λ` lies where value and pseudo-cost are finite.
+    fn check_domain(&self, shape: Shape, lambda: &[f64]) -> Result<(), UtilityError> {
+        let mut r = vec![0.0; lambda.len()];
+        self.value(shape, lambda)?;
+        self.pseudo_cost(shape, lambda, &mut r)
+    }
+}
+
+pub(crate) fn check_len(utility: &'static str, what: &'static str, expected: usize, got: usize) -> Result<(), UtilityError> {
+    if expected == got {
+        Ok(())
+    } else {
+        Err(UtilityError::Dimension {
+            utility,
+            what,
+            expected,
+            got,
+        })
+    }
+}
+
+/// Errors for negative or non-finite entries of λ.
+pub(crate) fn check_nonnegative(utility: &'static str, shape: Shape, lambda: &[f64]) -> Result<(), UtilityError> {
+    check_len(utility, "the occupancy", shape.len(), lambda.len())?;
+    for (i, &v) in lambda.iter().enumerate() {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(UtilityError::Domain {
+                utility,
+                state: i / shape.n_actions,
+                action: Some(i % shape.n_actions),
+                value: v,
+                reason: "an occupancy must be finite and non-negative",
+            });
+        }
+    }
+    Ok(())
+}
+
+/// State occupancy `λ(s) = Σ_a λ(s,a)`.
+pub fn state_occupancy(shape: Shape, lambda: &[f64]) -> Vec<f64> {
+    lambda.chunks(shape.n_actions).map(|c| c.iter().sum()).collect()
+}

@@ -1,0 +1,47 @@
+use super::{Shape, Utility, UtilityError};
+
+/// `f(λ) = Σ_j w_j f_j(λ)` with `w_j ≥ 0`.
+pub struct Sum {
+    terms: Vec<(f64, Box<dyn Utility>)>,
+}
+
+impl Sum {
+    pub fn new(terms: Vec<(f64, Box<dyn Utility>)>) -> Result<Self, UtilityError> {
+        for (j, (w, _)) in terms.iter().enumerate() {
+            if !(w.is_finite() && *w >= 0.0) {
+                return Err(UtilityError::Invalid {
+                    utility: "sum",
+                    message: format!("weight {j} is {w}; weights must be finite and non-negative"),
+                });
+            }
+        }
+        Ok(Sum { terms })
+    }
+}
+
+impl Utility for Sum {
+    fn name(&self) -> &'static str {
+        "sum"
+    }
+    fn value(&self, shape: Shape, lambda: &[f64]) -> Result<f64, UtilityError> {
+        let mut f = 0.0;
+        for (w, u) in &self.terms {
+            f += w * u.value(shape, lambda)?;
+        }
+        Ok(f)
+    }
+    fn pseudo_cost(&self, shape: Shape, lambda: &[f64], out: &mut [f64]) -> Result<(), UtilityError> {
+        out.fill(0.0);
+        let mut tmp = vec![0.0; out.len()];
+        for (w, u) in &self.terms {
+            u.pseudo_cost(shape, lambda, &mut tmp)?;
+            for (o, t) in out.iter_mut().zip(&tmp) {
+                *o += w * t;
+            }
+        }
+        Ok(())
+    }
+    fn is_convex(&self) -> bool {
+        self.terms.iter().all(|(_, u)| u.is_convex())
+    }
+}
