@@ -322,6 +322,10 @@ impl Mdp {
     pub fn sense(&self) -> Sense {
         self.sense
     }
+    /// Maps an internal cost-sense number (value, objective, bound) to the model's sense.
+    pub fn to_model_sense(&self, x: f64) -> f64 {
+        self.sense.sign() * x
+    }
     /// A copy with another discount factor.
     pub fn with_gamma(&self, gamma: f64) -> Result<Mdp, ModelError> {
         check_gamma(gamma)?;

@@ -1,0 +1,46 @@
+#![allow(dead_code)]
+//! Seeded random instances shared by the integration tests.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use rrl::model::{Mdp, Sense};
+
+pub fn rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed)
+}
+
+pub fn unif(r: &mut ChaCha8Rng) -> f64 {
+    (r.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// A random distribution with every entry at least `min_share / n`.
+pub fn distribution(r: &mut ChaCha8Rng, n: usize) -> Vec<f64> {
+    let w: Vec<f64> = (0..n).map(|_| 0.2 + unif(r)).collect();
+    let t: f64 = w.iter().sum();
+    w.into_iter().map(|x| x / t).collect()
+}
+
+/// A dense random MDP with ρ > 0.
+pub fn random_mdp(seed: u64, ns: usize, na: usize, gamma: f64) -> Mdp {
+    let mut r = rng(seed);
+    let mut p = Vec::new();
+    for _ in 0..ns * na {
+        p.extend(distribution(&mut r, ns));
+    }
+    let c: Vec<f64> = (0..ns * na).map(|_| unif(&mut r)).collect();
+    let rho = distribution(&mut r, ns);
+    Mdp::from_dense(ns, na, gamma, rho, &p, &c, Sense::Cost).unwrap()
+}
+
+/// A random interior policy.
+pub fn random_policy(seed: u64, ns: usize, na: usize) -> Vec<f64> {
+    let mut r = rng(seed);
+    (0..ns).flat_map(|_| distribution(&mut r, na)).collect()
+}
+
+pub fn rel_err(a: &[f64], b: &[f64]) -> f64 {
+    let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+    let den: f64 = b.iter().map(|y| y * y).sum::<f64>().sqrt();
+    num / den.max(1e-300)
+}

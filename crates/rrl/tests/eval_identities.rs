@@ -1,0 +1,98 @@
+//! Closed-form identities of exact evaluation, the CRAAM 3-state chain (SPEC §10), and the
+//! agreement of the three linear solvers.
+
+mod common;
+
+use common::*;
+use rrl::eval::{EvalError, EvalSettings, Evaluator, LinearError, LinearSettings, LinearSolver, OccupancyMode};
+use rrl::model::{MdpBuilder, Sense};
+use rrl::utility::{Linear, Shape, StateEntropy};
+
+fn settings(solver: LinearSolver, occupancy: OccupancyMode) -> EvalSettings {
+    EvalSettings {
+        occupancy,
+        linear: LinearSettings { solver, ..Default::default() },
+    }
+}
+
+#[test]
+fn occupancy_mass_and_value_identity() {
+    for (seed, gamma) in [(1, 0.5), (2, 0.9), (3, 0.99)] {
+        let mdp = random_mdp(seed, 6, 3, gamma);
+        let pi = random_policy(seed + 10, 6, 3);
+        let lin = Linear::new(mdp.cost().to_vec());
+        let mut ev = Evaluator::new(Shape::new(6, 3), EvalSettings::default());
+        let e = ev.evaluate(gamma, mdp.initial(), mdp.kernel(), &pi, &lin).unwrap().clone();
+        let mass: f64 = e.occupancy.iter().sum();
+        assert!((mass - 1.0 / (1.0 - gamma)).abs() < 1e-10 / (1.0 - gamma), "mass {mass}");
+        // ⟨c, λ⟩ = ρᵀ V^c
+        let rho_v: f64 = mdp.initial().iter().zip(&e.v).map(|(a, b)| a * b).sum();
+        assert!((e.objective - rho_v).abs() < 1e-10 * rho_v.abs().max(1.0));
+        // normalized = (1 − γ) × unnormalized
+        let mut evn = Evaluator::new(Shape::new(6, 3), settings(LinearSolver::Auto, OccupancyMode::Normalized));
+        let en = evn.evaluate(gamma, mdp.initial(), mdp.kernel(), &pi, &lin).unwrap();
+        for (a, b) in en.occupancy.iter().zip(&e.occupancy) {
+            assert!((a - (1.0 - gamma) * b).abs() < 1e-12);
+        }
+        assert!((en.occupancy.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn craam_three_state_chain() {
+    let mut b = MdpBuilder::new(3, 2, Sense::Reward).gamma(0.9);
+    for (s, a, t, p, r) in [(0, 1, 1, 1.0, 0.0), (1, 1, 2, 1.0, 0.0), (2, 1, 2, 1.0, 1.1), (0, 0, 0, 1.0, 0.0), (1, 0, 0, 1.0, 1.0), (2, 0, 1, 1.0, 1.0)] {
+        b.add_transition_with_cost(s, a, t, p, r);
+    }
+    let mdp = b.build().unwrap();
+    let pi = vec![0.0, 1.0, 0.0, 1.0, 0.0, 1.0];
+    let lin = Linear::new(mdp.cost().to_vec());
+    for solver in [LinearSolver::DenseLu, LinearSolver::SparseLu, LinearSolver::Krylov] {
+        let mut ev = Evaluator::new(Shape::new(3, 2), settings(solver, OccupancyMode::Unnormalized));
+        let e = ev.evaluate(0.9, mdp.initial(), mdp.kernel(), &pi, &lin).unwrap();
+        let v: Vec<f64> = e.v.iter().map(|&x| mdp.to_model_sense(x)).collect();
+        for (got, want) in v.iter().zip([8.91, 9.9, 11.0]) {
+            assert!((got - want).abs() < 1e-10, "{solver:?}: V = {v:?}");
+        }
+        for (got, want) in e.state_occupancy.iter().zip([1.0 / 3.0, 0.633333333333, 9.033333333333]) {
+            assert!((got - want).abs() < 1e-9, "{solver:?}: d = {:?}", e.state_occupancy);
+        }
+    }
+}
+
+#[test]
+fn three_solvers_agree_on_a_sparse_garnet() {
+    let mdp = rrl::model::generators::garnet(300, 4, 5, 0.95, 7);
+    let pi = random_policy(4, 300, 4);
+    let mut outs = Vec::new();
+    for solver in [LinearSolver::DenseLu, LinearSolver::SparseLu, LinearSolver::Krylov] {
+        let mut ev = Evaluator::new(Shape::new(300, 4), settings(solver, OccupancyMode::Unnormalized));
+        let e = ev.evaluate(0.95, mdp.initial(), mdp.kernel(), &pi, &StateEntropy).unwrap();
+        assert!(e.report.residual_occupancy < 1e-11 && e.report.residual_value < 1e-11, "{solver:?}: {:?}", e.report);
+        outs.push((e.occupancy.clone(), e.q.clone()));
+    }
+    for o in &outs[1..] {
+        assert!(rel_err(&o.0, &outs[0].0) < 1e-10);
+        assert!(rel_err(&o.1, &outs[0].1) < 1e-10);
+    }
+}
+
+#[test]
+fn gmres_that_cannot_converge_returns_an_error() {
+    let mdp = rrl::model::generators::garnet(200, 3, 5, 0.99, 3);
+    let pi = random_policy(5, 200, 3);
+    let s = EvalSettings {
+        occupancy: OccupancyMode::Unnormalized,
+        linear: LinearSettings { solver: LinearSolver::Krylov, max_iterations: 2, restart: 2, ..Default::default() },
+    };
+    let mut ev = Evaluator::new(Shape::new(200, 3), s);
+    let err = ev.evaluate(0.99, mdp.initial(), mdp.kernel(), &pi, &StateEntropy).unwrap_err();
+    match &err {
+        EvalError::Linear(LinearError::NotConverged { method, residual, .. }) => {
+            assert_eq!(*method, "gmres");
+            assert!(*residual > 1e-12);
+        }
+        other => panic!("unexpected {other:?}"),
+    }
+    assert!(err.to_string().contains("did not converge"), "{err}");
+}

@@ -1,0 +1,137 @@
+//! Every validation error names the offending place (issue: core model).
+
+use rrl::io::craam;
+use rrl::model::{Mdp, MdpBuilder, ModelError, Sense};
+use rrl::utility::{Constrained, ConstraintForm, Shape, StateActionEntropy, Utility, UtilityError};
+
+fn two_state() -> MdpBuilder {
+    let mut b = MdpBuilder::new(2, 1, Sense::Cost).gamma(0.9);
+    b.add_transition(0, 0, 1, 1.0).add_transition(1, 0, 0, 1.0);
+    b
+}
+
+#[test]
+fn row_that_does_not_sum_to_one() {
+    let mut b = MdpBuilder::new(2, 2, Sense::Cost);
+    b.add_transition(0, 0, 0, 1.0).add_transition(0, 1, 0, 0.5).add_transition(0, 1, 1, 0.47);
+    b.add_transition(1, 0, 1, 1.0).add_transition(1, 1, 1, 1.0);
+    let e = b.build().unwrap_err();
+    assert!(matches!(e, ModelError::RowSum { state: 0, action: 1, .. }), "{e:?}");
+    assert_eq!(e.to_string(), "row (s=0, a=1) sums to 0.97, not 1");
+}
+
+#[test]
+fn row_tolerance_is_relative_and_configurable() {
+    let mut b = MdpBuilder::new(1, 1, Sense::Cost);
+    b.add_transition(0, 0, 0, 1.0 + 1e-7);
+    assert!(b.clone().build().is_err());
+    let m = b.row_tolerance(1e-6).build().unwrap();
+    assert_eq!(m.kernel().values(), &[1.0]);
+}
+
+#[test]
+fn negative_and_non_finite_probabilities() {
+    for bad in [-0.1, f64::NAN, f64::INFINITY] {
+        let mut b = MdpBuilder::new(2, 1, Sense::Cost);
+        b.add_transition(0, 0, 0, 1.0).add_transition(1, 0, 0, 1.1).add_transition(1, 0, 1, bad);
+        let e = b.build().unwrap_err();
+        assert!(matches!(e, ModelError::Probability { state: 1, action: 0, next: 1, .. }), "{e:?}");
+        assert!(e.to_string().contains("(s=1, a=0) -> s'=1"), "{e}");
+    }
+}
+
+#[test]
+fn gamma_outside_unit_interval() {
+    for g in [1.0, -0.1, f64::NAN] {
+        let e = two_state().gamma(g).build().unwrap_err();
+        assert!(matches!(e, ModelError::Gamma(_)));
+        assert!(e.to_string().contains("outside [0, 1)"), "{e}");
+    }
+}
+
+#[test]
+fn initial_that_is_not_a_distribution() {
+    let e = two_state().initial(vec![0.5, 0.6]).build().unwrap_err();
+    assert_eq!(e.to_string(), "initial distribution sums to 1.1, not 1");
+    let e = two_state().initial(vec![1.5, -0.5]).build().unwrap_err();
+    assert!(matches!(e, ModelError::InitialEntry { state: 1, .. }), "{e:?}");
+    let e = two_state().initial(vec![1.0]).build().unwrap_err();
+    assert_eq!(e.to_string(), "initial distribution: expected 2 entries, got 1");
+}
+
+#[test]
+fn mismatched_dense_dimensions() {
+    let e = Mdp::from_dense(2, 1, 0.9, vec![0.5, 0.5], &[1.0, 0.0, 0.0], &[0.0, 0.0], Sense::Cost).unwrap_err();
+    assert_eq!(e.to_string(), "transitions: expected 4 entries, got 3");
+    let e = Mdp::from_dense(2, 1, 0.9, vec![0.5, 0.5], &[1.0, 0.0, 0.0, 1.0], &[0.0], Sense::Cost).unwrap_err();
+    assert_eq!(e.to_string(), "costs: expected 2 entries, got 1");
+}
+
+#[test]
+fn index_out_of_range() {
+    let mut b = two_state();
+    b.add_transition(0, 0, 5, 0.0);
+    let e = b.build().unwrap_err();
+    assert!(e.to_string().contains("(s=0, a=0) -> s'=5: next state index out of range (the model has 2)"), "{e}");
+}
+
+#[test]
+fn non_finite_cost() {
+    let mut b = two_state();
+    b.set_cost(1, 0, f64::NAN);
+    let e = b.build().unwrap_err();
+    assert!(e.to_string().starts_with("cost of (s=1, a=0) is NaN"), "{e}");
+}
+
+#[test]
+fn missing_action_and_absorbing_state() {
+    // State 2 never appears: absorbing with zero cost. State 1 lacks action 1: an error.
+    let mut b = MdpBuilder::new(3, 2, Sense::Reward);
+    b.add_transition_with_cost(0, 0, 2, 1.0, 4.0).add_transition(0, 1, 1, 1.0);
+    b.add_transition(1, 0, 0, 1.0);
+    let e = b.clone().build().unwrap_err();
+    assert_eq!(e.to_string(), "state 1 lists actions but not action 1; a state with actions must have all 2");
+    b.add_transition(1, 1, 1, 1.0);
+    let m = b.build().unwrap();
+    for a in 0..2 {
+        assert_eq!(m.kernel().prob(2, a, 2), 1.0);
+        assert_eq!(m.cost()[2 * 2 + a], 0.0);
+    }
+    assert_eq!(m.cost()[0], -4.0, "reward 4 becomes internal cost -4");
+}
+
+#[test]
+fn transition_costs_reduce_to_expectation() {
+    let mut b = MdpBuilder::new(2, 1, Sense::Cost);
+    b.add_transition_with_cost(0, 0, 0, 0.25, 4.0).add_transition_with_cost(0, 0, 1, 0.75, 8.0);
+    b.add_transition(1, 0, 1, 1.0);
+    let m = b.build().unwrap();
+    assert_eq!(m.cost()[0], 0.25 * 4.0 + 0.75 * 8.0);
+}
+
+#[test]
+fn craam_errors_name_the_line_and_field() {
+    let e = craam::parse("idstatefrom,idaction,idoutcome,idstateto,probability,reward\n0,0,0,0,1,0\n", 0.9).unwrap_err();
+    assert!(e.to_string().contains("line 1: column idoutcome"), "{e}");
+    let e = craam::parse("idstatefrom,idaction,idstateto,probability,reward\n0,0,0,1,0\n0,x,0,1,0\n", 0.9).unwrap_err();
+    assert_eq!(e.to_string(), "line 3: field idaction: \"x\" is not a non-negative integer");
+    let e = craam::parse("0,0,0,0.5,0\n", 0.9).unwrap_err();
+    assert_eq!(e.to_string(), "row (s=0, a=0) sums to 0.5, not 1");
+    // Rows with probability 0 stay in the pattern (nature may use them under support = nominal).
+    let m = craam::parse("0,0,0,1,0\n0,0,1,0,0\n1,0,1,1,0\n", 0.9).unwrap();
+    assert_eq!(m.kernel().pattern().row(0, 0).len(), 2);
+}
+
+#[test]
+fn utility_domain_errors_name_the_place() {
+    let shape = Shape::new(2, 2);
+    let lam = [0.5, 0.0, 1.0, 0.5];
+    let mut r = [0.0; 4];
+    let e = StateActionEntropy.pseudo_cost(shape, &lam, &mut r).unwrap_err();
+    assert!(matches!(e, UtilityError::Domain { state: 0, action: Some(1), .. }), "{e:?}");
+    assert!(e.to_string().contains("λ(s=0, a=1) = 0e0"), "{e}");
+    let c = Constrained::new(vec![0.0; 4], vec![(vec![1.0; 4], 5.0), (vec![1.0; 4], 1.0)], 1.0, ConstraintForm::LogBarrier);
+    let e = c.value(shape, &lam).unwrap_err();
+    assert!(matches!(e, UtilityError::Infeasible { index: 1, .. }), "{e:?}");
+    assert!(e.to_string().contains("constraint 1"), "{e}");
+}
