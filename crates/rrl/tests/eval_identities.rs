@@ -96,3 +96,30 @@ fn gmres_that_cannot_converge_returns_an_error() {
     }
     assert!(err.to_string().contains("did not converge"), "{err}");
 }
+
+#[test]
+fn auto_falls_back_to_lu_when_dense_gmres_stalls() {
+    // A deterministic 300-cycle: P_π is a permutation, so GMRES needs ~300 iterations and the
+    // dense auto path factors instead. Closed forms with ρ = e₀ and c(s) = s mod 7:
+    // V(s) = Σ_{t<n} γ^t c(s+t) / (1 − γⁿ), d(s) = γ^s / (1 − γⁿ).
+    let (n, g) = (300usize, 0.999f64);
+    let mut p = vec![0.0; n * n];
+    for s in 0..n {
+        p[s * n + (s + 1) % n] = 1.0;
+    }
+    let c: Vec<f64> = (0..n).map(|s| (s % 7) as f64).collect();
+    let mut rho = vec![0.0; n];
+    rho[0] = 1.0;
+    let mdp = rrl::model::Mdp::from_dense(n, 1, g, rho, &p, &c, Sense::Cost).unwrap();
+    let lin = Linear::new(mdp.cost().to_vec());
+    let mut ev = Evaluator::new(Shape::new(n, 1), EvalSettings::default());
+    let e = ev.evaluate(g, mdp.initial(), mdp.kernel(), &vec![1.0; n], &lin).unwrap();
+    assert_eq!(e.report.method, "dense-lu");
+    let gn = g.powi(n as i32);
+    for s in 0..n {
+        let v: f64 = (0..n).map(|t| g.powi(t as i32) * c[(s + t) % n]).sum::<f64>() / (1.0 - gn);
+        assert!((e.v[s] - v).abs() < 1e-8 * v.max(1.0), "V({s}) = {} vs {v}", e.v[s]);
+        let d = g.powi(s as i32) / (1.0 - gn);
+        assert!((e.state_occupancy[s] - d).abs() < 1e-9 * d, "d({s})");
+    }
+}

@@ -2,7 +2,7 @@
 //! restarted GMRES, each reporting its relative residual.
 
 use faer::linalg::solvers::Solve;
-use faer::{Mat, MatMut, Par};
+use faer::{MatMut, Par};
 use rayon::prelude::*;
 
 use crate::model::Pattern;
@@ -77,27 +77,83 @@ pub struct SolveReport {
     pub residual_value: f64,
 }
 
-/// `P_π` as weights over the kernel's pattern: entry `k` of state `s`'s rows carries
-/// `π(a|s) p(s'|s,a)`; rows of one state together are one row of `P_π`.
+/// `A = I − γ P_π` for a kernel over a pattern and a policy. `weights[k] = π(a|s) p_k` (and
+/// `weights_t`, the same in the transposed order of [`Pattern::transpose`]) are filled only for
+/// the sparse methods; the dense method reads the kernel directly.
 pub(crate) struct PolicyMatrix<'a> {
     pub pattern: &'a Pattern,
-    pub weights: &'a [f64],
+    pub kernel: &'a [f64],
+    pub pi: &'a [f64],
     pub gamma: f64,
+    pub weights: &'a [f64],
+    pub weights_t: &'a [f64],
 }
 
 /// Rows per rayon task in matrix-vector products; fixed so results do not depend on threads.
-const ROW_CHUNK: usize = 4096;
+pub(crate) const ROW_CHUNK: usize = 4096;
+
+/// Runs `body(first_row, out_chunk)` over `out` in fixed chunks, in parallel when large.
+pub(crate) fn for_row_chunks(out: &mut [f64], body: impl Fn(usize, &mut [f64]) + Sync + Send) {
+    if out.len() > ROW_CHUNK {
+        out.par_chunks_mut(ROW_CHUNK)
+            .enumerate()
+            .for_each(|(c, o)| body(c * ROW_CHUNK, o));
+    } else {
+        body(0, out);
+    }
+}
 
 impl PolicyMatrix<'_> {
-    fn n(&self) -> usize {
+    pub fn n(&self) -> usize {
         self.pattern.n_states()
     }
 
-    /// `y = x − γ P_π x`.
+    /// Fills `weights` and `weights_t` for the sparse methods.
+    pub fn fill_weights(pattern: &Pattern, kernel: &[f64], pi: &[f64], weights: &mut Vec<f64>, weights_t: &mut Vec<f64>) {
+        let na = pattern.n_actions();
+        weights.resize(pattern.nnz(), 0.0);
+        let ptr = pattern.row_ptr();
+        // Chunks of whole states: each chunk writes its own contiguous entry range.
+        let n = pattern.n_states();
+        let mut rest: &mut [f64] = weights;
+        let mut pieces = Vec::new();
+        let mut s0 = 0;
+        while s0 < n {
+            let s1 = (s0 + ROW_CHUNK).min(n);
+            let len = ptr[s1 * na] - ptr[s0 * na];
+            let (head, tail) = rest.split_at_mut(len);
+            pieces.push((s0, s1, head));
+            rest = tail;
+            s0 = s1;
+        }
+        pieces.into_par_iter().for_each(|(s0, s1, out)| {
+            let base = ptr[s0 * na];
+            for r in s0 * na..s1 * na {
+                let w = pi[r];
+                for k in ptr[r]..ptr[r + 1] {
+                    out[k - base] = w * kernel[k];
+                }
+            }
+        });
+        let t = pattern.transpose();
+        weights_t.resize(pattern.nnz(), 0.0);
+        let w = &*weights;
+        weights_t
+            .par_chunks_mut(ROW_CHUNK * 8)
+            .enumerate()
+            .for_each(|(c, out)| {
+                let j0 = c * ROW_CHUNK * 8;
+                for (i, o) in out.iter_mut().enumerate() {
+                    *o = w[t.entry[j0 + i] as usize];
+                }
+            });
+    }
+
+    /// `y = x − γ P_π x` (sparse methods).
     pub fn apply(&self, x: &[f64], y: &mut [f64]) {
         let (ptr, cols, w, g) = (self.pattern.row_ptr(), self.pattern.cols(), self.weights, self.gamma);
         let na = self.pattern.n_actions();
-        let body = |s0: usize, out: &mut [f64]| {
+        for_row_chunks(y, |s0, out| {
             for (i, yi) in out.iter_mut().enumerate() {
                 let s = s0 + i;
                 let mut acc = 0.0;
@@ -106,60 +162,43 @@ impl PolicyMatrix<'_> {
                 }
                 *yi = x[s] - g * acc;
             }
-        };
-        if self.n() > ROW_CHUNK {
-            y.par_chunks_mut(ROW_CHUNK)
-                .enumerate()
-                .for_each(|(c, out)| body(c * ROW_CHUNK, out));
-        } else {
-            body(0, y);
-        }
+        });
     }
 
-    /// `y = x − γ P_πᵀ x`.
+    /// `y = x − γ P_πᵀ x` (sparse methods).
     pub fn apply_transpose(&self, x: &[f64], y: &mut [f64]) {
         let t = self.pattern.transpose();
-        let (w, g) = (self.weights, self.gamma);
-        let body = |s0: usize, out: &mut [f64]| {
+        let (w, g) = (self.weights_t, self.gamma);
+        for_row_chunks(y, |s0, out| {
             for (i, yi) in out.iter_mut().enumerate() {
                 let s = s0 + i;
                 let mut acc = 0.0;
                 for j in t.ptr[s]..t.ptr[s + 1] {
-                    acc += w[t.entry[j] as usize] * x[t.source[j] as usize];
+                    acc += w[j] * x[t.source[j] as usize];
                 }
                 *yi = x[s] - g * acc;
             }
-        };
-        if self.n() > ROW_CHUNK {
-            y.par_chunks_mut(ROW_CHUNK)
-                .enumerate()
-                .for_each(|(c, out)| body(c * ROW_CHUNK, out));
-        } else {
-            body(0, y);
-        }
+        });
     }
+}
 
-    /// Relative residual `‖b − A x‖_∞ / ‖b‖_∞` (`A` or `Aᵀ`), using `tmp` as scratch.
-    pub fn residual(&self, transpose: bool, x: &[f64], b: &[f64], tmp: &mut [f64]) -> f64 {
-        if transpose {
-            self.apply_transpose(x, tmp);
-        } else {
-            self.apply(x, tmp);
-        }
-        let num = tmp.iter().zip(b).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-        let den = b.iter().map(|v| v.abs()).fold(0.0, f64::max);
-        if den > 0.0 {
-            num / den
-        } else {
-            num
-        }
+fn relative_residual(ax: &[f64], b: &[f64]) -> f64 {
+    let num = ax.iter().zip(b).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    let den = b.iter().map(|v| v.abs()).fold(0.0, f64::max);
+    if den > 0.0 {
+        num / den
+    } else {
+        num
     }
 }
 
 /// Reusable buffers and the current factorization for the linear solves.
 #[derive(Default)]
 pub(crate) struct LinearWorkspace {
-    dense: Option<Mat<f64>>,
+    /// `B = Aᵀ` column-major before factoring (kept for residuals), and its LU factors.
+    dense_a: Vec<f64>,
+    dense_lu: Vec<f64>,
+    dense_n: usize,
     perm: Vec<usize>,
     perm_inv: Vec<usize>,
     mem: Option<faer::dyn_stack::MemBuffer>,
@@ -173,16 +212,15 @@ pub(crate) struct LinearWorkspace {
 impl LinearWorkspace {
     /// Chooses the method for `m` and factors `A` when the method is direct.
     pub fn prepare(&mut self, m: &PolicyMatrix<'_>, settings: &LinearSettings) -> Result<(), LinearError> {
-        let n = m.n();
-        let method = match settings.solver {
-            LinearSolver::Auto if n <= DENSE_LIMIT => LinearSolver::DenseLu,
-            LinearSolver::Auto => LinearSolver::Krylov,
-            other => other,
-        };
+        let method = Self::choose(settings, m.n());
         match method {
-            LinearSolver::DenseLu => self.factor_dense(m),
+            LinearSolver::DenseLu => {
+                self.build_dense(m);
+                self.factor_dense_lu();
+            }
+            LinearSolver::Auto => self.build_dense(m),
             LinearSolver::SparseLu => self.factor_sparse(m)?,
-            _ => {}
+            LinearSolver::Krylov => {}
         }
         self.method = Some(method);
         Ok(())
@@ -203,7 +241,25 @@ impl LinearWorkspace {
         match method {
             LinearSolver::DenseLu => self.solve_dense(transpose, b, x),
             LinearSolver::SparseLu => self.solve_sparse(transpose, b, x),
-            _ => match self.gmres.solve(m, transpose, b, x, settings) {
+            LinearSolver::Auto => {
+                // Dense Krylov first (cheap for well-mixing kernels), LU when it stalls.
+                let budget = LinearSettings {
+                    max_iterations: DENSE_KRYLOV_BUDGET,
+                    restart: DENSE_KRYLOV_BUDGET,
+                    ..settings.clone()
+                };
+                let (a, n) = (&self.dense_a, self.dense_n);
+                let apply = |v: &[f64], y: &mut [f64]| dense_matvec(a, n, transpose, v, y);
+                match self.gmres.solve(&apply, b, x, &budget) {
+                    Ok(it) => iterations = it,
+                    Err(_) => {
+                        self.factor_dense_lu();
+                        self.method = Some(LinearSolver::DenseLu);
+                        self.solve_dense(transpose, b, x);
+                    }
+                }
+            }
+            _ => match self.gmres.solve(&|v: &[f64], y: &mut [f64]| if transpose { m.apply_transpose(v, y) } else { m.apply(v, y) }, b, x, settings) {
                 Ok(it) => iterations = it,
                 Err(e) if settings.solver == LinearSolver::Auto => {
                     // Auto falls back to a direct sparse solve rather than fail.
@@ -216,11 +272,18 @@ impl LinearWorkspace {
         }
         let name = self.method_name();
         self.tmp.resize(m.n(), 0.0);
-        let residual = m.residual(transpose, x, b, &mut self.tmp);
+        if matches!(self.method, Some(LinearSolver::DenseLu | LinearSolver::Auto)) {
+            dense_matvec(&self.dense_a, self.dense_n, transpose, x, &mut self.tmp);
+        } else if transpose {
+            m.apply_transpose(x, &mut self.tmp);
+        } else {
+            m.apply(x, &mut self.tmp);
+        }
+        let residual = relative_residual(&self.tmp, b);
         if !residual.is_finite() || x.iter().any(|v| !v.is_finite()) {
             return Err(LinearError::NonFinite { method: name, residual });
         }
-        if name != "gmres" && residual > settings.direct_residual_limit {
+        if !name.ends_with("gmres") && residual > settings.direct_residual_limit {
             return Err(LinearError::NotConverged {
                 method: name,
                 iterations: 0,
@@ -235,29 +298,63 @@ impl LinearWorkspace {
         match self.method {
             Some(LinearSolver::DenseLu) => "dense-lu",
             Some(LinearSolver::SparseLu) => "sparse-lu",
+            Some(LinearSolver::Auto) => "dense-gmres",
             Some(_) => "gmres",
             None => "none",
         }
     }
 
-    fn factor_dense(&mut self, m: &PolicyMatrix<'_>) {
-        use faer::linalg::lu::partial_pivoting::{factor, solve};
+    /// The method `prepare` will use for `n` states.
+    pub fn choose(settings: &LinearSettings, n: usize) -> LinearSolver {
+        match settings.solver {
+            LinearSolver::Auto if n <= DENSE_LIMIT => LinearSolver::Auto,
+            LinearSolver::Auto => LinearSolver::Krylov,
+            other => other,
+        }
+    }
+
+    /// Whether the method for `n` states works on `P_π` weights (the sparse methods).
+    pub fn needs_weights(settings: &LinearSettings, n: usize) -> bool {
+        matches!(Self::choose(settings, n), LinearSolver::SparseLu | LinearSolver::Krylov)
+    }
+
+    fn build_dense(&mut self, m: &PolicyMatrix<'_>) {
         let n = m.n();
-        let par = dense_par(n);
-        let a = self.dense.get_or_insert_with(|| Mat::zeros(n, n));
-        if a.nrows() != n {
-            *a = Mat::zeros(n, n);
-        }
-        // B = Aᵀ, so that row s of A is the contiguous column s of B.
+        self.dense_n = n;
+        self.dense_a.resize(n * n, 0.0);
+        self.dense_lu.resize(n * n, 0.0);
+        // B = Aᵀ, so that row s of A is the contiguous column s of B; columns in parallel.
         let (ptr, cols, na) = (m.pattern.row_ptr(), m.pattern.cols(), m.pattern.n_actions());
-        for s in 0..n {
-            let col = a.col_as_slice_mut(s);
+        let (kernel, pi, g) = (m.kernel, m.pi, m.gamma);
+        self.dense_a.par_chunks_mut(n).enumerate().for_each(|(s, col)| {
             col.fill(0.0);
-            col[s] = 1.0;
-            for k in ptr[s * na]..ptr[(s + 1) * na] {
-                col[cols[k] as usize] -= m.gamma * m.weights[k];
+            for a in 0..na {
+                let r = s * na + a;
+                let (lo, hi) = (ptr[r], ptr[r + 1]);
+                let w = g * pi[r];
+                if w == 0.0 {
+                    continue;
+                }
+                if hi - lo == n {
+                    // A dense row: next states are 0..n in order.
+                    for (c, p) in col.iter_mut().zip(&kernel[lo..hi]) {
+                        *c -= w * p;
+                    }
+                } else {
+                    for k in lo..hi {
+                        col[cols[k] as usize] -= w * kernel[k];
+                    }
+                }
             }
-        }
+            col[s] += 1.0;
+        });
+    }
+
+    fn factor_dense_lu(&mut self) {
+        use faer::linalg::lu::partial_pivoting::{factor, solve};
+        let n = self.dense_n;
+        let par = dense_par(n);
+        self.dense_lu.copy_from_slice(&self.dense_a);
         self.perm.resize(n, 0);
         self.perm_inv.resize(n, 0);
         if self.mem.is_none() || self.mem_n != n {
@@ -269,7 +366,7 @@ impl LinearWorkspace {
         }
         let mem = self.mem.as_mut().expect("allocated above");
         factor::lu_in_place(
-            a.as_mut(),
+            MatMut::from_column_major_slice_mut(&mut self.dense_lu, n, n),
             &mut self.perm,
             &mut self.perm_inv,
             par,
@@ -280,8 +377,8 @@ impl LinearWorkspace {
 
     fn solve_dense(&mut self, transpose: bool, b: &[f64], x: &mut [f64]) {
         use faer::linalg::lu::partial_pivoting::solve;
-        let lu = self.dense.as_ref().expect("factored").as_ref();
-        let n = lu.nrows();
+        let n = self.dense_n;
+        let lu = faer::MatRef::from_column_major_slice(&self.dense_lu, n, n);
         let par = dense_par(n);
         // SAFETY: perm and perm_inv were written by lu_in_place as inverse permutations.
         let perm = unsafe { faer::perm::PermRef::new_unchecked(&self.perm, &self.perm_inv, n) };
@@ -326,6 +423,40 @@ impl LinearWorkspace {
     }
 }
 
+/// GMRES iterations a dense `auto` solve tries before it factors.
+const DENSE_KRYLOV_BUDGET: usize = 40;
+
+/// `y = A v` (or `Aᵀ v`) from `B = Aᵀ` stored column-major; row blocks in parallel.
+fn dense_matvec(b: &[f64], n: usize, transpose: bool, v: &[f64], y: &mut [f64]) {
+    if transpose {
+        // Aᵀ v = B v: each block of rows of B sums its part of every column.
+        const BLOCK: usize = 256;
+        let body = |i0: usize, out: &mut [f64]| {
+            out.fill(0.0);
+            let len = out.len();
+            for (s, col) in b.chunks(n).enumerate() {
+                let vs = v[s];
+                for (o, c) in out.iter_mut().zip(&col[i0..i0 + len]) {
+                    *o += c * vs;
+                }
+            }
+        };
+        if n > BLOCK {
+            y.par_chunks_mut(BLOCK).enumerate().for_each(|(c, o)| body(c * BLOCK, o));
+        } else {
+            body(0, y);
+        }
+    } else {
+        // (A v)[s] = column s of B dotted with v.
+        let body = |(t, col): (&mut f64, &[f64])| *t = col.iter().zip(v).map(|(c, x)| c * x).sum();
+        if n > 256 {
+            y.par_iter_mut().zip(b.par_chunks(n)).for_each(body);
+        } else {
+            y.iter_mut().zip(b.chunks(n)).for_each(body);
+        }
+    }
+}
+
 fn dense_par(n: usize) -> Par {
     if n >= 256 {
         Par::rayon(0)
@@ -359,8 +490,7 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 impl Gmres {
     fn solve(
         &mut self,
-        m: &PolicyMatrix<'_>,
-        transpose: bool,
+        apply: &dyn Fn(&[f64], &mut [f64]),
         b: &[f64],
         x: &mut [f64],
         s: &LinearSettings,
@@ -377,13 +507,6 @@ impl Gmres {
         self.g.resize(k_max + 1, 0.0);
         self.r.resize(n, 0.0);
         self.w.resize(n, 0.0);
-        let apply = |x: &[f64], y: &mut [f64]| {
-            if transpose {
-                m.apply_transpose(x, y)
-            } else {
-                m.apply(x, y)
-            }
-        };
         let bnorm = dot(b, b).sqrt();
         // Start from x = b: the Neumann series' first term, and exact for γ = 0.
         x.copy_from_slice(b);

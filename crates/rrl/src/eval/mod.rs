@@ -12,10 +12,11 @@ pub use linear::{LinearError, LinearSettings, LinearSolver, SolveReport};
 
 use crate::ambiguity::AmbiguitySet;
 use crate::kernel::KernelParameterization;
-use crate::model::{Kernel, Mdp};
+use crate::model::{Kernel, Mdp, Pattern};
 use crate::policy::{GradientInputs, PolicyParameterization};
 use crate::utility::{Shape, Utility, UtilityError};
 use linear::{LinearWorkspace, PolicyMatrix};
+
 
 /// Total mass convention of the occupancy measure (SPEC §1).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -113,17 +114,38 @@ impl Evaluation {
     }
 
     /// Entrywise direct kernel gradient `γ λ(s,a) V^r(s')` over `kernel`'s pattern.
-    pub fn direct_kernel_gradient(&self, kernel: &Kernel, out: &mut [f64]) {
-        let p = kernel.pattern();
-        let na = self.shape.n_actions;
-        for s in 0..self.shape.n_states {
-            for a in 0..na {
-                let w = self.gamma * self.occupancy[s * na + a];
-                for k in p.row(s, a) {
-                    out[k] = w * self.v[p.cols()[k] as usize];
+    pub fn direct_kernel_gradient(&self, p: &Pattern, out: &mut [f64]) {
+        let (ns, ptr, cols) = (self.shape.n_states, p.row_ptr(), p.cols());
+        let rows = self.shape.len();
+        // Chunks of whole rows, each writing its own contiguous entry range.
+        let mut pieces = Vec::new();
+        let mut rest = out;
+        let mut r0 = 0;
+        while r0 < rows {
+            let r1 = (r0 + 64).min(rows);
+            let (head, tail) = rest.split_at_mut(ptr[r1] - ptr[r0]);
+            pieces.push((r0, r1, head));
+            rest = tail;
+            r0 = r1;
+        }
+        let (v, occ, g) = (&self.v, &self.occupancy, self.gamma);
+        use rayon::prelude::*;
+        pieces.into_par_iter().for_each(|(r0, r1, o)| {
+            let base = ptr[r0];
+            for r in r0..r1 {
+                let w = g * occ[r];
+                let (lo, hi) = (ptr[r], ptr[r + 1]);
+                if hi - lo == ns {
+                    for (x, vv) in o[lo - base..hi - base].iter_mut().zip(v) {
+                        *x = w * vv;
+                    }
+                } else {
+                    for k in lo..hi {
+                        o[k - base] = w * v[cols[k] as usize];
+                    }
                 }
             }
-        }
+        });
     }
 }
 
@@ -131,6 +153,7 @@ impl Evaluation {
 pub struct Evaluator {
     settings: EvalSettings,
     weights: Vec<f64>,
+    weights_t: Vec<f64>,
     rhs: Vec<f64>,
     d: Vec<f64>,
     linear: LinearWorkspace,
@@ -142,6 +165,7 @@ impl Evaluator {
         Evaluator {
             settings,
             weights: Vec::new(),
+            weights_t: Vec::new(),
             rhs: vec![0.0; shape.n_states],
             d: vec![0.0; shape.n_states],
             linear: LinearWorkspace::default(),
@@ -167,34 +191,43 @@ impl Evaluator {
         pi: &[f64],
         utility: &dyn Utility,
     ) -> Result<&Evaluation, EvalError> {
+        self.evaluate_on(gamma, initial, kernel.pattern(), kernel.values(), pi, utility)
+    }
+
+    /// [`Self::evaluate`] for kernel values over a pattern (no copy into a [`Kernel`]).
+    pub fn evaluate_on(
+        &mut self,
+        gamma: f64,
+        initial: &[f64],
+        p: &Pattern,
+        vals: &[f64],
+        pi: &[f64],
+        utility: &dyn Utility,
+    ) -> Result<&Evaluation, EvalError> {
         let shape = self.eval.shape;
-        let p = kernel.pattern();
         let (ns, na) = (shape.n_states, shape.n_actions);
         let dims = [
             ("kernel states", ns, p.n_states()),
             ("kernel actions", na, p.n_actions()),
             ("initial distribution", ns, initial.len()),
             ("policy", shape.len(), pi.len()),
+            ("kernel values", p.nnz(), vals.len()),
         ];
         for (what, expected, got) in dims {
             if expected != got {
                 return Err(EvalError::Dimension { what, expected, got });
             }
         }
-        self.weights.resize(p.nnz(), 0.0);
-        let vals = kernel.values();
-        for s in 0..ns {
-            for a in 0..na {
-                let w = pi[s * na + a];
-                for k in p.row(s, a) {
-                    self.weights[k] = w * vals[k];
-                }
-            }
+        if LinearWorkspace::needs_weights(&self.settings.linear, ns) {
+            PolicyMatrix::fill_weights(p, vals, pi, &mut self.weights, &mut self.weights_t);
         }
         let m = PolicyMatrix {
             pattern: p,
-            weights: &self.weights,
+            kernel: vals,
+            pi,
             gamma,
+            weights: &self.weights,
+            weights_t: &self.weights_t,
         };
         let scale = self.settings.occupancy.scale(gamma);
         let e = &mut self.eval;
@@ -219,15 +252,18 @@ impl Evaluator {
             residual_occupancy: res_d,
             residual_value: res_v,
         };
-        for s in 0..ns {
-            for a in 0..na {
-                let mut acc = 0.0;
-                for k in p.row(s, a) {
-                    acc += vals[k] * e.v[p.cols()[k] as usize];
-                }
-                e.q[s * na + a] = e.pseudo_cost[s * na + a] + gamma * acc;
+        let (v, r) = (&e.v, &e.pseudo_cost);
+        linear::for_row_chunks(&mut e.q, |r0, out| {
+            for (i, qi) in out.iter_mut().enumerate() {
+                let k = p.row_ptr()[r0 + i]..p.row_ptr()[r0 + i + 1];
+                let acc: f64 = if k.len() == ns {
+                    vals[k].iter().zip(v).map(|(a, b)| a * b).sum()
+                } else {
+                    k.map(|k| vals[k] * v[p.cols()[k] as usize]).sum()
+                };
+                *qi = r[r0 + i] + gamma * acc;
             }
-        }
+        });
         if !e.objective.is_finite() {
             return Err(EvalError::Utility(UtilityError::Invalid {
                 utility: utility.name(),
@@ -253,7 +289,7 @@ pub struct Problem {
 pub struct ProblemWorkspace {
     pub evaluator: Evaluator,
     pi: Vec<f64>,
-    kernel: Kernel,
+    kernel_values: Vec<f64>,
     direct: Vec<f64>,
 }
 
@@ -282,20 +318,27 @@ impl Problem {
 
     pub fn workspace(&self) -> ProblemWorkspace {
         let pattern = self.kernel.pattern().clone();
+        let direct = self.kernel.direct_values(&[]).is_some();
         ProblemWorkspace {
             evaluator: Evaluator::new(self.shape(), self.settings.clone()),
             pi: vec![0.0; self.shape().len()],
-            kernel: Kernel::new(pattern.clone(), vec![0.0; pattern.nnz()]),
-            direct: vec![0.0; pattern.nnz()],
+            kernel_values: vec![0.0; if direct { 0 } else { pattern.nnz() }],
+            direct: vec![0.0; if direct { 0 } else { pattern.nnz() }],
         }
     }
 
     /// Evaluates at `(θ, ξ)`.
     pub fn evaluate<'w>(&self, ws: &'w mut ProblemWorkspace, theta: &[f64], xi: &[f64]) -> Result<&'w Evaluation, EvalError> {
         self.policy.policy(theta, &mut ws.pi);
-        self.kernel.kernel_values(xi, ws.kernel.values_mut());
+        let values = match self.kernel.direct_values(xi) {
+            Some(v) => v,
+            None => {
+                self.kernel.kernel_values(xi, &mut ws.kernel_values);
+                &ws.kernel_values
+            }
+        };
         ws.evaluator
-            .evaluate(self.gamma, &self.initial, &ws.kernel, &ws.pi, self.utility.as_ref())
+            .evaluate_on(self.gamma, &self.initial, self.kernel.pattern(), values, &ws.pi, self.utility.as_ref())
     }
 
     /// `F(θ, ξ)`.
@@ -315,8 +358,13 @@ impl Problem {
         self.evaluate(ws, theta, xi)?;
         let e = ws.evaluator.last();
         self.policy.gradient(theta, &ws.pi, e.gradient_inputs(), g_theta);
-        e.direct_kernel_gradient(&ws.kernel, &mut ws.direct);
-        self.kernel.gradient(xi, &ws.direct, g_xi);
+        if self.kernel.direct_values(xi).is_some() {
+            // Direct kernel: the entrywise gradient is the answer.
+            e.direct_kernel_gradient(self.kernel.pattern(), g_xi);
+        } else {
+            e.direct_kernel_gradient(self.kernel.pattern(), &mut ws.direct);
+            self.kernel.gradient(xi, &ws.direct, g_xi);
+        }
         Ok(e.objective)
     }
 

@@ -23,6 +23,10 @@ pub trait KernelParameterization: Send + Sync {
     fn gradient(&self, xi: &[f64], direct: &[f64], out: &mut [f64]);
     /// `out += w ∇_ξ log p_ξ(s'|s,a)` for pattern entry `k`.
     fn add_score(&self, xi: &[f64], k: usize, w: f64, out: &mut [f64]);
+    /// For the direct parameterization, `ξ` is the kernel: its values, without a copy.
+    fn direct_values<'a>(&self, _xi: &'a [f64]) -> Option<&'a [f64]> {
+        None
+    }
 }
 
 /// `ξ_{s,a,s'} = p(s'|s,a)` over a pattern (the support rule decides which).
@@ -55,6 +59,9 @@ impl KernelParameterization for DirectKernel {
     }
     fn add_score(&self, xi: &[f64], k: usize, w: f64, out: &mut [f64]) {
         out[k] += w / xi[k];
+    }
+    fn direct_values<'a>(&self, xi: &'a [f64]) -> Option<&'a [f64]> {
+        Some(xi)
     }
 }
 
