@@ -26,14 +26,29 @@ fn case(mdp: Mdp) -> Case {
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let pol = Arc::new(Direct::new(shape, 0.0));
     let theta = pol.uniform();
-    let prob = Problem::new(&mdp, Arc::new(StateEntropy), pol, Arc::new(DirectKernel::new(mdp.kernel().pattern().clone())), EvalSettings::default());
+    let prob = Problem::new(
+        &mdp,
+        Arc::new(StateEntropy),
+        pol,
+        Arc::new(DirectKernel::new(mdp.kernel().pattern().clone())),
+        EvalSettings::default(),
+    );
     let ws = prob.workspace();
     let xi = mdp.kernel().values().to_vec();
-    Case { gt: vec![0.0; theta.len()], gx: vec![0.0; xi.len()], prob, ws, theta, xi }
+    Case {
+        gt: vec![0.0; theta.len()],
+        gx: vec![0.0; xi.len()],
+        prob,
+        ws,
+        theta,
+        xi,
+    }
 }
 
 fn run(c: &mut Case) -> f64 {
-    c.prob.gradients_into(&mut c.ws, &c.theta, &c.xi, &mut c.gt, &mut c.gx).unwrap()
+    c.prob
+        .gradients_into(&mut c.ws, &c.theta, &c.xi, &mut c.gt, &mut c.gx)
+        .unwrap()
 }
 
 #[divan::bench(sample_count = 30)]

@@ -14,6 +14,7 @@ pub mod io;
 pub mod kernel;
 pub mod model;
 pub mod policy;
+pub mod preset;
 pub mod sample;
 pub mod solve;
 pub mod utility;

@@ -19,9 +19,18 @@ const GAMMA: f64 = 0.9;
 /// Occupancy of the nominal kernel under a random policy: a reference point for utilities.
 fn reference_occupancy(mdp: &rrl::model::Mdp, seed: u64, mode: OccupancyMode) -> Vec<f64> {
     let pi = random_policy(seed, NS, NA);
-    let mut ev = Evaluator::new(Shape::new(NS, NA), EvalSettings { occupancy: mode, ..Default::default() });
+    let mut ev = Evaluator::new(
+        Shape::new(NS, NA),
+        EvalSettings {
+            occupancy: mode,
+            ..Default::default()
+        },
+    );
     let lin = Linear::new(vec![0.0; NS * NA]);
-    ev.evaluate(mdp.gamma(), mdp.initial(), mdp.kernel(), &pi, &lin).unwrap().occupancy.clone()
+    ev.evaluate(mdp.gamma(), mdp.initial(), mdp.kernel(), &pi, &lin)
+        .unwrap()
+        .occupancy
+        .clone()
 }
 
 fn utilities(mdp: &rrl::model::Mdp, mode: OccupancyMode) -> Vec<Arc<dyn Utility>> {
@@ -35,8 +44,18 @@ fn utilities(mdp: &rrl::model::Mdp, mode: OccupancyMode) -> Vec<Arc<dyn Utility>
     let scale = mode.scale(GAMMA);
     // Thresholds far from the occupancies the tests visit: feasible for the barrier, violated
     // for the penalty (so that its max(0, ·) has no kink nearby).
-    let barrier = Constrained::new(c.clone(), vec![(c1.clone(), dot(&c1, &lam_ref) + 2.0 * scale)], 0.3, ConstraintForm::LogBarrier);
-    let penalty = Constrained::new(c.clone(), vec![(c1.clone(), 0.1 * scale)], 0.7, ConstraintForm::QuadraticPenalty);
+    let barrier = Constrained::new(
+        c.clone(),
+        vec![(c1.clone(), dot(&c1, &lam_ref) + 2.0 * scale)],
+        0.3,
+        ConstraintForm::LogBarrier,
+    );
+    let penalty = Constrained::new(
+        c.clone(),
+        vec![(c1.clone(), 0.1 * scale)],
+        0.7,
+        ConstraintForm::QuadraticPenalty,
+    );
     vec![
         Arc::new(Linear::new(c.clone())),
         Arc::new(StateEntropy),
@@ -46,7 +65,13 @@ fn utilities(mdp: &rrl::model::Mdp, mode: OccupancyMode) -> Vec<Arc<dyn Utility>
         Arc::new(barrier),
         Arc::new(penalty),
         Arc::new(EntropyRegularized::new(c.clone(), 0.4)),
-        Arc::new(Sum::new(vec![(0.5, Box::new(StateEntropy) as Box<dyn Utility>), (2.0, Box::new(Linear::new(c)))]).unwrap()),
+        Arc::new(
+            Sum::new(vec![
+                (0.5, Box::new(StateEntropy) as Box<dyn Utility>),
+                (2.0, Box::new(Linear::new(c))),
+            ])
+            .unwrap(),
+        ),
     ]
 }
 
@@ -55,7 +80,9 @@ fn policies() -> Vec<(Arc<dyn PolicyParameterization>, Vec<f64>)> {
     let mut r = rng(5);
     let soft: Vec<f64> = (0..shape.len()).map(|_| 2.0 * unif(&mut r) - 1.0).collect();
     let dim = 4;
-    let feats: Vec<f64> = (0..shape.len() * dim).map(|_| 2.0 * unif(&mut r) - 1.0).collect();
+    let feats: Vec<f64> = (0..shape.len() * dim)
+        .map(|_| 2.0 * unif(&mut r) - 1.0)
+        .collect();
     let ll: Vec<f64> = (0..dim).map(|_| unif(&mut r) - 0.5).collect();
     vec![
         (Arc::new(Direct::new(shape, 0.0)), random_policy(3, NS, NA)),
@@ -65,9 +92,14 @@ fn policies() -> Vec<(Arc<dyn PolicyParameterization>, Vec<f64>)> {
 }
 
 fn kernels(mdp: &rrl::model::Mdp) -> Vec<(Arc<dyn KernelParameterization>, Vec<f64>)> {
-    let bases: Vec<Kernel> = (0..3).map(|i| random_mdp(40 + i, NS, NA, GAMMA).kernel().clone()).collect();
+    let bases: Vec<Kernel> = (0..3)
+        .map(|i| random_mdp(40 + i, NS, NA, GAMMA).kernel().clone())
+        .collect();
     vec![
-        (Arc::new(DirectKernel::new(mdp.kernel().pattern().clone())), mdp.kernel().values().to_vec()),
+        (
+            Arc::new(DirectKernel::new(mdp.kernel().pattern().clone())),
+            mdp.kernel().values().to_vec(),
+        ),
         (Arc::new(Mixture::new(&bases)), vec![0.5, 0.3, 0.2]),
     ]
 }
@@ -94,14 +126,32 @@ fn check_all(mode: OccupancyMode) {
     for u in utilities(&mdp, mode) {
         for (pol, theta) in policies() {
             for (ker, xi) in kernels(&mdp) {
-                let prob = Problem::new(&mdp, u.clone(), pol.clone(), ker.clone(), EvalSettings { occupancy: mode, ..Default::default() });
+                let prob = Problem::new(
+                    &mdp,
+                    u.clone(),
+                    pol.clone(),
+                    ker.clone(),
+                    EvalSettings {
+                        occupancy: mode,
+                        ..Default::default()
+                    },
+                );
                 let mut ws = prob.workspace();
                 let mut gt = vec![0.0; pol.n_params()];
                 let mut gx = vec![0.0; ker.n_params()];
-                prob.gradients_into(&mut ws, &theta, &xi, &mut gt, &mut gx).unwrap();
+                prob.gradients_into(&mut ws, &theta, &xi, &mut gt, &mut gx)
+                    .unwrap();
                 let h = 1e-4;
-                let fd_t = central_difference(&mut |t| prob.objective(&mut ws, t, &xi).unwrap(), &theta, h);
-                let fd_x = central_difference(&mut |x| prob.objective(&mut ws, &theta, x).unwrap(), &xi, h);
+                let fd_t = central_difference(
+                    &mut |t| prob.objective(&mut ws, t, &xi).unwrap(),
+                    &theta,
+                    h,
+                );
+                let fd_x = central_difference(
+                    &mut |x| prob.objective(&mut ws, &theta, x).unwrap(),
+                    &xi,
+                    h,
+                );
                 let (et, ex) = (rel_err(&gt, &fd_t), rel_err(&gx, &fd_x));
                 let tag = format!("{} × {} × {} ({mode:?})", u.name(), pol.name(), ker.name());
                 assert!(et < 1e-6, "{tag}: policy gradient relative error {et:e}");

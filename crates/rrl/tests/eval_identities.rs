@@ -4,14 +4,19 @@
 mod common;
 
 use common::*;
-use rrl::eval::{EvalError, EvalSettings, Evaluator, LinearError, LinearSettings, LinearSolver, OccupancyMode};
+use rrl::eval::{
+    EvalError, EvalSettings, Evaluator, LinearError, LinearSettings, LinearSolver, OccupancyMode,
+};
 use rrl::model::{MdpBuilder, Sense};
 use rrl::utility::{Linear, Shape, StateEntropy};
 
 fn settings(solver: LinearSolver, occupancy: OccupancyMode) -> EvalSettings {
     EvalSettings {
         occupancy,
-        linear: LinearSettings { solver, ..Default::default() },
+        linear: LinearSettings {
+            solver,
+            ..Default::default()
+        },
     }
 }
 
@@ -22,15 +27,26 @@ fn occupancy_mass_and_value_identity() {
         let pi = random_policy(seed + 10, 6, 3);
         let lin = Linear::new(mdp.cost().to_vec());
         let mut ev = Evaluator::new(Shape::new(6, 3), EvalSettings::default());
-        let e = ev.evaluate(gamma, mdp.initial(), mdp.kernel(), &pi, &lin).unwrap().clone();
+        let e = ev
+            .evaluate(gamma, mdp.initial(), mdp.kernel(), &pi, &lin)
+            .unwrap()
+            .clone();
         let mass: f64 = e.occupancy.iter().sum();
-        assert!((mass - 1.0 / (1.0 - gamma)).abs() < 1e-10 / (1.0 - gamma), "mass {mass}");
+        assert!(
+            (mass - 1.0 / (1.0 - gamma)).abs() < 1e-10 / (1.0 - gamma),
+            "mass {mass}"
+        );
         // ⟨c, λ⟩ = ρᵀ V^c
         let rho_v: f64 = mdp.initial().iter().zip(&e.v).map(|(a, b)| a * b).sum();
         assert!((e.objective - rho_v).abs() < 1e-10 * rho_v.abs().max(1.0));
         // normalized = (1 − γ) × unnormalized
-        let mut evn = Evaluator::new(Shape::new(6, 3), settings(LinearSolver::Auto, OccupancyMode::Normalized));
-        let en = evn.evaluate(gamma, mdp.initial(), mdp.kernel(), &pi, &lin).unwrap();
+        let mut evn = Evaluator::new(
+            Shape::new(6, 3),
+            settings(LinearSolver::Auto, OccupancyMode::Normalized),
+        );
+        let en = evn
+            .evaluate(gamma, mdp.initial(), mdp.kernel(), &pi, &lin)
+            .unwrap();
         for (a, b) in en.occupancy.iter().zip(&e.occupancy) {
             assert!((a - (1.0 - gamma) * b).abs() < 1e-12);
         }
@@ -41,21 +57,45 @@ fn occupancy_mass_and_value_identity() {
 #[test]
 fn craam_three_state_chain() {
     let mut b = MdpBuilder::new(3, 2, Sense::Reward).gamma(0.9);
-    for (s, a, t, p, r) in [(0, 1, 1, 1.0, 0.0), (1, 1, 2, 1.0, 0.0), (2, 1, 2, 1.0, 1.1), (0, 0, 0, 1.0, 0.0), (1, 0, 0, 1.0, 1.0), (2, 0, 1, 1.0, 1.0)] {
+    for (s, a, t, p, r) in [
+        (0, 1, 1, 1.0, 0.0),
+        (1, 1, 2, 1.0, 0.0),
+        (2, 1, 2, 1.0, 1.1),
+        (0, 0, 0, 1.0, 0.0),
+        (1, 0, 0, 1.0, 1.0),
+        (2, 0, 1, 1.0, 1.0),
+    ] {
         b.add_transition_with_cost(s, a, t, p, r);
     }
     let mdp = b.build().unwrap();
     let pi = vec![0.0, 1.0, 0.0, 1.0, 0.0, 1.0];
     let lin = Linear::new(mdp.cost().to_vec());
-    for solver in [LinearSolver::DenseLu, LinearSolver::SparseLu, LinearSolver::Krylov] {
-        let mut ev = Evaluator::new(Shape::new(3, 2), settings(solver, OccupancyMode::Unnormalized));
-        let e = ev.evaluate(0.9, mdp.initial(), mdp.kernel(), &pi, &lin).unwrap();
+    for solver in [
+        LinearSolver::DenseLu,
+        LinearSolver::SparseLu,
+        LinearSolver::Krylov,
+    ] {
+        let mut ev = Evaluator::new(
+            Shape::new(3, 2),
+            settings(solver, OccupancyMode::Unnormalized),
+        );
+        let e = ev
+            .evaluate(0.9, mdp.initial(), mdp.kernel(), &pi, &lin)
+            .unwrap();
         let v: Vec<f64> = e.v.iter().map(|&x| mdp.to_model_sense(x)).collect();
         for (got, want) in v.iter().zip([8.91, 9.9, 11.0]) {
             assert!((got - want).abs() < 1e-10, "{solver:?}: V = {v:?}");
         }
-        for (got, want) in e.state_occupancy.iter().zip([1.0 / 3.0, 0.633333333333, 9.033333333333]) {
-            assert!((got - want).abs() < 1e-9, "{solver:?}: d = {:?}", e.state_occupancy);
+        for (got, want) in e
+            .state_occupancy
+            .iter()
+            .zip([1.0 / 3.0, 0.633333333333, 9.033333333333])
+        {
+            assert!(
+                (got - want).abs() < 1e-9,
+                "{solver:?}: d = {:?}",
+                e.state_occupancy
+            );
         }
     }
 }
@@ -65,10 +105,23 @@ fn three_solvers_agree_on_a_sparse_garnet() {
     let mdp = rrl::model::generators::garnet(300, 4, 5, 0.95, 7);
     let pi = random_policy(4, 300, 4);
     let mut outs = Vec::new();
-    for solver in [LinearSolver::DenseLu, LinearSolver::SparseLu, LinearSolver::Krylov] {
-        let mut ev = Evaluator::new(Shape::new(300, 4), settings(solver, OccupancyMode::Unnormalized));
-        let e = ev.evaluate(0.95, mdp.initial(), mdp.kernel(), &pi, &StateEntropy).unwrap();
-        assert!(e.report.residual_occupancy < 1e-11 && e.report.residual_value < 1e-11, "{solver:?}: {:?}", e.report);
+    for solver in [
+        LinearSolver::DenseLu,
+        LinearSolver::SparseLu,
+        LinearSolver::Krylov,
+    ] {
+        let mut ev = Evaluator::new(
+            Shape::new(300, 4),
+            settings(solver, OccupancyMode::Unnormalized),
+        );
+        let e = ev
+            .evaluate(0.95, mdp.initial(), mdp.kernel(), &pi, &StateEntropy)
+            .unwrap();
+        assert!(
+            e.report.residual_occupancy < 1e-11 && e.report.residual_value < 1e-11,
+            "{solver:?}: {:?}",
+            e.report
+        );
         outs.push((e.occupancy.clone(), e.q.clone()));
     }
     for o in &outs[1..] {
@@ -83,12 +136,21 @@ fn gmres_that_cannot_converge_returns_an_error() {
     let pi = random_policy(5, 200, 3);
     let s = EvalSettings {
         occupancy: OccupancyMode::Unnormalized,
-        linear: LinearSettings { solver: LinearSolver::Krylov, max_iterations: 2, restart: 2, ..Default::default() },
+        linear: LinearSettings {
+            solver: LinearSolver::Krylov,
+            max_iterations: 2,
+            restart: 2,
+            ..Default::default()
+        },
     };
     let mut ev = Evaluator::new(Shape::new(200, 3), s);
-    let err = ev.evaluate(0.99, mdp.initial(), mdp.kernel(), &pi, &StateEntropy).unwrap_err();
+    let err = ev
+        .evaluate(0.99, mdp.initial(), mdp.kernel(), &pi, &StateEntropy)
+        .unwrap_err();
     match &err {
-        EvalError::Linear(LinearError::NotConverged { method, residual, .. }) => {
+        EvalError::Linear(LinearError::NotConverged {
+            method, residual, ..
+        }) => {
             assert_eq!(*method, "gmres");
             assert!(*residual > 1e-12);
         }
@@ -113,12 +175,21 @@ fn auto_falls_back_to_lu_when_dense_gmres_stalls() {
     let mdp = rrl::model::Mdp::from_dense(n, 1, g, rho, &p, &c, Sense::Cost).unwrap();
     let lin = Linear::new(mdp.cost().to_vec());
     let mut ev = Evaluator::new(Shape::new(n, 1), EvalSettings::default());
-    let e = ev.evaluate(g, mdp.initial(), mdp.kernel(), &vec![1.0; n], &lin).unwrap();
+    let e = ev
+        .evaluate(g, mdp.initial(), mdp.kernel(), &vec![1.0; n], &lin)
+        .unwrap();
     assert_eq!(e.report.method, "dense-lu");
     let gn = g.powi(n as i32);
     for s in 0..n {
-        let v: f64 = (0..n).map(|t| g.powi(t as i32) * c[(s + t) % n]).sum::<f64>() / (1.0 - gn);
-        assert!((e.v[s] - v).abs() < 1e-8 * v.max(1.0), "V({s}) = {} vs {v}", e.v[s]);
+        let v: f64 = (0..n)
+            .map(|t| g.powi(t as i32) * c[(s + t) % n])
+            .sum::<f64>()
+            / (1.0 - gn);
+        assert!(
+            (e.v[s] - v).abs() < 1e-8 * v.max(1.0),
+            "V({s}) = {} vs {v}",
+            e.v[s]
+        );
         let d = g.powi(s as i32) / (1.0 - gn);
         assert!((e.state_occupancy[s] - d).abs() < 1e-9 * d, "d({s})");
     }

@@ -13,10 +13,22 @@ fn two_state() -> MdpBuilder {
 #[test]
 fn row_that_does_not_sum_to_one() {
     let mut b = MdpBuilder::new(2, 2, Sense::Cost);
-    b.add_transition(0, 0, 0, 1.0).add_transition(0, 1, 0, 0.5).add_transition(0, 1, 1, 0.47);
+    b.add_transition(0, 0, 0, 1.0)
+        .add_transition(0, 1, 0, 0.5)
+        .add_transition(0, 1, 1, 0.47);
     b.add_transition(1, 0, 1, 1.0).add_transition(1, 1, 1, 1.0);
     let e = b.build().unwrap_err();
-    assert!(matches!(e, ModelError::RowSum { state: 0, action: 1, .. }), "{e:?}");
+    assert!(
+        matches!(
+            e,
+            ModelError::RowSum {
+                state: 0,
+                action: 1,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
     assert_eq!(e.to_string(), "row (s=0, a=1) sums to 0.97, not 1");
 }
 
@@ -33,9 +45,22 @@ fn row_tolerance_is_relative_and_configurable() {
 fn negative_and_non_finite_probabilities() {
     for bad in [-0.1, f64::NAN, f64::INFINITY] {
         let mut b = MdpBuilder::new(2, 1, Sense::Cost);
-        b.add_transition(0, 0, 0, 1.0).add_transition(1, 0, 0, 1.1).add_transition(1, 0, 1, bad);
+        b.add_transition(0, 0, 0, 1.0)
+            .add_transition(1, 0, 0, 1.1)
+            .add_transition(1, 0, 1, bad);
         let e = b.build().unwrap_err();
-        assert!(matches!(e, ModelError::Probability { state: 1, action: 0, next: 1, .. }), "{e:?}");
+        assert!(
+            matches!(
+                e,
+                ModelError::Probability {
+                    state: 1,
+                    action: 0,
+                    next: 1,
+                    ..
+                }
+            ),
+            "{e:?}"
+        );
         assert!(e.to_string().contains("(s=1, a=0) -> s'=1"), "{e}");
     }
 }
@@ -54,16 +79,40 @@ fn initial_that_is_not_a_distribution() {
     let e = two_state().initial(vec![0.5, 0.6]).build().unwrap_err();
     assert_eq!(e.to_string(), "initial distribution sums to 1.1, not 1");
     let e = two_state().initial(vec![1.5, -0.5]).build().unwrap_err();
-    assert!(matches!(e, ModelError::InitialEntry { state: 1, .. }), "{e:?}");
+    assert!(
+        matches!(e, ModelError::InitialEntry { state: 1, .. }),
+        "{e:?}"
+    );
     let e = two_state().initial(vec![1.0]).build().unwrap_err();
-    assert_eq!(e.to_string(), "initial distribution: expected 2 entries, got 1");
+    assert_eq!(
+        e.to_string(),
+        "initial distribution: expected 2 entries, got 1"
+    );
 }
 
 #[test]
 fn mismatched_dense_dimensions() {
-    let e = Mdp::from_dense(2, 1, 0.9, vec![0.5, 0.5], &[1.0, 0.0, 0.0], &[0.0, 0.0], Sense::Cost).unwrap_err();
+    let e = Mdp::from_dense(
+        2,
+        1,
+        0.9,
+        vec![0.5, 0.5],
+        &[1.0, 0.0, 0.0],
+        &[0.0, 0.0],
+        Sense::Cost,
+    )
+    .unwrap_err();
     assert_eq!(e.to_string(), "transitions: expected 4 entries, got 3");
-    let e = Mdp::from_dense(2, 1, 0.9, vec![0.5, 0.5], &[1.0, 0.0, 0.0, 1.0], &[0.0], Sense::Cost).unwrap_err();
+    let e = Mdp::from_dense(
+        2,
+        1,
+        0.9,
+        vec![0.5, 0.5],
+        &[1.0, 0.0, 0.0, 1.0],
+        &[0.0],
+        Sense::Cost,
+    )
+    .unwrap_err();
     assert_eq!(e.to_string(), "costs: expected 2 entries, got 1");
 }
 
@@ -72,7 +121,11 @@ fn index_out_of_range() {
     let mut b = two_state();
     b.add_transition(0, 0, 5, 0.0);
     let e = b.build().unwrap_err();
-    assert!(e.to_string().contains("(s=0, a=0) -> s'=5: next state index out of range (the model has 2)"), "{e}");
+    assert!(
+        e.to_string()
+            .contains("(s=0, a=0) -> s'=5: next state index out of range (the model has 2)"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -80,17 +133,24 @@ fn non_finite_cost() {
     let mut b = two_state();
     b.set_cost(1, 0, f64::NAN);
     let e = b.build().unwrap_err();
-    assert!(e.to_string().starts_with("cost of (s=1, a=0) is NaN"), "{e}");
+    assert!(
+        e.to_string().starts_with("cost of (s=1, a=0) is NaN"),
+        "{e}"
+    );
 }
 
 #[test]
 fn missing_action_and_absorbing_state() {
     // State 2 never appears: absorbing with zero cost. State 1 lacks action 1: an error.
     let mut b = MdpBuilder::new(3, 2, Sense::Reward);
-    b.add_transition_with_cost(0, 0, 2, 1.0, 4.0).add_transition(0, 1, 1, 1.0);
+    b.add_transition_with_cost(0, 0, 2, 1.0, 4.0)
+        .add_transition(0, 1, 1, 1.0);
     b.add_transition(1, 0, 0, 1.0);
     let e = b.clone().build().unwrap_err();
-    assert_eq!(e.to_string(), "state 1 lists actions but not action 1; a state with actions must have all 2");
+    assert_eq!(
+        e.to_string(),
+        "state 1 lists actions but not action 1; a state with actions must have all 2"
+    );
     b.add_transition(1, 1, 1, 1.0);
     let m = b.build().unwrap();
     for a in 0..2 {
@@ -103,7 +163,8 @@ fn missing_action_and_absorbing_state() {
 #[test]
 fn transition_costs_reduce_to_expectation() {
     let mut b = MdpBuilder::new(2, 1, Sense::Cost);
-    b.add_transition_with_cost(0, 0, 0, 0.25, 4.0).add_transition_with_cost(0, 0, 1, 0.75, 8.0);
+    b.add_transition_with_cost(0, 0, 0, 0.25, 4.0)
+        .add_transition_with_cost(0, 0, 1, 0.75, 8.0);
     b.add_transition(1, 0, 1, 1.0);
     let m = b.build().unwrap();
     assert_eq!(m.cost()[0], 0.25 * 4.0 + 0.75 * 8.0);
@@ -111,10 +172,21 @@ fn transition_costs_reduce_to_expectation() {
 
 #[test]
 fn craam_errors_name_the_line_and_field() {
-    let e = craam::parse("idstatefrom,idaction,idoutcome,idstateto,probability,reward\n0,0,0,0,1,0\n", 0.9).unwrap_err();
+    let e = craam::parse(
+        "idstatefrom,idaction,idoutcome,idstateto,probability,reward\n0,0,0,0,1,0\n",
+        0.9,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("line 1: column idoutcome"), "{e}");
-    let e = craam::parse("idstatefrom,idaction,idstateto,probability,reward\n0,0,0,1,0\n0,x,0,1,0\n", 0.9).unwrap_err();
-    assert_eq!(e.to_string(), "line 3: field idaction: \"x\" is not a non-negative integer");
+    let e = craam::parse(
+        "idstatefrom,idaction,idstateto,probability,reward\n0,0,0,1,0\n0,x,0,1,0\n",
+        0.9,
+    )
+    .unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "line 3: field idaction: \"x\" is not a non-negative integer"
+    );
     let e = craam::parse("0,0,0,0.5,0\n", 0.9).unwrap_err();
     assert_eq!(e.to_string(), "row (s=0, a=0) sums to 0.5, not 1");
     // Rows with probability 0 stay in the pattern (nature may use them under support = nominal).
@@ -127,11 +199,31 @@ fn utility_domain_errors_name_the_place() {
     let shape = Shape::new(2, 2);
     let lam = [0.5, 0.0, 1.0, 0.5];
     let mut r = [0.0; 4];
-    let e = StateActionEntropy.pseudo_cost(shape, &lam, &mut r).unwrap_err();
-    assert!(matches!(e, UtilityError::Domain { state: 0, action: Some(1), .. }), "{e:?}");
+    let e = StateActionEntropy
+        .pseudo_cost(shape, &lam, &mut r)
+        .unwrap_err();
+    assert!(
+        matches!(
+            e,
+            UtilityError::Domain {
+                state: 0,
+                action: Some(1),
+                ..
+            }
+        ),
+        "{e:?}"
+    );
     assert!(e.to_string().contains("λ(s=0, a=1) = 0e0"), "{e}");
-    let c = Constrained::new(vec![0.0; 4], vec![(vec![1.0; 4], 5.0), (vec![1.0; 4], 1.0)], 1.0, ConstraintForm::LogBarrier);
+    let c = Constrained::new(
+        vec![0.0; 4],
+        vec![(vec![1.0; 4], 5.0), (vec![1.0; 4], 1.0)],
+        1.0,
+        ConstraintForm::LogBarrier,
+    );
     let e = c.value(shape, &lam).unwrap_err();
-    assert!(matches!(e, UtilityError::Infeasible { index: 1, .. }), "{e:?}");
+    assert!(
+        matches!(e, UtilityError::Infeasible { index: 1, .. }),
+        "{e:?}"
+    );
     assert!(e.to_string().contains("constraint 1"), "{e}");
 }

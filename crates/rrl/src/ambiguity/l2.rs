@@ -1,7 +1,10 @@
 //! Euclidean balls intersected with the kernel simplices: `sa-rect-l2` (one ball per row) and
 //! `s-rect-l2` (one Frobenius ball per state, the paper's experiment).
 
-use super::{check_floor, nominal_on_support, resolve_radius, simplex, AmbiguityError, AmbiguitySet, Radius, Support};
+use super::{
+    check_floor, nominal_on_support, resolve_radius, simplex, AmbiguityError, AmbiguitySet, Radius,
+    Support,
+};
 use crate::model::Kernel;
 
 /// `{ξ : rows in the simplex, ξ ≥ floor, ‖ξ_B − ξ⁰_B‖₂ ≤ κ_B}` for blocks `B` that are rows
@@ -18,11 +21,21 @@ pub struct L2Ball {
 
 impl L2Ball {
     /// `s-rect-l2`: `‖ξ(s,·,·) − ξ⁰(s,·,·)‖_F ≤ κ_s`.
-    pub fn s_rect(nominal: &Kernel, radius: &Radius, support: Support, floor: f64) -> Result<Self, AmbiguityError> {
+    pub fn s_rect(
+        nominal: &Kernel,
+        radius: &Radius,
+        support: Support,
+        floor: f64,
+    ) -> Result<Self, AmbiguityError> {
         Self::build("s-rect-l2", true, nominal, radius, support, floor)
     }
     /// `sa-rect-l2`: `‖ξ(s,a,·) − ξ⁰(s,a,·)‖₂ ≤ t_{s,a}`.
-    pub fn sa_rect(nominal: &Kernel, radius: &Radius, support: Support, floor: f64) -> Result<Self, AmbiguityError> {
+    pub fn sa_rect(
+        nominal: &Kernel,
+        radius: &Radius,
+        support: Support,
+        floor: f64,
+    ) -> Result<Self, AmbiguityError> {
         Self::build("sa-rect-l2", false, nominal, radius, support, floor)
     }
 
@@ -50,7 +63,11 @@ impl L2Ball {
                 }
             }
         }
-        let per = if by_state { "state" } else { "state-action pair" };
+        let per = if by_state {
+            "state"
+        } else {
+            "state-action pair"
+        };
         let radius = resolve_radius(name, radius, blocks.len(), per, na)?;
         Ok(L2Ball {
             name,
@@ -73,18 +90,34 @@ impl AmbiguitySet for L2Ball {
         let mut scratch = BallScratch::default();
         for ((range, rows), &kappa) in self.blocks.iter().zip(&self.radius) {
             let x0 = &self.nominal.values()[range.clone()];
-            project_block(&mut xi[range.clone()], x0, rows, range.start, kappa, self.floor, &mut scratch);
+            project_block(
+                &mut xi[range.clone()],
+                x0,
+                rows,
+                range.start,
+                kappa,
+                self.floor,
+                &mut scratch,
+            );
         }
     }
     fn contains(&self, xi: &[f64], tol: f64) -> bool {
         let x0 = self.nominal.values();
-        self.blocks.iter().zip(&self.radius).all(|((range, rows), &kappa)| {
-            let rows_ok = rows.iter().all(|r| {
-                (xi[r.clone()].iter().sum::<f64>() - 1.0).abs() <= tol && xi[r.clone()].iter().all(|&v| v >= self.floor - tol)
-            });
-            let dist: f64 = range.clone().map(|k| (xi[k] - x0[k]).powi(2)).sum::<f64>().sqrt();
-            rows_ok && dist <= kappa + tol
-        })
+        self.blocks
+            .iter()
+            .zip(&self.radius)
+            .all(|((range, rows), &kappa)| {
+                let rows_ok = rows.iter().all(|r| {
+                    (xi[r.clone()].iter().sum::<f64>() - 1.0).abs() <= tol
+                        && xi[r.clone()].iter().all(|&v| v >= self.floor - tol)
+                });
+                let dist: f64 = range
+                    .clone()
+                    .map(|k| (xi[k] - x0[k]).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                rows_ok && dist <= kappa + tol
+            })
     }
 }
 
@@ -111,45 +144,46 @@ fn project_block(
 ) {
     sc.y.clear();
     sc.y.extend_from_slice(y);
-    let eval = |t: f64, x: &mut Vec<f64>, sort: &mut Vec<f64>, yv: &[f64]| -> (f64, f64, f64, f64) {
-        // Returns ‖x(t) − x0‖² and the coefficients (A, B, C) of that quadratic on t's piece.
-        x.clear();
-        x.extend(x0.iter().zip(yv).map(|(a, b)| a + t * (b - a)));
-        let (mut qa, mut qb, mut qc) = (0.0, 0.0, 0.0);
-        for r in rows {
-            let r = r.start - offset..r.end - offset;
-            let len = r.len();
-            let m = 1.0 - floor * len as f64;
-            let tau = simplex::threshold(&x[r.clone()], floor, m, sort);
-            // On the active set A, x = x0 + t d − τ(t) with τ(t) = α + β t affine.
-            let (mut n_act, mut sum_x0, mut sum_d) = (0usize, 0.0, 0.0);
-            for k in r.clone() {
-                if x[k] - floor - tau > 0.0 {
-                    n_act += 1;
-                    sum_x0 += x0[k] - floor;
-                    sum_d += yv[k] - x0[k];
+    let eval =
+        |t: f64, x: &mut Vec<f64>, sort: &mut Vec<f64>, yv: &[f64]| -> (f64, f64, f64, f64) {
+            // Returns ‖x(t) − x0‖² and the coefficients (A, B, C) of that quadratic on t's piece.
+            x.clear();
+            x.extend(x0.iter().zip(yv).map(|(a, b)| a + t * (b - a)));
+            let (mut qa, mut qb, mut qc) = (0.0, 0.0, 0.0);
+            for r in rows {
+                let r = r.start - offset..r.end - offset;
+                let len = r.len();
+                let m = 1.0 - floor * len as f64;
+                let tau = simplex::threshold(&x[r.clone()], floor, m, sort);
+                // On the active set A, x = x0 + t d − τ(t) with τ(t) = α + β t affine.
+                let (mut n_act, mut sum_x0, mut sum_d) = (0usize, 0.0, 0.0);
+                for k in r.clone() {
+                    if x[k] - floor - tau > 0.0 {
+                        n_act += 1;
+                        sum_x0 += x0[k] - floor;
+                        sum_d += yv[k] - x0[k];
+                    }
+                }
+                let alpha = (sum_x0 - m) / n_act.max(1) as f64;
+                let beta = sum_d / n_act.max(1) as f64;
+                for k in r {
+                    let v = x[k] - floor - tau;
+                    if v > 0.0 {
+                        x[k] = v + floor;
+                        // x − x0 = t (d − β) − α
+                        let u = yv[k] - x0[k] - beta;
+                        qa += u * u;
+                        qb += -2.0 * u * alpha;
+                        qc += alpha * alpha;
+                    } else {
+                        x[k] = floor;
+                        qc += (x0[k] - floor).powi(2);
+                    }
                 }
             }
-            let alpha = (sum_x0 - m) / n_act.max(1) as f64;
-            let beta = sum_d / n_act.max(1) as f64;
-            for k in r {
-                let v = x[k] - floor - tau;
-                if v > 0.0 {
-                    x[k] = v + floor;
-                    // x − x0 = t (d − β) − α
-                    let u = yv[k] - x0[k] - beta;
-                    qa += u * u;
-                    qb += -2.0 * u * alpha;
-                    qc += alpha * alpha;
-                } else {
-                    x[k] = floor;
-                    qc += (x0[k] - floor).powi(2);
-                }
-            }
-        }
-        let dist2: f64 = x.iter().zip(x0).map(|(a, b)| (a - b) * (a - b)).sum();
-        (dist2, qa, qb, qc)
-    };
+            let dist2: f64 = x.iter().zip(x0).map(|(a, b)| (a - b) * (a - b)).sum();
+            (dist2, qa, qb, qc)
+        };
     let k2 = kappa * kappa;
     let (d1, ..) = eval(1.0, &mut sc.x, &mut sc.sort, &sc.y);
     if d1 <= k2 {
@@ -164,7 +198,7 @@ fn project_block(
     let mut t = 0.5;
     for _ in 0..200 {
         let (d, qa, qb, qc) = eval(t, &mut sc.x, &mut sc.sort, &sc.y);
-        if (d - k2).abs() <= 1e-15 * k2.max(1e-300) {
+        if (d - k2).abs() <= 1e-13 * k2 {
             break;
         }
         if d > k2 {
@@ -185,12 +219,13 @@ fn project_block(
         } else {
             0.5 * (lo + hi)
         };
-        if hi - lo <= 1e-17 {
+        if hi - lo <= 4.0 * f64::EPSILON * hi {
             break;
         }
     }
     let (d, ..) = eval(t, &mut sc.x, &mut sc.sort, &sc.y);
     if d > k2 * (1.0 + 1e-12) {
+        // (only reachable when the bracket collapsed without an exact piece)
         // Never leave the ball through rounding: fall back to the feasible end of the bracket.
         eval(lo, &mut sc.x, &mut sc.sort, &sc.y);
     }

@@ -111,12 +111,18 @@ impl AmbiguitySet for NoAmbiguity {
         xi.copy_from_slice(self.nominal.values());
     }
     fn contains(&self, xi: &[f64], tol: f64) -> bool {
-        xi.iter().zip(self.nominal.values()).all(|(a, b)| (a - b).abs() <= tol)
+        xi.iter()
+            .zip(self.nominal.values())
+            .all(|(a, b)| (a - b).abs() <= tol)
     }
 }
 
 /// Checks a floor against every row of the pattern and the nominal kernel.
-pub(crate) fn check_floor(set: &'static str, nominal: &Kernel, floor: f64) -> Result<(), AmbiguityError> {
+pub(crate) fn check_floor(
+    set: &'static str,
+    nominal: &Kernel,
+    floor: f64,
+) -> Result<(), AmbiguityError> {
     let p = nominal.pattern();
     for s in 0..p.n_states() {
         for a in 0..p.n_actions() {

@@ -60,7 +60,10 @@ pub enum LinearError {
         tolerance: f64,
     },
     #[error("{method} failed: {message}")]
-    Failed { method: &'static str, message: String },
+    Failed {
+        method: &'static str,
+        message: String,
+    },
     #[error("{method}: the solution has a non-finite entry (relative residual {residual:.3e})")]
     NonFinite { method: &'static str, residual: f64 },
 }
@@ -109,7 +112,13 @@ impl PolicyMatrix<'_> {
     }
 
     /// Fills `weights` and `weights_t` for the sparse methods.
-    pub fn fill_weights(pattern: &Pattern, kernel: &[f64], pi: &[f64], weights: &mut Vec<f64>, weights_t: &mut Vec<f64>) {
+    pub fn fill_weights(
+        pattern: &Pattern,
+        kernel: &[f64],
+        pi: &[f64],
+        weights: &mut Vec<f64>,
+        weights_t: &mut Vec<f64>,
+    ) {
         let na = pattern.n_actions();
         weights.resize(pattern.nnz(), 0.0);
         let ptr = pattern.row_ptr();
@@ -151,7 +160,12 @@ impl PolicyMatrix<'_> {
 
     /// `y = x − γ P_π x` (sparse methods).
     pub fn apply(&self, x: &[f64], y: &mut [f64]) {
-        let (ptr, cols, w, g) = (self.pattern.row_ptr(), self.pattern.cols(), self.weights, self.gamma);
+        let (ptr, cols, w, g) = (
+            self.pattern.row_ptr(),
+            self.pattern.cols(),
+            self.weights,
+            self.gamma,
+        );
         let na = self.pattern.n_actions();
         for_row_chunks(y, |s0, out| {
             for (i, yi) in out.iter_mut().enumerate() {
@@ -183,7 +197,11 @@ impl PolicyMatrix<'_> {
 }
 
 fn relative_residual(ax: &[f64], b: &[f64]) -> f64 {
-    let num = ax.iter().zip(b).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    let num = ax
+        .iter()
+        .zip(b)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
     let den = b.iter().map(|v| v.abs()).fold(0.0, f64::max);
     if den > 0.0 {
         num / den
@@ -211,7 +229,11 @@ pub(crate) struct LinearWorkspace {
 
 impl LinearWorkspace {
     /// Chooses the method for `m` and factors `A` when the method is direct.
-    pub fn prepare(&mut self, m: &PolicyMatrix<'_>, settings: &LinearSettings) -> Result<(), LinearError> {
+    pub fn prepare(
+        &mut self,
+        m: &PolicyMatrix<'_>,
+        settings: &LinearSettings,
+    ) -> Result<(), LinearError> {
         let method = Self::choose(settings, m.n());
         match method {
             LinearSolver::DenseLu => {
@@ -259,7 +281,18 @@ impl LinearWorkspace {
                     }
                 }
             }
-            _ => match self.gmres.solve(&|v: &[f64], y: &mut [f64]| if transpose { m.apply_transpose(v, y) } else { m.apply(v, y) }, b, x, settings) {
+            _ => match self.gmres.solve(
+                &|v: &[f64], y: &mut [f64]| {
+                    if transpose {
+                        m.apply_transpose(v, y)
+                    } else {
+                        m.apply(v, y)
+                    }
+                },
+                b,
+                x,
+                settings,
+            ) {
                 Ok(it) => iterations = it,
                 Err(e) if settings.solver == LinearSolver::Auto => {
                     // Auto falls back to a direct sparse solve rather than fail.
@@ -272,7 +305,10 @@ impl LinearWorkspace {
         }
         let name = self.method_name();
         self.tmp.resize(m.n(), 0.0);
-        if matches!(self.method, Some(LinearSolver::DenseLu | LinearSolver::Auto)) {
+        if matches!(
+            self.method,
+            Some(LinearSolver::DenseLu | LinearSolver::Auto)
+        ) {
             dense_matvec(&self.dense_a, self.dense_n, transpose, x, &mut self.tmp);
         } else if transpose {
             m.apply_transpose(x, &mut self.tmp);
@@ -281,7 +317,10 @@ impl LinearWorkspace {
         }
         let residual = relative_residual(&self.tmp, b);
         if !residual.is_finite() || x.iter().any(|v| !v.is_finite()) {
-            return Err(LinearError::NonFinite { method: name, residual });
+            return Err(LinearError::NonFinite {
+                method: name,
+                residual,
+            });
         }
         if !name.ends_with("gmres") && residual > settings.direct_residual_limit {
             return Err(LinearError::NotConverged {
@@ -315,7 +354,10 @@ impl LinearWorkspace {
 
     /// Whether the method for `n` states works on `P_π` weights (the sparse methods).
     pub fn needs_weights(settings: &LinearSettings, n: usize) -> bool {
-        matches!(Self::choose(settings, n), LinearSolver::SparseLu | LinearSolver::Krylov)
+        matches!(
+            Self::choose(settings, n),
+            LinearSolver::SparseLu | LinearSolver::Krylov
+        )
     }
 
     fn build_dense(&mut self, m: &PolicyMatrix<'_>) {
@@ -326,28 +368,31 @@ impl LinearWorkspace {
         // B = Aᵀ, so that row s of A is the contiguous column s of B; columns in parallel.
         let (ptr, cols, na) = (m.pattern.row_ptr(), m.pattern.cols(), m.pattern.n_actions());
         let (kernel, pi, g) = (m.kernel, m.pi, m.gamma);
-        self.dense_a.par_chunks_mut(n).enumerate().for_each(|(s, col)| {
-            col.fill(0.0);
-            for a in 0..na {
-                let r = s * na + a;
-                let (lo, hi) = (ptr[r], ptr[r + 1]);
-                let w = g * pi[r];
-                if w == 0.0 {
-                    continue;
-                }
-                if hi - lo == n {
-                    // A dense row: next states are 0..n in order.
-                    for (c, p) in col.iter_mut().zip(&kernel[lo..hi]) {
-                        *c -= w * p;
+        self.dense_a
+            .par_chunks_mut(n)
+            .enumerate()
+            .for_each(|(s, col)| {
+                col.fill(0.0);
+                for a in 0..na {
+                    let r = s * na + a;
+                    let (lo, hi) = (ptr[r], ptr[r + 1]);
+                    let w = g * pi[r];
+                    if w == 0.0 {
+                        continue;
                     }
-                } else {
-                    for k in lo..hi {
-                        col[cols[k] as usize] -= w * kernel[k];
+                    if hi - lo == n {
+                        // A dense row: next states are 0..n in order.
+                        for (c, p) in col.iter_mut().zip(&kernel[lo..hi]) {
+                            *c -= w * p;
+                        }
+                    } else {
+                        for k in lo..hi {
+                            col[cols[k] as usize] -= w * kernel[k];
+                        }
                     }
                 }
-            }
-            col[s] += 1.0;
-        });
+                col[s] += 1.0;
+            });
     }
 
     fn factor_dense_lu(&mut self) {
@@ -360,7 +405,9 @@ impl LinearWorkspace {
         if self.mem.is_none() || self.mem_n != n {
             let req = factor::lu_in_place_scratch::<usize, f64>(n, n, par, Default::default())
                 .or(solve::solve_in_place_scratch::<usize, f64>(n, 1, par))
-                .or(solve::solve_transpose_in_place_scratch::<usize, f64>(n, 1, par));
+                .or(solve::solve_transpose_in_place_scratch::<usize, f64>(
+                    n, 1, par,
+                ));
             self.mem = Some(faer::dyn_stack::MemBuffer::new(req));
             self.mem_n = n;
         }
@@ -407,7 +454,8 @@ impl LinearWorkspace {
             method: "sparse-lu",
             message,
         };
-        let a = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &trip).map_err(|e| fail(format!("{e:?}")))?;
+        let a = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &trip)
+            .map_err(|e| fail(format!("{e:?}")))?;
         self.sparse = Some(a.sp_lu().map_err(|e| fail(format!("{e:?}")))?);
         Ok(())
     }
@@ -442,7 +490,9 @@ fn dense_matvec(b: &[f64], n: usize, transpose: bool, v: &[f64], y: &mut [f64]) 
             }
         };
         if n > BLOCK {
-            y.par_chunks_mut(BLOCK).enumerate().for_each(|(c, o)| body(c * BLOCK, o));
+            y.par_chunks_mut(BLOCK)
+                .enumerate()
+                .for_each(|(c, o)| body(c * BLOCK, o));
         } else {
             body(0, y);
         }

@@ -17,7 +17,6 @@ use crate::policy::{GradientInputs, PolicyParameterization};
 use crate::utility::{Shape, Utility, UtilityError};
 use linear::{LinearWorkspace, PolicyMatrix};
 
-
 /// Total mass convention of the occupancy measure (SPEC §1).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -191,7 +190,14 @@ impl Evaluator {
         pi: &[f64],
         utility: &dyn Utility,
     ) -> Result<&Evaluation, EvalError> {
-        self.evaluate_on(gamma, initial, kernel.pattern(), kernel.values(), pi, utility)
+        self.evaluate_on(
+            gamma,
+            initial,
+            kernel.pattern(),
+            kernel.values(),
+            pi,
+            utility,
+        )
     }
 
     /// [`Self::evaluate`] for kernel values over a pattern (no copy into a [`Kernel`]).
@@ -215,7 +221,11 @@ impl Evaluator {
         ];
         for (what, expected, got) in dims {
             if expected != got {
-                return Err(EvalError::Dimension { what, expected, got });
+                return Err(EvalError::Dimension {
+                    what,
+                    expected,
+                    got,
+                });
             }
         }
         if LinearWorkspace::needs_weights(&self.settings.linear, ns) {
@@ -233,7 +243,9 @@ impl Evaluator {
         let e = &mut self.eval;
         e.gamma = gamma;
         self.linear.prepare(&m, &self.settings.linear)?;
-        let (it_d, res_d) = self.linear.solve(&m, &self.settings.linear, true, initial, &mut self.d)?;
+        let (it_d, res_d) =
+            self.linear
+                .solve(&m, &self.settings.linear, true, initial, &mut self.d)?;
         for s in 0..ns {
             e.state_occupancy[s] = scale * self.d[s];
             for a in 0..na {
@@ -243,9 +255,13 @@ impl Evaluator {
         e.objective = utility.value(shape, &e.occupancy)?;
         utility.pseudo_cost(shape, &e.occupancy, &mut e.pseudo_cost)?;
         for s in 0..ns {
-            self.rhs[s] = (0..na).map(|a| pi[s * na + a] * e.pseudo_cost[s * na + a]).sum();
+            self.rhs[s] = (0..na)
+                .map(|a| pi[s * na + a] * e.pseudo_cost[s * na + a])
+                .sum();
         }
-        let (it_v, res_v) = self.linear.solve(&m, &self.settings.linear, false, &self.rhs, &mut e.v)?;
+        let (it_v, res_v) =
+            self.linear
+                .solve(&m, &self.settings.linear, false, &self.rhs, &mut e.v)?;
         e.report = SolveReport {
             method: self.linear.method_name(),
             iterations: it_d + it_v,
@@ -328,7 +344,12 @@ impl Problem {
     }
 
     /// Evaluates at `(θ, ξ)`.
-    pub fn evaluate<'w>(&self, ws: &'w mut ProblemWorkspace, theta: &[f64], xi: &[f64]) -> Result<&'w Evaluation, EvalError> {
+    pub fn evaluate<'w>(
+        &self,
+        ws: &'w mut ProblemWorkspace,
+        theta: &[f64],
+        xi: &[f64],
+    ) -> Result<&'w Evaluation, EvalError> {
         self.policy.policy(theta, &mut ws.pi);
         let values = match self.kernel.direct_values(xi) {
             Some(v) => v,
@@ -337,12 +358,23 @@ impl Problem {
                 &ws.kernel_values
             }
         };
-        ws.evaluator
-            .evaluate_on(self.gamma, &self.initial, self.kernel.pattern(), values, &ws.pi, self.utility.as_ref())
+        ws.evaluator.evaluate_on(
+            self.gamma,
+            &self.initial,
+            self.kernel.pattern(),
+            values,
+            &ws.pi,
+            self.utility.as_ref(),
+        )
     }
 
     /// `F(θ, ξ)`.
-    pub fn objective(&self, ws: &mut ProblemWorkspace, theta: &[f64], xi: &[f64]) -> Result<f64, EvalError> {
+    pub fn objective(
+        &self,
+        ws: &mut ProblemWorkspace,
+        theta: &[f64],
+        xi: &[f64],
+    ) -> Result<f64, EvalError> {
         Ok(self.evaluate(ws, theta, xi)?.objective)
     }
 
@@ -357,7 +389,8 @@ impl Problem {
     ) -> Result<f64, EvalError> {
         self.evaluate(ws, theta, xi)?;
         let e = ws.evaluator.last();
-        self.policy.gradient(theta, &ws.pi, e.gradient_inputs(), g_theta);
+        self.policy
+            .gradient(theta, &ws.pi, e.gradient_inputs(), g_theta);
         if self.kernel.direct_values(xi).is_some() {
             // Direct kernel: the entrywise gradient is the answer.
             e.direct_kernel_gradient(self.kernel.pattern(), g_xi);
@@ -377,7 +410,12 @@ impl Problem {
 }
 
 /// `G_θ = (θ − Proj_Θ(θ − b ∇_θ F)) / b` (SPEC §5).
-pub fn gradient_mapping_theta(policy: &dyn PolicyParameterization, theta: &[f64], grad: &[f64], b: f64) -> Vec<f64> {
+pub fn gradient_mapping_theta(
+    policy: &dyn PolicyParameterization,
+    theta: &[f64],
+    grad: &[f64],
+    b: f64,
+) -> Vec<f64> {
     let mut y: Vec<f64> = theta.iter().zip(grad).map(|(t, g)| t - b * g).collect();
     policy.project(&mut y);
     theta.iter().zip(&y).map(|(t, p)| (t - p) / b).collect()

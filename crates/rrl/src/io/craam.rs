@@ -29,9 +29,10 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
             if fields.iter().any(|f| *f == "idoutcome") {
                 return Err(CraamError::Parse {
                     line,
-                    message: "column idoutcome: outcome-based (robust) CRAAM files are not supported; \
+                    message:
+                        "column idoutcome: outcome-based (robust) CRAAM files are not supported; \
                               give plain MDP rows idstatefrom,idaction,idstateto,probability,reward"
-                        .into(),
+                            .into(),
                 });
             }
             continue;
@@ -39,7 +40,10 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
         if fields.len() != 5 {
             return Err(CraamError::Parse {
                 line,
-                message: format!("expected 5 fields (idstatefrom,idaction,idstateto,probability,reward), got {}", fields.len()),
+                message: format!(
+                    "expected 5 fields (idstatefrom,idaction,idstateto,probability,reward), got {}",
+                    fields.len()
+                ),
             });
         }
         let names = ["idstatefrom", "idaction", "idstateto"];
@@ -47,7 +51,10 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
         for (j, name) in names.iter().enumerate() {
             ids[j] = fields[j].parse().map_err(|_| CraamError::Parse {
                 line,
-                message: format!("field {name}: {:?} is not a non-negative integer", fields[j]),
+                message: format!(
+                    "field {name}: {:?} is not a non-negative integer",
+                    fields[j]
+                ),
             })?;
         }
         let num = |j: usize, name: &str| -> Result<f64, CraamError> {
@@ -56,7 +63,13 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
                 message: format!("field {name}: {:?} is not a number", fields[j]),
             })
         };
-        rows.push((ids[0], ids[1], ids[2], num(3, "probability")?, num(4, "reward")?));
+        rows.push((
+            ids[0],
+            ids[1],
+            ids[2],
+            num(3, "probability")?,
+            num(4, "reward")?,
+        ));
     }
     if rows.is_empty() {
         return Err(CraamError::Empty);

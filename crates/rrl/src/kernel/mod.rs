@@ -76,7 +76,10 @@ pub struct Mixture {
 impl Mixture {
     /// Bases must share the number of states and actions; their union becomes the pattern.
     pub fn new(bases: &[Kernel]) -> Self {
-        assert!(!bases.is_empty(), "a mixture needs at least one basis kernel");
+        assert!(
+            !bases.is_empty(),
+            "a mixture needs at least one basis kernel"
+        );
         let p0 = bases[0].pattern();
         let (ns, na) = (p0.n_states(), p0.n_actions());
         let mut row_ptr = vec![0];
@@ -94,7 +97,10 @@ impl Mixture {
             }
         }
         let pattern = Arc::new(Pattern::new(ns, na, row_ptr, cols));
-        let bases = bases.iter().map(|b| b.on_pattern(pattern.clone()).values().to_vec()).collect();
+        let bases = bases
+            .iter()
+            .map(|b| b.on_pattern(pattern.clone()).values().to_vec())
+            .collect();
         Mixture { pattern, bases }
     }
 }

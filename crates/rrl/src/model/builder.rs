@@ -93,7 +93,14 @@ impl MdpBuilder {
     }
 
     /// Adds a transition with a cost (or reward) on it; the row's cost becomes the expectation.
-    pub fn add_transition_with_cost(&mut self, s: usize, a: usize, next: usize, p: f64, c: f64) -> &mut Self {
+    pub fn add_transition_with_cost(
+        &mut self,
+        s: usize,
+        a: usize,
+        next: usize,
+        p: f64,
+        c: f64,
+    ) -> &mut Self {
         if let Some(r) = self.slot(s, a, next) {
             *self.rows[r].entry(next).or_insert(0.0) += p;
             self.transition_cost[r] += p * c;

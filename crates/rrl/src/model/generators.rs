@@ -8,12 +8,14 @@ use super::{Mdp, MdpBuilder, Sense};
 
 /// The nominal kernel of the paper's experiment (SPEC §7), drawn with NumPy's `RandomState(1)`
 /// and shipped as a CRAAM file so that results are comparable across implementations.
-pub const PAPER_APPENDIX_A_CSV: &str = include_str!("../../data/paper-appendix-a-nominal-kernel.csv");
+pub const PAPER_APPENDIX_A_CSV: &str =
+    include_str!("../../data/paper-appendix-a-nominal-kernel.csv");
 
 /// The paper's Appendix-A model: 10 states, 5 actions, γ = 0.95, uniform ρ, zero costs, with
 /// the shipped nominal kernel.
 pub fn paper_appendix_a() -> Mdp {
-    let mdp = crate::io::craam::parse(PAPER_APPENDIX_A_CSV, 0.95).expect("the shipped kernel is valid");
+    let mdp =
+        crate::io::craam::parse(PAPER_APPENDIX_A_CSV, 0.95).expect("the shipped kernel is valid");
     debug_assert_eq!((mdp.n_states(), mdp.n_actions()), (10, 5));
     mdp
 }
@@ -44,7 +46,10 @@ pub fn paper_like(n_states: usize, n_actions: usize, gamma: f64, seed: u64) -> M
 /// A Garnet MDP: every `(s, a)` row has `branching` distinct next states chosen uniformly, with
 /// probabilities from uniform weights; cost `c(s, a) ~ U[0, 1)`. Cost sense, uniform ρ.
 pub fn garnet(n_states: usize, n_actions: usize, branching: usize, gamma: f64, seed: u64) -> Mdp {
-    assert!(branching >= 1 && branching <= n_states, "need 1 <= branching <= states");
+    assert!(
+        branching >= 1 && branching <= n_states,
+        "need 1 <= branching <= states"
+    );
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut b = MdpBuilder::new(n_states, n_actions, Sense::Cost).gamma(gamma);
     let mut chosen = Vec::with_capacity(branching);

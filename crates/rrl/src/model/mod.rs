@@ -107,7 +107,12 @@ pub(crate) struct Transpose {
 
 impl Pattern {
     /// A pattern from row pointers and columns; rows must be sorted and distinct.
-    pub(crate) fn new(n_states: usize, n_actions: usize, row_ptr: Vec<usize>, cols: Vec<u32>) -> Self {
+    pub(crate) fn new(
+        n_states: usize,
+        n_actions: usize,
+        row_ptr: Vec<usize>,
+        cols: Vec<u32>,
+    ) -> Self {
         debug_assert_eq!(row_ptr.len(), n_states * n_actions + 1);
         Pattern {
             n_states,
@@ -200,7 +205,11 @@ pub struct Kernel {
 
 impl Kernel {
     pub fn new(pattern: Arc<Pattern>, values: Vec<f64>) -> Self {
-        assert_eq!(pattern.nnz(), values.len(), "kernel values must match the pattern");
+        assert_eq!(
+            pattern.nnz(),
+            values.len(),
+            "kernel values must match the pattern"
+        );
         Kernel { pattern, values }
     }
     pub fn pattern(&self) -> &Arc<Pattern> {
@@ -214,7 +223,9 @@ impl Kernel {
     }
     /// `p(next | s, a)`, zero off the pattern.
     pub fn prob(&self, s: usize, a: usize, next: usize) -> f64 {
-        self.pattern.find(s, a, next).map_or(0.0, |k| self.values[k])
+        self.pattern
+            .find(s, a, next)
+            .map_or(0.0, |k| self.values[k])
     }
     /// The kernel as a dense array `[s][a][s']`, flattened.
     pub fn to_dense(&self) -> Vec<f64> {

@@ -121,7 +121,9 @@ impl PolicyParameterization for Softmax {
         softmax_rows(theta, pi, self.shape.n_actions);
     }
     fn project(&self, theta: &mut [f64]) {
-        theta.iter_mut().for_each(|t| *t = t.clamp(-self.bound, self.bound));
+        theta
+            .iter_mut()
+            .for_each(|t| *t = t.clamp(-self.bound, self.bound));
     }
     fn uniform(&self) -> Vec<f64> {
         vec![0.0; self.shape.len()]
@@ -153,7 +155,11 @@ pub struct LogLinear {
 
 impl LogLinear {
     pub fn new(shape: Shape, dim: usize, features: Vec<f64>, bound: f64) -> Self {
-        assert_eq!(features.len(), shape.len() * dim, "features must be [s][a][dim]");
+        assert_eq!(
+            features.len(),
+            shape.len() * dim,
+            "features must be [s][a][dim]"
+        );
         assert!(bound > 0.0, "the log-linear bound must be positive");
         LogLinear {
             shape,
@@ -184,7 +190,9 @@ impl PolicyParameterization for LogLinear {
         softmax_rows(&logits, pi, self.shape.n_actions);
     }
     fn project(&self, theta: &mut [f64]) {
-        theta.iter_mut().for_each(|t| *t = t.clamp(-self.bound, self.bound));
+        theta
+            .iter_mut()
+            .for_each(|t| *t = t.clamp(-self.bound, self.bound));
     }
     fn uniform(&self) -> Vec<f64> {
         vec![0.0; self.dim]

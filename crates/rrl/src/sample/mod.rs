@@ -1,1 +1,374 @@
-//! Trajectory sampling and estimators (SPEC §6).
+//! Trajectory sampling and the estimators of SPEC §6.
+//!
+//! Every trajectory draws from its own ChaCha8 stream keyed by `(seed, call, trajectory)`, and
+//! batches are summed in a fixed order, so results are bit-identical for any thread count.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::kernel::KernelParameterization;
+use crate::model::Pattern;
+use crate::policy::PolicyParameterization;
+use crate::utility::{Shape, Utility, UtilityError};
+
+/// How trajectories end (SPEC §6).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum HorizonMode {
+    /// Fixed horizon `H` with weights `γ^h` (bias `O(γ^H)`).
+    #[default]
+    Truncated,
+    /// Random horizon `P(H ≥ h) = γ^h` with weights 1: unbiased for the untruncated values.
+    Random,
+}
+
+/// Default floor on sampled occupancies before `∇f`, as a fraction of the total mass (SPEC §4).
+pub const DEFAULT_FLOOR: f64 = 1e-8;
+
+/// Vose alias tables for many small distributions stored back to back.
+#[derive(Clone, Debug, Default)]
+pub struct AliasTables {
+    threshold: Vec<f64>,
+    alias: Vec<u32>,
+}
+
+impl AliasTables {
+    /// Builds one table per range `ranges[i]` of `weights`.
+    pub fn build(weights: &[f64], ranges: impl Iterator<Item = std::ops::Range<usize>>) -> Self {
+        let mut t = AliasTables {
+            threshold: vec![0.0; weights.len()],
+            alias: vec![0; weights.len()],
+        };
+        let (mut small, mut large) = (Vec::new(), Vec::new());
+        for r in ranges {
+            t.fill(&weights[r.clone()], r.start, &mut small, &mut large);
+        }
+        t
+    }
+
+    fn fill(&mut self, w: &[f64], base: usize, small: &mut Vec<usize>, large: &mut Vec<usize>) {
+        let n = w.len();
+        if n == 0 {
+            return;
+        }
+        let total: f64 = w.iter().sum();
+        let scaled: Vec<f64> = w.iter().map(|x| x / total * n as f64).collect();
+        let mut p = scaled;
+        small.clear();
+        large.clear();
+        for (i, &v) in p.iter().enumerate() {
+            if v < 1.0 {
+                small.push(i);
+            } else {
+                large.push(i);
+            }
+        }
+        while let (Some(&s), Some(&l)) = (small.last(), large.last()) {
+            small.pop();
+            self.threshold[base + s] = p[s];
+            self.alias[base + s] = l as u32;
+            p[l] -= 1.0 - p[s];
+            if p[l] < 1.0 {
+                large.pop();
+                small.push(l);
+            }
+        }
+        for &i in large.iter().chain(small.iter()) {
+            self.threshold[base + i] = 1.0;
+            self.alias[base + i] = i as u32;
+        }
+    }
+
+    /// Draws an index in `0..len` of the table starting at `base`, from one 64-bit word.
+    #[inline(always)]
+    pub fn draw(&self, base: usize, len: usize, u: u64) -> usize {
+        let i = (((u >> 32) * len as u64) >> 32) as usize;
+        let frac = (u as u32) as f64 * (1.0 / 4_294_967_296.0);
+        if frac < self.threshold[base + i] {
+            i
+        } else {
+            self.alias[base + i] as usize
+        }
+    }
+}
+
+/// One step of a trajectory: state, action and the pattern entry `k` of the transition taken.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Step {
+    pub state: u32,
+    pub action: u32,
+    pub entry: u32,
+}
+
+/// Samples trajectories of a fixed policy and kernel.
+pub struct Sampler<'a> {
+    pattern: &'a Pattern,
+    initial: AliasTables,
+    policy: AliasTables,
+    kernel: AliasTables,
+    n_actions: usize,
+}
+
+impl<'a> Sampler<'a> {
+    pub fn new(pattern: &'a Pattern, kernel: &[f64], pi: &[f64], initial: &[f64]) -> Self {
+        let na = pattern.n_actions();
+        let ns = pattern.n_states();
+        Sampler {
+            pattern,
+            initial: AliasTables::build(initial, std::iter::once(0..ns)),
+            policy: AliasTables::build(pi, (0..ns).map(|s| s * na..(s + 1) * na)),
+            kernel: AliasTables::build(
+                kernel,
+                (0..ns * na).map(|r| pattern.row_ptr()[r]..pattern.row_ptr()[r + 1]),
+            ),
+            n_actions: na,
+        }
+    }
+
+    /// Writes `len` steps `s_0, a_0, s_0→s_1, ...` into `out` (the last step's transition is
+    /// drawn too, so `entry` always names the next state).
+    #[inline]
+    pub fn trajectory<R: Rng>(&self, rng: &mut R, len: usize, out: &mut Vec<Step>) {
+        out.clear();
+        let ns = self.pattern.n_states();
+        let mut s = self.initial.draw(0, ns, rng.next_u64());
+        let ptr = self.pattern.row_ptr();
+        let cols = self.pattern.cols();
+        let na = self.n_actions;
+        for _ in 0..len {
+            let a = self.policy.draw(s * na, na, rng.next_u64());
+            let r = s * na + a;
+            let (lo, hi) = (ptr[r], ptr[r + 1]);
+            let k = lo + self.kernel.draw(lo, hi - lo, rng.next_u64());
+            out.push(Step {
+                state: s as u32,
+                action: a as u32,
+                entry: k as u32,
+            });
+            s = cols[k] as usize;
+        }
+    }
+}
+
+/// The RNG of trajectory `traj` of estimator call `call`.
+pub fn stream(seed: u64, call: u64, traj: u64) -> ChaCha8Rng {
+    let mut key = [0u8; 32];
+    key[..8].copy_from_slice(&seed.to_le_bytes());
+    key[8..16].copy_from_slice(&call.to_le_bytes());
+    key[16..24].copy_from_slice(&traj.to_le_bytes());
+    key[24..].copy_from_slice(b"rrl-traj");
+    ChaCha8Rng::from_seed(key)
+}
+
+/// Trajectories per sequential group; groups run in parallel and are summed in order.
+const GROUP: usize = 8;
+
+/// Batches with fewer expected steps than this run sequentially.
+const PARALLEL_MIN_STEPS: usize = 50_000;
+
+/// Batch size and horizon of one estimator.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Batch {
+    pub trajectories: usize,
+    pub horizon: usize,
+}
+
+/// Shared settings of the estimators.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EstimatorSettings {
+    pub gamma: f64,
+    pub horizon_mode: HorizonMode,
+    /// Occupancy convention factor (1, or `1 − γ` when normalized).
+    pub scale: f64,
+    /// Floor on `λ̂` entries before `∇f`, as a fraction of the total mass.
+    pub floor: f64,
+}
+
+/// Runs `m` trajectories of estimator call `call`, each folded into a per-group accumulator of
+/// length `dim` by `visit(steps, horizon_used, acc)`; returns the sum and the number of sampled
+/// transitions.
+fn batch<F>(
+    sampler: &Sampler<'_>,
+    seed: u64,
+    call: u64,
+    b: Batch,
+    s: &EstimatorSettings,
+    dim: usize,
+    visit: F,
+) -> (Vec<f64>, u64)
+where
+    F: Fn(&[Step], &mut [f64]) + Sync,
+{
+    let groups = b.trajectories.div_ceil(GROUP);
+    let log_gamma = s.gamma.ln();
+    let group = |g: usize| {
+        let mut acc = vec![0.0; dim];
+        let mut steps = Vec::with_capacity(b.horizon + 1);
+        let mut count = 0u64;
+        for t in g * GROUP..((g + 1) * GROUP).min(b.trajectories) {
+            let mut rng = stream(seed, call, t as u64);
+            let len = match s.horizon_mode {
+                HorizonMode::Truncated => b.horizon,
+                HorizonMode::Random => {
+                    // P(H ≥ h) = γ^h; the trajectory keeps steps 0..=H.
+                    let u = 1.0 - crate::model::generators::uniform(&mut rng);
+                    let h = if s.gamma > 0.0 {
+                        (u.ln() / log_gamma).floor()
+                    } else {
+                        0.0
+                    };
+                    (h.min(1e9) as usize) + 1
+                }
+            };
+            sampler.trajectory(&mut rng, len, &mut steps);
+            count += len as u64;
+            visit(&steps, &mut acc);
+        }
+        (acc, count)
+    };
+    // Small batches stay on this thread: waking the pool costs more than the work.
+    let parts: Vec<(Vec<f64>, u64)> = if b.trajectories * b.horizon >= PARALLEL_MIN_STEPS {
+        (0..groups).into_par_iter().map(group).collect()
+    } else {
+        (0..groups).map(group).collect()
+    };
+    let mut total = vec![0.0; dim];
+    let mut count = 0;
+    for (p, c) in parts {
+        for (t, x) in total.iter_mut().zip(&p) {
+            *t += x;
+        }
+        count += c;
+    }
+    let inv = 1.0 / b.trajectories as f64;
+    total.iter_mut().for_each(|x| *x *= inv);
+    (total, count)
+}
+
+/// Weight of step `h`: `γ^h` truncated, 1 with a random horizon.
+fn weights(s: &EstimatorSettings, len: usize) -> impl Iterator<Item = f64> + '_ {
+    let g = match s.horizon_mode {
+        HorizonMode::Truncated => s.gamma,
+        HorizonMode::Random => 1.0,
+    };
+    (0..len).scan(1.0, move |w, _| {
+        let out = *w;
+        *w *= g;
+        Some(out)
+    })
+}
+
+/// `λ̂ = (1/m) Σ_i Σ_h w_h e_{(s_h,a_h)}` in the chosen convention; returns it and the
+/// transitions sampled.
+pub fn occupancy_estimate(
+    sampler: &Sampler<'_>,
+    seed: u64,
+    call: u64,
+    b: Batch,
+    s: &EstimatorSettings,
+    shape: Shape,
+) -> (Vec<f64>, u64) {
+    let na = shape.n_actions;
+    let (mut lam, n) = batch(sampler, seed, call, b, s, shape.len(), |steps, acc| {
+        for (st, w) in steps.iter().zip(weights(s, steps.len())) {
+            acc[st.state as usize * na + st.action as usize] += w;
+        }
+    });
+    lam.iter_mut().for_each(|x| *x *= s.scale);
+    (lam, n)
+}
+
+/// `r̂ = ∇f(max(λ̂, δ))` with `δ = floor × total mass` (SPEC §4).
+pub fn pseudo_cost_estimate(
+    utility: &dyn Utility,
+    shape: Shape,
+    lambda_hat: &[f64],
+    s: &EstimatorSettings,
+    out: &mut [f64],
+) -> Result<(), UtilityError> {
+    let mass = s.scale / (1.0 - s.gamma);
+    let delta = s.floor * mass;
+    let floored: Vec<f64> = lambda_hat.iter().map(|&x| x.max(delta)).collect();
+    utility.pseudo_cost(shape, &floored, out)
+}
+
+/// Discounted reward-to-go `G_j = Σ_{h ≥ j} w_h r̂(s_h, a_h)` along a trajectory, in `out`.
+fn returns_to_go(steps: &[Step], r: &[f64], na: usize, s: &EstimatorSettings, out: &mut Vec<f64>) {
+    out.clear();
+    out.extend(
+        steps
+            .iter()
+            .zip(weights(s, steps.len()))
+            .map(|(st, w)| w * r[st.state as usize * na + st.action as usize]),
+    );
+    for j in (0..out.len().saturating_sub(1)).rev() {
+        out[j] += out[j + 1];
+    }
+}
+
+/// `ĝ_θ = (1/m) Σ_i Σ_j ∇log π(a_j|s_j) Σ_{h≥j} w_h r̂(s_h,a_h)`, scaled to the convention.
+#[allow(clippy::too_many_arguments)]
+pub fn policy_gradient_estimate(
+    sampler: &Sampler<'_>,
+    seed: u64,
+    call: u64,
+    b: Batch,
+    s: &EstimatorSettings,
+    policy: &dyn PolicyParameterization,
+    theta: &[f64],
+    pi: &[f64],
+    r_hat: &[f64],
+) -> (Vec<f64>, u64) {
+    let na = policy.shape().n_actions;
+    let (mut g, n) = batch(
+        sampler,
+        seed,
+        call,
+        b,
+        s,
+        policy.n_params(),
+        |steps, acc| {
+            let mut ret = Vec::with_capacity(steps.len());
+            returns_to_go(steps, r_hat, na, s, &mut ret);
+            for (st, &gj) in steps.iter().zip(&ret) {
+                policy.add_score(theta, pi, st.state as usize, st.action as usize, gj, acc);
+            }
+        },
+    );
+    g.iter_mut().for_each(|x| *x *= s.scale);
+    (g, n)
+}
+
+/// `ĝ_ξ = (1/m) Σ_i Σ_j ∇log p(s_{j+1}|s_j,a_j) Σ_{h≥j+1} w_h r̂(s_h,a_h)`, scaled to the
+/// convention.
+#[allow(clippy::too_many_arguments)]
+pub fn kernel_gradient_estimate(
+    sampler: &Sampler<'_>,
+    seed: u64,
+    call: u64,
+    b: Batch,
+    s: &EstimatorSettings,
+    kernel: &dyn KernelParameterization,
+    xi: &[f64],
+    r_hat: &[f64],
+    na: usize,
+) -> (Vec<f64>, u64) {
+    let (mut g, n) = batch(
+        sampler,
+        seed,
+        call,
+        b,
+        s,
+        kernel.n_params(),
+        |steps, acc| {
+            let mut ret = Vec::with_capacity(steps.len());
+            returns_to_go(steps, r_hat, na, s, &mut ret);
+            for j in 0..steps.len().saturating_sub(1) {
+                kernel.add_score(xi, steps[j].entry as usize, ret[j + 1], acc);
+            }
+        },
+    );
+    g.iter_mut().for_each(|x| *x *= s.scale);
+    (g, n)
+}

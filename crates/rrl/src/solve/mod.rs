@@ -1,1 +1,169 @@
-//! The driver loop and the solvers.
+//! The driver loop and the solvers (SPEC §7).
+//!
+//! Every iterative solver implements [`Solver`]; [`run`] owns iteration counting, the time
+//! limit and the observers (progress bars, logs), so algorithms hold no I/O.
+
+pub mod algorithm1;
+
+use std::time::Instant;
+
+pub use algorithm1::{Algorithm1, Algorithm1Result, Algorithm1Settings};
+
+/// How a solve ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Status {
+    /// Reached its convergence criterion.
+    Converged,
+    /// Ran every iteration it was asked for (no convergence criterion, e.g. Algorithm 1).
+    Finished,
+    MaxIterations,
+    TimeLimit,
+    NumericalError,
+}
+
+/// One record per outer iteration: what observers see.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct IterRecord {
+    /// Phase of a multi-phase method (Algorithm 1: 1 or 2).
+    pub phase: u32,
+    /// Outer iteration within the phase (0 = the starting point of the phase).
+    pub iteration: usize,
+    /// `F(θ, ξ)` at the iterate, exact.
+    pub objective: f64,
+    /// `‖G_θ‖`, exact.
+    pub grad_map_theta: f64,
+    /// `‖G_ξ‖`, exact.
+    pub grad_map_xi: f64,
+    /// Sampled transitions so far.
+    pub samples: u64,
+    /// Seconds since the solve started.
+    pub seconds: f64,
+}
+
+/// Receives every record as the solve runs.
+pub trait Observer {
+    fn observe(&mut self, record: &IterRecord);
+    /// Called once before the first record with the total number of records expected.
+    fn start(&mut self, _total: usize) {}
+    fn finish(&mut self) {}
+}
+
+/// A solver error.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SolveError {
+    #[error(transparent)]
+    Eval(#[from] crate::eval::EvalError),
+    #[error(transparent)]
+    Utility(#[from] crate::utility::UtilityError),
+    #[error("invalid setting {field} = {value}: {reason}")]
+    Setting {
+        field: &'static str,
+        value: String,
+        reason: &'static str,
+    },
+}
+
+/// An iterative solver driven by [`run`].
+pub trait Solver {
+    type Output;
+    /// Prepares the first iterate and returns its record.
+    fn init(&mut self, clock: &Instant) -> Result<IterRecord, SolveError>;
+    /// Runs one outer iteration and returns its record.
+    fn next_iter(&mut self, clock: &Instant) -> Result<IterRecord, SolveError>;
+    /// `Some(status)` when the solver should stop.
+    fn terminate(&self) -> Option<Status>;
+    /// Records the solve will produce at most (for progress bars).
+    fn planned_records(&self) -> usize;
+    /// Builds the output once the loop ends.
+    fn finish(self, status: Status, seconds: f64) -> Self::Output;
+}
+
+/// Limits the driver enforces.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Limits {
+    pub max_seconds: Option<f64>,
+}
+
+/// The one driver loop for every iterative solver.
+pub fn run<S: Solver>(
+    mut solver: S,
+    observers: &mut [&mut dyn Observer],
+    limits: Limits,
+) -> Result<S::Output, SolveError> {
+    let clock = Instant::now();
+    for o in observers.iter_mut() {
+        o.start(solver.planned_records());
+    }
+    let first = solver.init(&clock)?;
+    for o in observers.iter_mut() {
+        o.observe(&first);
+    }
+    let status = loop {
+        if let Some(status) = solver.terminate() {
+            break status;
+        }
+        if limits
+            .max_seconds
+            .is_some_and(|m| clock.elapsed().as_secs_f64() > m)
+        {
+            break Status::TimeLimit;
+        }
+        let rec = solver.next_iter(&clock)?;
+        let bad = !(rec.objective.is_finite()
+            && rec.grad_map_theta.is_finite()
+            && rec.grad_map_xi.is_finite());
+        for o in observers.iter_mut() {
+            o.observe(&rec);
+        }
+        if bad {
+            break Status::NumericalError;
+        }
+    };
+    for o in observers.iter_mut() {
+        o.finish();
+    }
+    Ok(solver.finish(status, clock.elapsed().as_secs_f64()))
+}
+
+/// An observer that keeps every record (for tests and summaries).
+#[derive(Default, Debug)]
+pub struct History(pub Vec<IterRecord>);
+
+impl Observer for History {
+    fn observe(&mut self, record: &IterRecord) {
+        self.0.push(record.clone());
+    }
+}
+
+/// Writes one JSON object per record, one per line.
+pub struct JsonlLog<W: std::io::Write> {
+    out: W,
+    pub error: Option<std::io::Error>,
+}
+
+impl<W: std::io::Write> JsonlLog<W> {
+    pub fn new(out: W) -> Self {
+        JsonlLog { out, error: None }
+    }
+    pub fn into_inner(self) -> W {
+        self.out
+    }
+}
+
+impl<W: std::io::Write> Observer for JsonlLog<W> {
+    fn observe(&mut self, record: &IterRecord) {
+        if self.error.is_some() {
+            return;
+        }
+        let line = serde_json::to_string(record).expect("records serialize");
+        if let Err(e) = writeln!(self.out, "{line}") {
+            self.error = Some(e);
+        }
+    }
+    fn finish(&mut self) {
+        if let Err(e) = self.out.flush() {
+            self.error.get_or_insert(e);
+        }
+    }
+}

@@ -20,7 +20,12 @@ pub struct Constrained {
 }
 
 impl Constrained {
-    pub fn new(objective: Vec<f64>, constraints: Vec<(Vec<f64>, f64)>, mu: f64, form: ConstraintForm) -> Self {
+    pub fn new(
+        objective: Vec<f64>,
+        constraints: Vec<(Vec<f64>, f64)>,
+        mu: f64,
+        form: ConstraintForm,
+    ) -> Self {
         Constrained {
             objective,
             constraints,
@@ -30,7 +35,12 @@ impl Constrained {
     }
     fn slacks(&self, shape: Shape, lambda: &[f64]) -> Result<Vec<f64>, UtilityError> {
         let name = "constrained";
-        check_len(name, "the objective cost", shape.len(), self.objective.len())?;
+        check_len(
+            name,
+            "the objective cost",
+            shape.len(),
+            self.objective.len(),
+        )?;
         check_len(name, "the occupancy", shape.len(), lambda.len())?;
         let mut out = Vec::with_capacity(self.constraints.len());
         for (index, (c, tau)) in self.constraints.iter().enumerate() {
@@ -64,7 +74,12 @@ impl Utility for Constrained {
         };
         Ok(base + extra)
     }
-    fn pseudo_cost(&self, shape: Shape, lambda: &[f64], out: &mut [f64]) -> Result<(), UtilityError> {
+    fn pseudo_cost(
+        &self,
+        shape: Shape,
+        lambda: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), UtilityError> {
         let slacks = self.slacks(shape, lambda)?;
         out.copy_from_slice(&self.objective);
         for ((c, _), s) in self.constraints.iter().zip(&slacks) {

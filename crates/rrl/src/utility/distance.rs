@@ -11,7 +11,12 @@ impl Distance {
         Distance { target }
     }
     fn check(&self, shape: Shape, lambda: &[f64]) -> Result<(), UtilityError> {
-        check_len("distance", "the target occupancy", shape.len(), self.target.len())?;
+        check_len(
+            "distance",
+            "the target occupancy",
+            shape.len(),
+            self.target.len(),
+        )?;
         check_len("distance", "the occupancy", shape.len(), lambda.len())
     }
 }
@@ -22,9 +27,19 @@ impl Utility for Distance {
     }
     fn value(&self, shape: Shape, lambda: &[f64]) -> Result<f64, UtilityError> {
         self.check(shape, lambda)?;
-        Ok(0.5 * lambda.iter().zip(&self.target).map(|(l, t)| (l - t) * (l - t)).sum::<f64>())
+        Ok(0.5
+            * lambda
+                .iter()
+                .zip(&self.target)
+                .map(|(l, t)| (l - t) * (l - t))
+                .sum::<f64>())
     }
-    fn pseudo_cost(&self, shape: Shape, lambda: &[f64], out: &mut [f64]) -> Result<(), UtilityError> {
+    fn pseudo_cost(
+        &self,
+        shape: Shape,
+        lambda: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), UtilityError> {
         self.check(shape, lambda)?;
         for ((o, l), t) in out.iter_mut().zip(lambda).zip(&self.target) {
             *o = l - t;

@@ -26,7 +26,12 @@ impl Utility for StateEntropy {
         check_nonnegative(self.name(), shape, lambda)?;
         Ok(state_occupancy(shape, lambda).into_iter().map(xlogx).sum())
     }
-    fn pseudo_cost(&self, shape: Shape, lambda: &[f64], out: &mut [f64]) -> Result<(), UtilityError> {
+    fn pseudo_cost(
+        &self,
+        shape: Shape,
+        lambda: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), UtilityError> {
         check_nonnegative(self.name(), shape, lambda)?;
         for (s, ls) in state_occupancy(shape, lambda).into_iter().enumerate() {
             if ls <= 0.0 {
@@ -55,7 +60,12 @@ impl Utility for StateActionEntropy {
         check_nonnegative(self.name(), shape, lambda)?;
         Ok(lambda.iter().copied().map(xlogx).sum())
     }
-    fn pseudo_cost(&self, shape: Shape, lambda: &[f64], out: &mut [f64]) -> Result<(), UtilityError> {
+    fn pseudo_cost(
+        &self,
+        shape: Shape,
+        lambda: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), UtilityError> {
         check_nonnegative(self.name(), shape, lambda)?;
         for (i, (&l, o)) in lambda.iter().zip(out.iter_mut()).enumerate() {
             if l <= 0.0 {

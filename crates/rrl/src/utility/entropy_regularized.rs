@@ -13,7 +13,12 @@ impl EntropyRegularized {
         EntropyRegularized { cost, mu }
     }
     fn check(&self, shape: Shape, lambda: &[f64], need_positive: bool) -> Result<(), UtilityError> {
-        check_len("entropy-regularized", "the cost", shape.len(), self.cost.len())?;
+        check_len(
+            "entropy-regularized",
+            "the cost",
+            shape.len(),
+            self.cost.len(),
+        )?;
         check_nonnegative("entropy-regularized", shape, lambda)?;
         if !(self.mu.is_finite() && self.mu >= 0.0) {
             return Err(UtilityError::Invalid {
@@ -23,7 +28,9 @@ impl EntropyRegularized {
         }
         for (i, &l) in lambda.iter().enumerate() {
             let s = i / shape.n_actions;
-            let ls: f64 = lambda[s * shape.n_actions..(s + 1) * shape.n_actions].iter().sum();
+            let ls: f64 = lambda[s * shape.n_actions..(s + 1) * shape.n_actions]
+                .iter()
+                .sum();
             if (need_positive && l <= 0.0 && self.mu > 0.0) || ls <= 0.0 {
                 return Err(UtilityError::Domain {
                     utility: "entropy-regularized",
@@ -56,13 +63,22 @@ impl Utility for EntropyRegularized {
         }
         Ok(f)
     }
-    fn pseudo_cost(&self, shape: Shape, lambda: &[f64], out: &mut [f64]) -> Result<(), UtilityError> {
+    fn pseudo_cost(
+        &self,
+        shape: Shape,
+        lambda: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), UtilityError> {
         self.check(shape, lambda, true)?;
         for (s, row) in lambda.chunks(shape.n_actions).enumerate() {
             let ls: f64 = row.iter().sum();
             for (a, &l) in row.iter().enumerate() {
                 let i = s * shape.n_actions + a;
-                let ent = if self.mu > 0.0 { self.mu * (l / ls).ln() } else { 0.0 };
+                let ent = if self.mu > 0.0 {
+                    self.mu * (l / ls).ln()
+                } else {
+                    0.0
+                };
                 out[i] = self.cost[i] + ent;
             }
         }

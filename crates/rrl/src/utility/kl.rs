@@ -15,7 +15,12 @@ impl KlImitation {
         &self.expert
     }
     fn check(&self, shape: Shape, lambda: &[f64], need_positive: bool) -> Result<(), UtilityError> {
-        check_len("kl-imitation", "the expert occupancy", shape.len(), self.expert.len())?;
+        check_len(
+            "kl-imitation",
+            "the expert occupancy",
+            shape.len(),
+            self.expert.len(),
+        )?;
         check_nonnegative("kl-imitation", shape, lambda)?;
         for (i, (&l, &e)) in lambda.iter().zip(&self.expert).enumerate() {
             let (state, action) = (i / shape.n_actions, Some(i % shape.n_actions));
@@ -54,7 +59,12 @@ impl Utility for KlImitation {
             .map(|(&l, &e)| if l > 0.0 { l * (l / e).ln() } else { 0.0 })
             .sum())
     }
-    fn pseudo_cost(&self, shape: Shape, lambda: &[f64], out: &mut [f64]) -> Result<(), UtilityError> {
+    fn pseudo_cost(
+        &self,
+        shape: Shape,
+        lambda: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), UtilityError> {
         self.check(shape, lambda, true)?;
         for ((o, &l), &e) in out.iter_mut().zip(lambda).zip(&self.expert) {
             *o = 1.0 + (l / e).ln();

@@ -25,7 +25,12 @@ impl Utility for Linear {
         check_len("linear", "the occupancy", shape.len(), lambda.len())?;
         Ok(self.cost.iter().zip(lambda).map(|(c, l)| c * l).sum())
     }
-    fn pseudo_cost(&self, shape: Shape, lambda: &[f64], out: &mut [f64]) -> Result<(), UtilityError> {
+    fn pseudo_cost(
+        &self,
+        shape: Shape,
+        lambda: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), UtilityError> {
         check_len("linear", "the cost", shape.len(), self.cost.len())?;
         check_len("linear", "the occupancy", shape.len(), lambda.len())?;
         out.copy_from_slice(&self.cost);

@@ -29,7 +29,10 @@ pub struct Shape {
 
 impl Shape {
     pub fn new(n_states: usize, n_actions: usize) -> Self {
-        Shape { n_states, n_actions }
+        Shape {
+            n_states,
+            n_actions,
+        }
     }
     pub fn len(&self) -> usize {
         self.n_states * self.n_actions
@@ -64,7 +67,10 @@ pub enum UtilityError {
         got: usize,
     },
     #[error("utility {utility}: {message}")]
-    Invalid { utility: &'static str, message: String },
+    Invalid {
+        utility: &'static str,
+        message: String,
+    },
 }
 
 /// A utility of the occupancy measure (SPEC §4). The agent minimizes it.
@@ -74,7 +80,12 @@ pub trait Utility: Send + Sync {
     /// `f(λ)`.
     fn value(&self, shape: Shape, lambda: &[f64]) -> Result<f64, UtilityError>;
     /// `r = ∇_λ f(λ)`, written into `out` (same layout as `λ`).
-    fn pseudo_cost(&self, shape: Shape, lambda: &[f64], out: &mut [f64]) -> Result<(), UtilityError>;
+    fn pseudo_cost(
+        &self,
+        shape: Shape,
+        lambda: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), UtilityError>;
     /// Whether `f` is convex in `λ`.
     fn is_convex(&self) -> bool;
     /// The cost vector when `f` is linear, `f(λ) = ⟨c, λ⟩` (enables exact robust DP).
@@ -89,7 +100,12 @@ pub trait Utility: Send + Sync {
     }
 }
 
-pub(crate) fn check_len(utility: &'static str, what: &'static str, expected: usize, got: usize) -> Result<(), UtilityError> {
+pub(crate) fn check_len(
+    utility: &'static str,
+    what: &'static str,
+    expected: usize,
+    got: usize,
+) -> Result<(), UtilityError> {
     if expected == got {
         Ok(())
     } else {
@@ -103,7 +119,11 @@ pub(crate) fn check_len(utility: &'static str, what: &'static str, expected: usi
 }
 
 /// Errors for negative or non-finite entries of λ.
-pub(crate) fn check_nonnegative(utility: &'static str, shape: Shape, lambda: &[f64]) -> Result<(), UtilityError> {
+pub(crate) fn check_nonnegative(
+    utility: &'static str,
+    shape: Shape,
+    lambda: &[f64],
+) -> Result<(), UtilityError> {
     check_len(utility, "the occupancy", shape.len(), lambda.len())?;
     for (i, &v) in lambda.iter().enumerate() {
         if !(v.is_finite() && v >= 0.0) {
@@ -121,5 +141,8 @@ pub(crate) fn check_nonnegative(utility: &'static str, shape: Shape, lambda: &[f
 
 /// State occupancy `λ(s) = Σ_a λ(s,a)`.
 pub fn state_occupancy(shape: Shape, lambda: &[f64]) -> Vec<f64> {
-    lambda.chunks(shape.n_actions).map(|c| c.iter().sum()).collect()
+    lambda
+        .chunks(shape.n_actions)
+        .map(|c| c.iter().sum())
+        .collect()
 }

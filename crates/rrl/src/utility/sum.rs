@@ -30,7 +30,12 @@ impl Utility for Sum {
         }
         Ok(f)
     }
-    fn pseudo_cost(&self, shape: Shape, lambda: &[f64], out: &mut [f64]) -> Result<(), UtilityError> {
+    fn pseudo_cost(
+        &self,
+        shape: Shape,
+        lambda: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), UtilityError> {
         out.fill(0.0);
         let mut tmp = vec![0.0; out.len()];
         for (w, u) in &self.terms {

@@ -1,0 +1,493 @@
+//! Algorithm 1: two-phase stochastic projected gradient descent-ascent (SPEC §7).
+
+use std::time::Instant;
+
+use super::{IterRecord, SolveError, Solver, Status};
+use crate::ambiguity::AmbiguitySet;
+use crate::eval::{gradient_mapping_theta, gradient_mapping_xi, norm, Problem, ProblemWorkspace};
+use crate::sample::{self, Batch, EstimatorSettings, HorizonMode, Sampler};
+
+/// Phase-I loop orientation (SPEC §7).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Orientation {
+    /// T ascent steps on ξ, then one descent step on θ (default).
+    #[default]
+    XiInner,
+    /// T descent steps on θ, then one ascent step on ξ.
+    ThetaInner,
+}
+
+/// Centre of the Phase-II proximal term.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ProxCenter {
+    /// `ξ̂ = ξ_K` throughout Phase II (default).
+    #[default]
+    Fixed,
+    /// `ξ̂` = the kernel at the start of each Phase-II outer iteration.
+    Moving,
+}
+
+/// Which iterate the solve returns.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OutputIterate {
+    #[default]
+    Last,
+    /// A uniformly random Phase-II iterate, as in the theory.
+    Random,
+}
+
+/// Gradients from trajectory samples or exact (SPEC §5) in the same loop.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GradientMode {
+    #[default]
+    Sampled,
+    Exact,
+}
+
+/// Batch sizes and horizons of one sample group (SPEC §7, groups (1)-(4)).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Group {
+    /// Trajectories for `λ̂` (`m_λ`) and their horizon (`H_λ`).
+    pub m_lambda: usize,
+    pub h_lambda: usize,
+    /// Trajectories for the gradient (`m_θ` or `m_ξ`) and their horizon.
+    pub m_grad: usize,
+    pub h_grad: usize,
+}
+
+impl Group {
+    pub fn uniform(m: usize, h: usize) -> Self {
+        Group {
+            m_lambda: m,
+            h_lambda: h,
+            m_grad: m,
+            h_grad: h,
+        }
+    }
+}
+
+/// Settings of Algorithm 1; defaults are the paper's Appendix-A values (SPEC §7).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Algorithm1Settings {
+    /// Phase-I outer iterations `K`, inner steps `T`, steps `α` (θ) and `β` (ξ).
+    pub k: usize,
+    pub t: usize,
+    pub alpha: f64,
+    pub beta: f64,
+    /// Phase-II outer iterations `K'`, inner steps `T'`, steps `a` (ξ) and `b` (θ), prox weight.
+    pub k2: usize,
+    pub t2: usize,
+    pub a: f64,
+    pub b: f64,
+    pub l_xixi: f64,
+    /// Groups (1) θ Phase I, (2) ξ Phase I, (3) ξ Phase II, (4) θ Phase II.
+    pub groups: [Group; 4],
+    pub orientation: Orientation,
+    pub prox_center: ProxCenter,
+    pub output: OutputIterate,
+    pub horizon: HorizonMode,
+    pub mode: GradientMode,
+    pub seed: u64,
+    /// Floor on `λ̂` before `∇f`, fraction of the total mass.
+    pub floor: f64,
+}
+
+impl Default for Algorithm1Settings {
+    fn default() -> Self {
+        Algorithm1Settings {
+            k: 200,
+            t: 25,
+            alpha: 0.002,
+            beta: 0.001,
+            k2: 300,
+            t2: 25,
+            a: 0.002,
+            b: 0.002,
+            l_xixi: 20.0,
+            groups: [
+                Group::uniform(15, 100),
+                Group::uniform(15, 100),
+                Group::uniform(10, 100),
+                Group::uniform(10, 100),
+            ],
+            orientation: Orientation::XiInner,
+            prox_center: ProxCenter::Fixed,
+            output: OutputIterate::Last,
+            horizon: HorizonMode::Truncated,
+            mode: GradientMode::Sampled,
+            seed: 0,
+            floor: sample::DEFAULT_FLOOR,
+        }
+    }
+}
+
+impl Algorithm1Settings {
+    /// Checks every setting, naming the one that is wrong.
+    pub fn validate(&self) -> Result<(), SolveError> {
+        let bad = |field: &'static str, value: String, reason: &'static str| {
+            Err(SolveError::Setting {
+                field,
+                value,
+                reason,
+            })
+        };
+        for (field, v) in [
+            ("alpha", self.alpha),
+            ("beta", self.beta),
+            ("a", self.a),
+            ("b", self.b),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(
+                    field,
+                    v.to_string(),
+                    "a step size must be positive and finite",
+                );
+            }
+        }
+        if !(self.l_xixi.is_finite() && self.l_xixi >= 0.0) {
+            return bad(
+                "l_xixi",
+                self.l_xixi.to_string(),
+                "must be non-negative and finite",
+            );
+        }
+        if self.t == 0 || self.t2 == 0 {
+            return bad(
+                "t",
+                format!("{} / {}", self.t, self.t2),
+                "inner steps T and T' must be at least 1",
+            );
+        }
+        for g in &self.groups {
+            if self.mode == GradientMode::Sampled
+                && (g.m_lambda == 0 || g.m_grad == 0 || g.h_lambda == 0 || g.h_grad == 0)
+            {
+                return bad(
+                    "groups",
+                    format!("{g:?}"),
+                    "batch sizes and horizons must be at least 1",
+                );
+            }
+        }
+        if !(self.floor.is_finite() && self.floor >= 0.0) {
+            return bad("floor", self.floor.to_string(), "must be non-negative");
+        }
+        Ok(())
+    }
+}
+
+/// What Algorithm 1 returns.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Algorithm1Result {
+    pub status: Status,
+    pub theta: Vec<f64>,
+    pub xi: Vec<f64>,
+    /// `π(a|s)` of the returned iterate.
+    pub policy: Vec<f64>,
+    /// Exact `F`, `‖G_θ‖`, `‖G_ξ‖` at the returned iterate.
+    pub objective: f64,
+    pub grad_map_theta: f64,
+    pub grad_map_xi: f64,
+    /// Which Phase-II iteration was returned (the last, or the random draw).
+    pub returned_iteration: usize,
+    pub samples: u64,
+    pub seconds: f64,
+}
+
+/// Algorithm 1 as a [`Solver`] for the driver loop.
+pub struct Algorithm1<'a> {
+    problem: &'a Problem,
+    set: &'a dyn AmbiguitySet,
+    s: Algorithm1Settings,
+    est: EstimatorSettings,
+    ws: ProblemWorkspace,
+    theta: Vec<f64>,
+    xi: Vec<f64>,
+    xi_hat: Vec<f64>,
+    phase: u32,
+    k: usize,
+    samples: u64,
+    call: u64,
+    pick: usize,
+    picked: Option<(Vec<f64>, Vec<f64>, usize)>,
+    last: Option<IterRecord>,
+    g_theta: Vec<f64>,
+    g_xi: Vec<f64>,
+}
+
+impl<'a> Algorithm1<'a> {
+    /// Starts from `θ_0 = theta0` and `ξ_0 = xi0` (projected onto Θ and Ξ).
+    pub fn new(
+        problem: &'a Problem,
+        set: &'a dyn AmbiguitySet,
+        settings: Algorithm1Settings,
+        theta0: Vec<f64>,
+        xi0: Vec<f64>,
+    ) -> Result<Self, SolveError> {
+        settings.validate()?;
+        let np = problem.policy.n_params();
+        let nk = problem.kernel.n_params();
+        if theta0.len() != np || xi0.len() != nk {
+            return Err(SolveError::Setting {
+                field: "start",
+                value: format!("θ has {} entries, ξ {}", theta0.len(), xi0.len()),
+                reason: "the start point does not match the parameterizations",
+            });
+        }
+        let est = EstimatorSettings {
+            gamma: problem.gamma,
+            horizon_mode: settings.horizon,
+            scale: problem.settings.occupancy.scale(problem.gamma),
+            floor: settings.floor,
+        };
+        // The random output iterate is drawn up front from its own stream.
+        let pick = {
+            use rand::Rng;
+            let mut rng = sample::stream(settings.seed, u64::MAX, 0);
+            ((rng.next_u64() as u128 * settings.k2.max(1) as u128) >> 64) as usize + 1
+        };
+        let mut theta = theta0;
+        let mut xi = xi0;
+        problem.policy.project(&mut theta);
+        set.project(&mut xi);
+        Ok(Algorithm1 {
+            problem,
+            set,
+            est,
+            ws: problem.workspace(),
+            xi_hat: xi.clone(),
+            theta,
+            xi,
+            phase: if settings.k == 0 { 2 } else { 1 },
+            k: 0,
+            samples: 0,
+            call: 0,
+            pick,
+            picked: None,
+            last: None,
+            g_theta: vec![0.0; np],
+            g_xi: vec![0.0; nk],
+            s: settings,
+        })
+    }
+
+    /// Exact metrics at the current iterate, with the current phase's step sizes.
+    fn record(&mut self, clock: &Instant) -> Result<IterRecord, SolveError> {
+        let f = self.problem.gradients_into(
+            &mut self.ws,
+            &self.theta,
+            &self.xi,
+            &mut self.g_theta,
+            &mut self.g_xi,
+        )?;
+        let (step_theta, step_xi) = if self.phase == 1 {
+            (self.s.alpha, self.s.beta)
+        } else {
+            (self.s.b, self.s.a)
+        };
+        let gt = norm(&gradient_mapping_theta(
+            self.problem.policy.as_ref(),
+            &self.theta,
+            &self.g_theta,
+            step_theta,
+        ));
+        let gx = norm(&gradient_mapping_xi(
+            self.set, &self.xi, &self.g_xi, step_xi,
+        ));
+        let rec = IterRecord {
+            phase: self.phase,
+            iteration: self.k,
+            objective: f,
+            grad_map_theta: gt,
+            grad_map_xi: gx,
+            samples: self.samples,
+            seconds: clock.elapsed().as_secs_f64(),
+        };
+        self.last = Some(rec.clone());
+        Ok(rec)
+    }
+
+    /// A gradient estimate at (θ, ξ): `theta_side` chooses ∇_θ (else ∇_ξ); `group` 0..4.
+    fn gradient(&mut self, theta_side: bool, group: usize) -> Result<Vec<f64>, SolveError> {
+        let p = self.problem;
+        if self.s.mode == GradientMode::Exact {
+            p.gradients_into(
+                &mut self.ws,
+                &self.theta,
+                &self.xi,
+                &mut self.g_theta,
+                &mut self.g_xi,
+            )?;
+            return Ok(if theta_side {
+                self.g_theta.clone()
+            } else {
+                self.g_xi.clone()
+            });
+        }
+        let g = self.s.groups[group];
+        let shape = p.shape();
+        let pi = p.policy_of(&self.theta);
+        let kernel = p.kernel.kernel(&self.xi);
+        let sampler = Sampler::new(kernel.pattern(), kernel.values(), &pi, &p.initial);
+        let seed = self.s.seed;
+        let call = self.call;
+        self.call += 2;
+        let (lam, n1) = sample::occupancy_estimate(
+            &sampler,
+            seed,
+            call,
+            Batch {
+                trajectories: g.m_lambda,
+                horizon: g.h_lambda,
+            },
+            &self.est,
+            shape,
+        );
+        let mut r_hat = vec![0.0; shape.len()];
+        sample::pseudo_cost_estimate(p.utility.as_ref(), shape, &lam, &self.est, &mut r_hat)?;
+        let batch = Batch {
+            trajectories: g.m_grad,
+            horizon: g.h_grad,
+        };
+        let (grad, n2) = if theta_side {
+            sample::policy_gradient_estimate(
+                &sampler,
+                seed,
+                call + 1,
+                batch,
+                &self.est,
+                p.policy.as_ref(),
+                &self.theta,
+                &pi,
+                &r_hat,
+            )
+        } else {
+            sample::kernel_gradient_estimate(
+                &sampler,
+                seed,
+                call + 1,
+                batch,
+                &self.est,
+                p.kernel.as_ref(),
+                &self.xi,
+                &r_hat,
+                shape.n_actions,
+            )
+        };
+        self.samples += n1 + n2;
+        Ok(grad)
+    }
+
+    fn theta_step(&mut self, step: f64, group: usize) -> Result<(), SolveError> {
+        let g = self.gradient(true, group)?;
+        for (t, gi) in self.theta.iter_mut().zip(&g) {
+            *t -= step * gi;
+        }
+        self.problem.policy.project(&mut self.theta);
+        Ok(())
+    }
+
+    fn xi_step(&mut self, step: f64, group: usize, prox: Option<f64>) -> Result<(), SolveError> {
+        let g = self.gradient(false, group)?;
+        for ((x, gi), h) in self.xi.iter_mut().zip(&g).zip(&self.xi_hat) {
+            let pull = prox.map_or(0.0, |l| 2.0 * l * (*x - h));
+            *x += step * (gi - pull);
+        }
+        self.set.project(&mut self.xi);
+        Ok(())
+    }
+}
+
+impl Solver for Algorithm1<'_> {
+    type Output = Algorithm1Result;
+
+    fn init(&mut self, clock: &Instant) -> Result<IterRecord, SolveError> {
+        self.record(clock)
+    }
+
+    fn next_iter(&mut self, clock: &Instant) -> Result<IterRecord, SolveError> {
+        let s = self.s.clone();
+        if self.phase == 1 {
+            match s.orientation {
+                Orientation::XiInner => {
+                    for _ in 0..s.t {
+                        self.xi_step(s.beta, 1, None)?;
+                    }
+                    self.theta_step(s.alpha, 0)?;
+                }
+                Orientation::ThetaInner => {
+                    for _ in 0..s.t {
+                        self.theta_step(s.alpha, 0)?;
+                    }
+                    self.xi_step(s.beta, 1, None)?;
+                }
+            }
+            self.k += 1;
+            let rec = self.record(clock)?;
+            if self.k == s.k {
+                // Phase switch: ξ̂ = ξ_K, θ'_0 = θ_K.
+                self.phase = 2;
+                self.k = 0;
+                self.xi_hat.clone_from(&self.xi);
+            }
+            return Ok(rec);
+        }
+        if s.prox_center == ProxCenter::Moving {
+            self.xi_hat.clone_from(&self.xi);
+        }
+        for _ in 0..s.t2 {
+            self.xi_step(s.a, 2, Some(s.l_xixi))?;
+        }
+        self.theta_step(s.b, 3)?;
+        self.k += 1;
+        if self.k == self.pick {
+            self.picked = Some((self.theta.clone(), self.xi.clone(), self.k));
+        }
+        self.record(clock)
+    }
+
+    fn terminate(&self) -> Option<Status> {
+        let done = (self.phase == 2 && self.k >= self.s.k2)
+            || (self.phase == 1 && self.s.k == 0 && self.s.k2 == 0);
+        done.then_some(Status::Finished)
+    }
+
+    fn planned_records(&self) -> usize {
+        1 + self.s.k + self.s.k2
+    }
+
+    fn finish(mut self, status: Status, seconds: f64) -> Algorithm1Result {
+        let clock = Instant::now();
+        let mut returned_iteration = self.k;
+        if self.s.output == OutputIterate::Random {
+            if let Some((t, x, k)) = self.picked.take() {
+                self.theta = t;
+                self.xi = x;
+                returned_iteration = k;
+            }
+        }
+        let rec = match self.record(&clock) {
+            Ok(r) => r,
+            Err(_) => self.last.clone().expect("init recorded"),
+        };
+        Algorithm1Result {
+            status,
+            policy: self.problem.policy_of(&self.theta),
+            theta: self.theta,
+            xi: self.xi,
+            objective: rec.objective,
+            grad_map_theta: rec.grad_map_theta,
+            grad_map_xi: rec.grad_map_xi,
+            returned_iteration,
+            samples: self.samples,
+            seconds,
+        }
+    }
+}
