@@ -1,1 +1,173 @@
-fn main() {}
+//! The `rrl` command line: parses, calls the library, prints, plots and shows progress.
+
+mod output;
+mod plot;
+mod progress;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+use rrl::preset::PaperAppendixA;
+use rrl::solve::algorithm1::{Algorithm1, GradientMode};
+use rrl::solve::{run, History, JsonlLog, Limits, Observer, Status};
+
+#[derive(Parser)]
+#[command(name = "rrl", version, about = "Robust reinforcement learning with general utility")]
+struct Cli {
+    /// Print nothing but errors; no progress bar.
+    #[arg(long, global = true)]
+    quiet: bool,
+    /// Worker threads (default: all cores). Results do not depend on it.
+    #[arg(long, global = true)]
+    threads: Option<usize>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the paper's Appendix-A experiment (Algorithm 1 on the built-in preset) and write
+    /// log.jsonl, summary.json and figure.png/.svg.
+    Reproduce {
+        /// A scaled-down run (a tenth of the outer iterations), for CI.
+        #[arg(long)]
+        quick: bool,
+        /// Exact gradients (SPEC §5) in place of trajectory samples, same loop.
+        #[arg(long)]
+        exact: bool,
+        /// Master seed of the trajectory streams.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Trajectories per batch in every sample group (default: the paper's 15/15/10/10).
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Output folder.
+        #[arg(long, default_value = "results/paper-appendix-a")]
+        out: PathBuf,
+    },
+    /// Plot a JSONL solver log: gradient-mapping norms against samples (PNG or SVG).
+    Plot {
+        /// The log.jsonl written by a solve.
+        log: PathBuf,
+        /// Output figure, .png or .svg.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Figure title.
+        #[arg(long, default_value = "rrl")]
+        title: String,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match real_main(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn real_main(cli: Cli) -> Result<ExitCode> {
+    let mut pool = rayon::ThreadPoolBuilder::new();
+    if let Some(n) = cli.threads {
+        anyhow::ensure!(n >= 1, "--threads must be at least 1, got {n}");
+        pool = pool.num_threads(n);
+    }
+    let pool = pool.build().context("starting the thread pool")?;
+    let quiet = cli.quiet;
+    match cli.command {
+        Command::Reproduce { quick, exact, seed, batch, out } => pool.install(|| reproduce(quick, exact, seed, batch, &out, quiet)),
+        Command::Plot { log, output, title } => {
+            let records = plot::read_log(&log)?;
+            output::write_figure(&output, |p| plot::plot_records(&records, &title, p))?;
+            if !quiet {
+                println!("wrote {}", output.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
+
+fn reproduce(quick: bool, exact: bool, seed: u64, batch: Option<usize>, out: &std::path::Path, quiet: bool) -> Result<ExitCode> {
+    let mut preset = PaperAppendixA::new();
+    if quick {
+        preset = preset.quick();
+    }
+    if exact {
+        preset = preset.exact();
+    }
+    if let Some(m) = batch {
+        anyhow::ensure!(m >= 1, "--batch must be at least 1, got {m}");
+        preset = preset.with_batch(m);
+    }
+    preset.settings.seed = seed;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+
+    let log_path = out.join("log.jsonl");
+    let log_tmp = output::Staged::new(&log_path)?;
+    let mut log = JsonlLog::new(std::io::BufWriter::new(log_tmp.create()?));
+    let mut history = History::default();
+    let mut bar = progress::Bar::new(quiet);
+    let alg = Algorithm1::new(&preset.problem, &preset.set, preset.settings.clone(), preset.theta0.clone(), preset.xi0.clone())?;
+    let result = {
+        let mut observers: Vec<&mut dyn Observer> = vec![&mut log, &mut history, &mut bar];
+        run(alg, &mut observers, Limits::default())?
+    };
+    if let Some(e) = log.error.take() {
+        return Err(e).context(format!("writing {}", log_path.display()));
+    }
+    drop(log);
+    log_tmp.commit()?;
+
+    let mode = if preset.settings.mode == GradientMode::Exact { "exact" } else { "sampled" };
+    let first = &history.0[0];
+    let summary = serde_json::json!({
+        "experiment": "paper-appendix-a",
+        "mode": mode,
+        "quick": quick,
+        "version": rrl::VERSION,
+        "seed": seed,
+        "status": result.status,
+        "settings": preset.settings,
+        "model": { "states": preset.mdp.n_states(), "actions": preset.mdp.n_actions(), "gamma": preset.mdp.gamma(),
+                   "ambiguity": "s-rect-l2", "radius": rrl::preset::PAPER_RADIUS, "utility": "state-entropy" },
+        "final": {
+            "objective": result.objective,
+            "grad_map_theta": result.grad_map_theta,
+            "grad_map_xi": result.grad_map_xi,
+            "grad_map_total": result.grad_map_theta.hypot(result.grad_map_xi),
+            "returned_iteration": result.returned_iteration,
+        },
+        "initial": {
+            "objective": first.objective,
+            "grad_map_total": first.grad_map_theta.hypot(first.grad_map_xi),
+        },
+        "samples": result.samples,
+        "seconds": result.seconds,
+        "policy": result.policy.chunks(preset.mdp.n_actions()).collect::<Vec<_>>(),
+    });
+    output::write_text(&out.join("summary.json"), &(serde_json::to_string_pretty(&summary)? + "\n"))?;
+    let title = format!("Algorithm 1 on the paper's Appendix-A preset ({mode}{})", if quick { ", quick" } else { "" });
+    for ext in ["png", "svg"] {
+        let p = out.join(format!("figure.{ext}"));
+        output::write_figure(&p, |tmp| plot::plot_records(&history.0, &title, tmp))?;
+    }
+    if !quiet {
+        let t0 = first.grad_map_theta.hypot(first.grad_map_xi);
+        let t1 = result.grad_map_theta.hypot(result.grad_map_xi);
+        println!("paper-appendix-a ({mode}{}): {} outer iterations, {} sampled transitions, {:.3} s", if quick { ", quick" } else { "" }, history.0.len() - 1, result.samples, result.seconds);
+        println!("  F = {:.6} (start {:.6})", result.objective, first.objective);
+        println!("  exact gradient-mapping norm: {t0:.4e} -> {t1:.4e} (x{:.2})", t0 / t1);
+        println!("  ‖G_θ‖ = {:.4e}, ‖G_ξ‖ = {:.4e}", result.grad_map_theta, result.grad_map_xi);
+        println!("  wrote {}/{{log.jsonl, summary.json, figure.png, figure.svg}}", out.display());
+    }
+    Ok(match result.status {
+        Status::Converged | Status::Finished => ExitCode::SUCCESS,
+        _ => ExitCode::from(1),
+    })
+}

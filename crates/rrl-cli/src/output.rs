@@ -1,0 +1,51 @@
+//! Output files are written next to their destination and renamed into place, so that a
+//! failed run leaves no half-written file behind.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+
+/// A file being written at a temporary path beside its destination.
+pub struct Staged {
+    dest: PathBuf,
+    tmp: PathBuf,
+}
+
+impl Staged {
+    /// The temporary name keeps the extension (plotters picks the format from it).
+    pub fn new(dest: &Path) -> Result<Self> {
+        let name = dest.file_name().with_context(|| format!("{}: not a file name", dest.display()))?;
+        let tmp = dest.with_file_name(format!(".{}.partial-{}.{}", name.to_string_lossy(), std::process::id(), dest.extension().and_then(|e| e.to_str()).unwrap_or("tmp")));
+        Ok(Staged { dest: dest.to_path_buf(), tmp })
+    }
+    pub fn path(&self) -> &Path {
+        &self.tmp
+    }
+    pub fn create(&self) -> Result<File> {
+        File::create(&self.tmp).with_context(|| format!("creating {}", self.tmp.display()))
+    }
+    pub fn commit(self) -> Result<()> {
+        std::fs::rename(&self.tmp, &self.dest).with_context(|| format!("renaming into {}", self.dest.display()))?;
+        std::mem::forget(self);
+        Ok(())
+    }
+}
+
+impl Drop for Staged {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.tmp);
+    }
+}
+
+pub fn write_text(dest: &Path, text: &str) -> Result<()> {
+    let s = Staged::new(dest)?;
+    std::fs::write(s.path(), text).with_context(|| format!("writing {}", dest.display()))?;
+    s.commit()
+}
+
+pub fn write_figure(dest: &Path, draw: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let s = Staged::new(dest)?;
+    draw(s.path()).with_context(|| format!("drawing {}", dest.display()))?;
+    s.commit()
+}

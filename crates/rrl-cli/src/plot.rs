@@ -1,0 +1,115 @@
+//! Figures of solver logs: exact gradient-mapping norms against samples, log scale.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use plotters::prelude::*;
+use rrl::solve::IterRecord;
+
+static FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
+
+fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    });
+}
+
+/// Draws `records` to `path` (`.png` or `.svg`): ‖G_θ‖, ‖G_ξ‖ and their total against sampled
+/// transitions (or iterations when nothing was sampled), with the phase switch marked.
+pub fn plot_records(records: &[IterRecord], title: &str, path: &Path) -> Result<()> {
+    register_font();
+    if records.is_empty() {
+        bail!("nothing to plot: the log has no records");
+    }
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    match ext.as_str() {
+        "png" => {
+            let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
+            draw(root, records, title)
+        }
+        "svg" => {
+            let root = SVGBackend::new(path, (960, 600)).into_drawing_area();
+            draw(root, records, title)
+        }
+        other => bail!("{}: unknown figure format {other:?}; use .png or .svg", path.display()),
+    }
+}
+
+fn draw<DB: DrawingBackend>(root: DrawingArea<DB, plotters::coord::Shift>, records: &[IterRecord], title: &str) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let by_samples = records.iter().any(|r| r.samples > 0);
+    // x: cumulative samples, or the global iteration count in exact mode.
+    let xs: Vec<f64> = records
+        .iter()
+        .enumerate()
+        .map(|(i, r)| if by_samples { r.samples as f64 } else { i as f64 })
+        .collect();
+    let total: Vec<f64> = records.iter().map(|r| r.grad_map_theta.hypot(r.grad_map_xi)).collect();
+    let series: [(&str, Vec<f64>, RGBColor); 3] = [
+        ("total √(‖G_θ‖² + ‖G_ξ‖²)", total, BLACK),
+        ("‖G_θ‖", records.iter().map(|r| r.grad_map_theta).collect(), RGBColor(31, 119, 180)),
+        ("‖G_ξ‖", records.iter().map(|r| r.grad_map_xi).collect(), RGBColor(214, 39, 40)),
+    ];
+    let positive = series.iter().flat_map(|s| s.1.iter().copied()).filter(|v| *v > 0.0 && v.is_finite());
+    let (lo, hi) = positive.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    if !lo.is_finite() {
+        bail!("nothing to plot: every gradient-mapping norm is zero or not finite");
+    }
+    let xmax = xs.last().copied().unwrap_or(1.0).max(1.0);
+    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(72)
+        .build_cartesian_2d(0.0..xmax, (lo / 1.5..hi * 1.5).log_scale())
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    chart
+        .configure_mesh()
+        .x_desc(if by_samples { "sampled transitions" } else { "outer iteration" })
+        .y_desc("exact gradient-mapping norm")
+        .label_style(("sans-serif", 15))
+        .x_label_formatter(&|x| if by_samples { format!("{:.0}M", x / 1e6) } else { format!("{x:.0}") })
+        .draw()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    for (name, ys, color) in &series {
+        let pts: Vec<(f64, f64)> = xs.iter().zip(ys).filter(|(_, y)| **y > 0.0).map(|(x, y)| (*x, *y)).collect();
+        let c = *color;
+        chart
+            .draw_series(LineSeries::new(pts, c.stroke_width(2)))
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?
+            .label(*name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+    }
+    if let Some(i) = records.iter().position(|r| r.phase == 2) {
+        let x = xs[i.saturating_sub(1)];
+        let style = RGBColor(255, 127, 14).stroke_width(3);
+        chart
+            .draw_series(std::iter::once(PathElement::new(vec![(x, lo / 1.5), (x, hi * 1.5)], style)))
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?
+            .label("Phase I → Phase II")
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 15))
+        .draw()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    root.present().map_err(|e| anyhow::anyhow!("{e:?}")).context("writing the figure")?;
+    Ok(())
+}
+
+/// Reads a JSONL log of records.
+pub fn read_log(path: &Path) -> Result<Vec<IterRecord>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{}: line {}: not a solver record", path.display(), i + 1)))
+        .collect()
+}
