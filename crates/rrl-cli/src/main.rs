@@ -15,7 +15,11 @@ use rrl::solve::algorithm1::{Algorithm1, GradientMode};
 use rrl::solve::{run, History, JsonlLog, Limits, Observer, Status};
 
 #[derive(Parser)]
-#[command(name = "rrl", version, about = "Robust reinforcement learning with general utility")]
+#[command(
+    name = "rrl",
+    version,
+    about = "Robust reinforcement learning with general utility"
+)]
 struct Cli {
     /// Print nothing but errors; no progress bar.
     #[arg(long, global = true)]
@@ -81,7 +85,13 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
     let pool = pool.build().context("starting the thread pool")?;
     let quiet = cli.quiet;
     match cli.command {
-        Command::Reproduce { quick, exact, seed, batch, out } => pool.install(|| reproduce(quick, exact, seed, batch, &out, quiet)),
+        Command::Reproduce {
+            quick,
+            exact,
+            seed,
+            batch,
+            out,
+        } => pool.install(|| reproduce(quick, exact, seed, batch, &out, quiet)),
         Command::Plot { log, output, title } => {
             let records = plot::read_log(&log)?;
             output::write_figure(&output, |p| plot::plot_records(&records, &title, p))?;
@@ -93,7 +103,14 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
     }
 }
 
-fn reproduce(quick: bool, exact: bool, seed: u64, batch: Option<usize>, out: &std::path::Path, quiet: bool) -> Result<ExitCode> {
+fn reproduce(
+    quick: bool,
+    exact: bool,
+    seed: u64,
+    batch: Option<usize>,
+    out: &std::path::Path,
+    quiet: bool,
+) -> Result<ExitCode> {
     let mut preset = PaperAppendixA::new();
     if quick {
         preset = preset.quick();
@@ -113,7 +130,13 @@ fn reproduce(quick: bool, exact: bool, seed: u64, batch: Option<usize>, out: &st
     let mut log = JsonlLog::new(std::io::BufWriter::new(log_tmp.create()?));
     let mut history = History::default();
     let mut bar = progress::Bar::new(quiet);
-    let alg = Algorithm1::new(&preset.problem, &preset.set, preset.settings.clone(), preset.theta0.clone(), preset.xi0.clone())?;
+    let alg = Algorithm1::new(
+        &preset.problem,
+        &preset.set,
+        preset.settings.clone(),
+        preset.theta0.clone(),
+        preset.xi0.clone(),
+    )?;
     let result = {
         let mut observers: Vec<&mut dyn Observer> = vec![&mut log, &mut history, &mut bar];
         run(alg, &mut observers, Limits::default())?
@@ -124,7 +147,11 @@ fn reproduce(quick: bool, exact: bool, seed: u64, batch: Option<usize>, out: &st
     drop(log);
     log_tmp.commit()?;
 
-    let mode = if preset.settings.mode == GradientMode::Exact { "exact" } else { "sampled" };
+    let mode = if preset.settings.mode == GradientMode::Exact {
+        "exact"
+    } else {
+        "sampled"
+    };
     let first = &history.0[0];
     let summary = serde_json::json!({
         "experiment": "paper-appendix-a",
@@ -151,8 +178,14 @@ fn reproduce(quick: bool, exact: bool, seed: u64, batch: Option<usize>, out: &st
         "seconds": result.seconds,
         "policy": result.policy.chunks(preset.mdp.n_actions()).collect::<Vec<_>>(),
     });
-    output::write_text(&out.join("summary.json"), &(serde_json::to_string_pretty(&summary)? + "\n"))?;
-    let title = format!("Algorithm 1 on the paper's Appendix-A preset ({mode}{})", if quick { ", quick" } else { "" });
+    output::write_text(
+        &out.join("summary.json"),
+        &(serde_json::to_string_pretty(&summary)? + "\n"),
+    )?;
+    let title = format!(
+        "Algorithm 1 on the paper's Appendix-A preset ({mode}{})",
+        if quick { ", quick" } else { "" }
+    );
     for ext in ["png", "svg"] {
         let p = out.join(format!("figure.{ext}"));
         output::write_figure(&p, |tmp| plot::plot_records(&history.0, &title, tmp))?;
@@ -160,11 +193,29 @@ fn reproduce(quick: bool, exact: bool, seed: u64, batch: Option<usize>, out: &st
     if !quiet {
         let t0 = first.grad_map_theta.hypot(first.grad_map_xi);
         let t1 = result.grad_map_theta.hypot(result.grad_map_xi);
-        println!("paper-appendix-a ({mode}{}): {} outer iterations, {} sampled transitions, {:.3} s", if quick { ", quick" } else { "" }, history.0.len() - 1, result.samples, result.seconds);
-        println!("  F = {:.6} (start {:.6})", result.objective, first.objective);
-        println!("  exact gradient-mapping norm: {t0:.4e} -> {t1:.4e} (x{:.2})", t0 / t1);
-        println!("  ‖G_θ‖ = {:.4e}, ‖G_ξ‖ = {:.4e}", result.grad_map_theta, result.grad_map_xi);
-        println!("  wrote {}/{{log.jsonl, summary.json, figure.png, figure.svg}}", out.display());
+        println!(
+            "paper-appendix-a ({mode}{}): {} outer iterations, {} sampled transitions, {:.3} s",
+            if quick { ", quick" } else { "" },
+            history.0.len() - 1,
+            result.samples,
+            result.seconds
+        );
+        println!(
+            "  F = {:.6} (start {:.6})",
+            result.objective, first.objective
+        );
+        println!(
+            "  exact gradient-mapping norm: {t0:.4e} -> {t1:.4e} (x{:.2})",
+            t0 / t1
+        );
+        println!(
+            "  ‖G_θ‖ = {:.4e}, ‖G_ξ‖ = {:.4e}",
+            result.grad_map_theta, result.grad_map_xi
+        );
+        println!(
+            "  wrote {}/{{log.jsonl, summary.json, figure.png, figure.svg}}",
+            out.display()
+        );
     }
     Ok(match result.status {
         Status::Converged | Status::Finished => ExitCode::SUCCESS,

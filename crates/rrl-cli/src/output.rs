@@ -15,9 +15,19 @@ pub struct Staged {
 impl Staged {
     /// The temporary name keeps the extension (plotters picks the format from it).
     pub fn new(dest: &Path) -> Result<Self> {
-        let name = dest.file_name().with_context(|| format!("{}: not a file name", dest.display()))?;
-        let tmp = dest.with_file_name(format!(".{}.partial-{}.{}", name.to_string_lossy(), std::process::id(), dest.extension().and_then(|e| e.to_str()).unwrap_or("tmp")));
-        Ok(Staged { dest: dest.to_path_buf(), tmp })
+        let name = dest
+            .file_name()
+            .with_context(|| format!("{}: not a file name", dest.display()))?;
+        let tmp = dest.with_file_name(format!(
+            ".{}.partial-{}.{}",
+            name.to_string_lossy(),
+            std::process::id(),
+            dest.extension().and_then(|e| e.to_str()).unwrap_or("tmp")
+        ));
+        Ok(Staged {
+            dest: dest.to_path_buf(),
+            tmp,
+        })
     }
     pub fn path(&self) -> &Path {
         &self.tmp
@@ -26,7 +36,8 @@ impl Staged {
         File::create(&self.tmp).with_context(|| format!("creating {}", self.tmp.display()))
     }
     pub fn commit(self) -> Result<()> {
-        std::fs::rename(&self.tmp, &self.dest).with_context(|| format!("renaming into {}", self.dest.display()))?;
+        std::fs::rename(&self.tmp, &self.dest)
+            .with_context(|| format!("renaming into {}", self.dest.display()))?;
         std::mem::forget(self);
         Ok(())
     }

@@ -22,7 +22,11 @@ pub fn plot_records(records: &[IterRecord], title: &str, path: &Path) -> Result<
     if records.is_empty() {
         bail!("nothing to plot: the log has no records");
     }
-    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
     match ext.as_str() {
         "png" => {
             let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
@@ -32,11 +36,18 @@ pub fn plot_records(records: &[IterRecord], title: &str, path: &Path) -> Result<
             let root = SVGBackend::new(path, (960, 600)).into_drawing_area();
             draw(root, records, title)
         }
-        other => bail!("{}: unknown figure format {other:?}; use .png or .svg", path.display()),
+        other => bail!(
+            "{}: unknown figure format {other:?}; use .png or .svg",
+            path.display()
+        ),
     }
 }
 
-fn draw<DB: DrawingBackend>(root: DrawingArea<DB, plotters::coord::Shift>, records: &[IterRecord], title: &str) -> Result<()>
+fn draw<DB: DrawingBackend>(
+    root: DrawingArea<DB, plotters::coord::Shift>,
+    records: &[IterRecord],
+    title: &str,
+) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
@@ -45,16 +56,38 @@ where
     let xs: Vec<f64> = records
         .iter()
         .enumerate()
-        .map(|(i, r)| if by_samples { r.samples as f64 } else { i as f64 })
+        .map(|(i, r)| {
+            if by_samples {
+                r.samples as f64
+            } else {
+                i as f64
+            }
+        })
         .collect();
-    let total: Vec<f64> = records.iter().map(|r| r.grad_map_theta.hypot(r.grad_map_xi)).collect();
+    let total: Vec<f64> = records
+        .iter()
+        .map(|r| r.grad_map_theta.hypot(r.grad_map_xi))
+        .collect();
     let series: [(&str, Vec<f64>, RGBColor); 3] = [
         ("total √(‖G_θ‖² + ‖G_ξ‖²)", total, BLACK),
-        ("‖G_θ‖", records.iter().map(|r| r.grad_map_theta).collect(), RGBColor(31, 119, 180)),
-        ("‖G_ξ‖", records.iter().map(|r| r.grad_map_xi).collect(), RGBColor(214, 39, 40)),
+        (
+            "‖G_θ‖",
+            records.iter().map(|r| r.grad_map_theta).collect(),
+            RGBColor(31, 119, 180),
+        ),
+        (
+            "‖G_ξ‖",
+            records.iter().map(|r| r.grad_map_xi).collect(),
+            RGBColor(214, 39, 40),
+        ),
     ];
-    let positive = series.iter().flat_map(|s| s.1.iter().copied()).filter(|v| *v > 0.0 && v.is_finite());
-    let (lo, hi) = positive.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    let positive = series
+        .iter()
+        .flat_map(|s| s.1.iter().copied())
+        .filter(|v| *v > 0.0 && v.is_finite());
+    let (lo, hi) = positive.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| {
+        (lo.min(v), hi.max(v))
+    });
     if !lo.is_finite() {
         bail!("nothing to plot: every gradient-mapping norm is zero or not finite");
     }
@@ -69,14 +102,29 @@ where
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     chart
         .configure_mesh()
-        .x_desc(if by_samples { "sampled transitions" } else { "outer iteration" })
+        .x_desc(if by_samples {
+            "sampled transitions"
+        } else {
+            "outer iteration"
+        })
         .y_desc("exact gradient-mapping norm")
         .label_style(("sans-serif", 15))
-        .x_label_formatter(&|x| if by_samples { format!("{:.0}M", x / 1e6) } else { format!("{x:.0}") })
+        .x_label_formatter(&|x| {
+            if by_samples {
+                format!("{:.0}M", x / 1e6)
+            } else {
+                format!("{x:.0}")
+            }
+        })
         .draw()
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     for (name, ys, color) in &series {
-        let pts: Vec<(f64, f64)> = xs.iter().zip(ys).filter(|(_, y)| **y > 0.0).map(|(x, y)| (*x, *y)).collect();
+        let pts: Vec<(f64, f64)> = xs
+            .iter()
+            .zip(ys)
+            .filter(|(_, y)| **y > 0.0)
+            .map(|(x, y)| (*x, *y))
+            .collect();
         let c = *color;
         chart
             .draw_series(LineSeries::new(pts, c.stroke_width(2)))
@@ -88,7 +136,10 @@ where
         let x = xs[i.saturating_sub(1)];
         let style = RGBColor(255, 127, 14).stroke_width(3);
         chart
-            .draw_series(std::iter::once(PathElement::new(vec![(x, lo / 1.5), (x, hi * 1.5)], style)))
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(x, lo / 1.5), (x, hi * 1.5)],
+                style,
+            )))
             .map_err(|e| anyhow::anyhow!("{e:?}"))?
             .label("Phase I → Phase II")
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
@@ -100,16 +151,22 @@ where
         .label_font(("sans-serif", 15))
         .draw()
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    root.present().map_err(|e| anyhow::anyhow!("{e:?}")).context("writing the figure")?;
+    root.present()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))
+        .context("writing the figure")?;
     Ok(())
 }
 
 /// Reads a JSONL log of records.
 pub fn read_log(path: &Path) -> Result<Vec<IterRecord>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{}: line {}: not a solver record", path.display(), i + 1)))
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .with_context(|| format!("{}: line {}: not a solver record", path.display(), i + 1))
+        })
         .collect()
 }

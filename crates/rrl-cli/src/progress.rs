@@ -32,7 +32,12 @@ impl Observer for Bar {
     fn observe(&mut self, r: &IterRecord) {
         if let Some(b) = &self.bar {
             b.inc(1);
-            b.set_message(format!("phase {} F={:.5} |G|={:.3e}", r.phase, r.objective, r.grad_map_theta.hypot(r.grad_map_xi)));
+            b.set_message(format!(
+                "phase {} F={:.5} |G|={:.3e}",
+                r.phase,
+                r.objective,
+                r.grad_map_theta.hypot(r.grad_map_xi)
+            ));
         }
     }
     fn finish(&mut self) {

@@ -8,6 +8,9 @@
 //! [`eval`] (exact occupancy and Theorem-1 gradients); [`sample`] (trajectory estimators);
 //! [`solve`] (the driver loop and the algorithms); [`io`] (model files).
 
+// Numeric kernels index several arrays in step; explicit ranges read clearer there.
+#![allow(clippy::needless_range_loop)]
+
 pub mod ambiguity;
 pub mod eval;
 pub mod io;

@@ -26,7 +26,7 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
         }
         let fields: Vec<&str> = l.split(',').map(str::trim).collect();
         if i == 0 && fields.iter().any(|f| f.starts_with("id")) {
-            if fields.iter().any(|f| *f == "idoutcome") {
+            if fields.contains(&"idoutcome") {
                 return Err(CraamError::Parse {
                     line,
                     message:

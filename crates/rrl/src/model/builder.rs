@@ -174,7 +174,8 @@ impl MdpBuilder {
                     cols.push(next as u32);
                     values.push(p);
                 }
-                if !((sum - 1.0).abs() <= self.row_tolerance) {
+                let within = (sum - 1.0).abs() <= self.row_tolerance; // false for NaN
+                if !within {
                     return Err(ModelError::RowSum {
                         state: s,
                         action: a,

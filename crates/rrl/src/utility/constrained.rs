@@ -46,7 +46,7 @@ impl Constrained {
         for (index, (c, tau)) in self.constraints.iter().enumerate() {
             check_len(name, "a constraint cost", shape.len(), c.len())?;
             let slack = tau - c.iter().zip(lambda).map(|(a, b)| a * b).sum::<f64>();
-            if self.form == ConstraintForm::LogBarrier && !(slack > 0.0) {
+            if self.form == ConstraintForm::LogBarrier && (slack <= 0.0 || slack.is_nan()) {
                 return Err(UtilityError::Infeasible {
                     utility: name,
                     index,

@@ -1,0 +1,184 @@
+//! Algorithm 1 (SPEC §7): the exact mode's decrease on the preset, bit-identical runs on 1 and 2
+//! threads, and sampled runs that track the exact one when batches are large.
+
+mod common;
+
+use std::sync::Arc;
+
+use rrl::ambiguity::{AmbiguitySet, L2Ball, Radius, Support};
+use rrl::eval::{EvalSettings, Problem};
+use rrl::kernel::DirectKernel;
+use rrl::policy::{Direct, PolicyParameterization};
+use rrl::preset::PaperAppendixA;
+use rrl::solve::algorithm1::{
+    Algorithm1, Algorithm1Result, Algorithm1Settings, GradientMode, Group,
+};
+use rrl::solve::{run, History, IterRecord, Limits};
+use rrl::utility::{Linear, Shape, StateEntropy, Sum, Utility};
+
+fn solve(
+    problem: &Problem,
+    set: &dyn AmbiguitySet,
+    s: Algorithm1Settings,
+    theta0: Vec<f64>,
+    xi0: Vec<f64>,
+) -> (Algorithm1Result, Vec<IterRecord>) {
+    let alg = Algorithm1::new(problem, set, s, theta0, xi0).unwrap();
+    let mut h = History::default();
+    let r = run(alg, &mut [&mut h], Limits::default()).unwrap();
+    (r, h.0)
+}
+
+fn total(r: &IterRecord) -> f64 {
+    r.grad_map_theta.hypot(r.grad_map_xi)
+}
+
+#[test]
+fn exact_mode_on_the_preset_lowers_the_gradient_mapping_fivefold() {
+    let p = PaperAppendixA::new().exact();
+    let (res, h) = solve(
+        &p.problem,
+        &p.set,
+        p.settings.clone(),
+        p.theta0.clone(),
+        p.xi0.clone(),
+    );
+    assert_eq!(h.len(), 1 + 200 + 300);
+    let (first, last) = (total(&h[0]), total(h.last().unwrap()));
+    assert!(first / last >= 5.0, "first {first:e}, last {last:e}");
+    assert_eq!(res.samples, 0);
+    // The worst kernel stays in the set, the policy in the simplex.
+    assert!(p.set.contains(&res.xi, 1e-9));
+    for row in res.policy.chunks(5) {
+        assert!((row.iter().sum::<f64>() - 1.0).abs() < 1e-12 && row.iter().all(|&x| x >= 0.0));
+    }
+}
+
+#[test]
+fn same_seed_is_bit_identical_on_one_and_two_threads() {
+    // Batches large enough to take the parallel path.
+    let p = PaperAppendixA::new().quick().with_batch(600);
+    let mut s = p.settings.clone();
+    s.k = 4;
+    s.k2 = 4;
+    s.seed = 42;
+    let go = |threads: usize, s: &Algorithm1Settings| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            solve(
+                &p.problem,
+                &p.set,
+                s.clone(),
+                p.theta0.clone(),
+                p.xi0.clone(),
+            )
+        })
+    };
+    let (r1, h1) = go(1, &s);
+    let (r2, h2) = go(2, &s);
+    assert_eq!(r1.samples, 8 * 26 * 2 * 600 * 100);
+    assert_eq!(r1.theta, r2.theta);
+    assert_eq!(r1.xi, r2.xi);
+    for (a, b) in h1.iter().zip(&h2) {
+        assert_eq!(
+            (a.phase, a.iteration, a.samples),
+            (b.phase, b.iteration, b.samples)
+        );
+        assert_eq!(a.objective.to_bits(), b.objective.to_bits());
+        assert_eq!(a.grad_map_theta.to_bits(), b.grad_map_theta.to_bits());
+        assert_eq!(a.grad_map_xi.to_bits(), b.grad_map_xi.to_bits());
+    }
+    // Another seed gives another run.
+    s.seed = 43;
+    let (r3, _) = go(2, &s);
+    assert_ne!(r3.xi, r1.xi);
+}
+
+/// A small problem where the kernel gradient's signal is strong: 4 states, 2 actions,
+/// state entropy plus a spread of costs, `s-rect-l2` radius 0.1.
+fn small_problem() -> (Problem, L2Ball, Vec<f64>, Vec<f64>) {
+    let mdp = common::random_mdp(3, 4, 2, 0.8);
+    let shape = Shape::new(4, 2);
+    let set = L2Ball::s_rect(mdp.kernel(), &Radius::Scalar(0.1), Support::Nominal, 0.0).unwrap();
+    let cost: Vec<f64> = (0..8).map(|i| (i % 4) as f64 * 1.5).collect();
+    let u: Arc<dyn Utility> = Arc::new(
+        Sum::new(vec![
+            (1.0, Box::new(StateEntropy) as Box<dyn Utility>),
+            (1.0, Box::new(Linear::new(cost))),
+        ])
+        .unwrap(),
+    );
+    let pol = Arc::new(Direct::new(shape, 0.0));
+    let theta0 = pol.uniform();
+    let prob = Problem::new(
+        &mdp,
+        u,
+        pol,
+        Arc::new(DirectKernel::new(set.pattern().clone())),
+        EvalSettings::default(),
+    );
+    let xi0 = set.nominal().values().to_vec();
+    (prob, set, theta0, xi0)
+}
+
+#[test]
+fn large_batches_track_the_exact_run() {
+    let (prob, set, theta0, xi0) = small_problem();
+    let base = Algorithm1Settings {
+        k: 15,
+        t: 5,
+        alpha: 0.01,
+        beta: 0.01,
+        k2: 10,
+        t2: 5,
+        a: 0.01,
+        b: 0.01,
+        l_xixi: 1.0,
+        ..Default::default()
+    };
+    let (_, exact) = solve(
+        &prob,
+        &set,
+        Algorithm1Settings {
+            mode: GradientMode::Exact,
+            ..base.clone()
+        },
+        theta0.clone(),
+        xi0.clone(),
+    );
+    let deviation = |m: usize| {
+        let s = Algorithm1Settings {
+            groups: [Group::uniform(m, 60); 4],
+            seed: 5,
+            ..base.clone()
+        };
+        let (_, h) = solve(&prob, &set, s, theta0.clone(), xi0.clone());
+        h.iter()
+            .zip(&exact)
+            .map(|(a, b)| (a.objective - b.objective).abs())
+            .fold(0.0, f64::max)
+    };
+    let range = exact
+        .iter()
+        .map(|r| r.objective)
+        .fold(f64::NEG_INFINITY, f64::max)
+        - exact
+            .iter()
+            .map(|r| r.objective)
+            .fold(f64::INFINITY, f64::min);
+    let (small, large) = (deviation(10), deviation(4000));
+    eprintln!(
+        "exact F range {range:e}; max |F_sampled − F_exact|: m=10 {small:e}, m=4000 {large:e}"
+    );
+    assert!(
+        large < 0.1 * range,
+        "m = 4000 deviates by {large:e} (exact range {range:e})"
+    );
+    assert!(
+        large < small / 3.0,
+        "larger batches should track more closely: {large:e} vs {small:e}"
+    );
+}
