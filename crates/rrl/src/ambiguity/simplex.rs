@@ -14,23 +14,20 @@ pub fn project_floor(x: &mut [f64], floor: f64, mass: f64, scratch: &mut Vec<f64
     }
 }
 
-/// The shift `τ` with `Σ max(x − floor − τ, 0) = m`.
+/// The shift `τ` with `Σ max(x − floor − τ, 0) = m`, by Michelot's active-set method: the
+/// active set only shrinks and `τ` only grows, so it ends exactly after a few passes (no sort).
 pub(crate) fn threshold(x: &[f64], floor: f64, m: f64, scratch: &mut Vec<f64>) -> f64 {
     scratch.clear();
     scratch.extend(x.iter().map(|v| v - floor));
-    scratch.sort_unstable_by(|a, b| b.total_cmp(a));
-    let mut cum = 0.0;
-    let mut tau = scratch[0] - m;
-    for (i, &u) in scratch.iter().enumerate() {
-        cum += u;
-        let t = (cum - m) / (i + 1) as f64;
-        if u - t > 0.0 {
-            tau = t;
-        } else {
-            break;
+    let mut tau = (scratch.iter().sum::<f64>() - m) / scratch.len() as f64;
+    loop {
+        let before = scratch.len();
+        scratch.retain(|&v| v > tau);
+        if scratch.len() == before || scratch.is_empty() {
+            return tau;
         }
+        tau = (scratch.iter().sum::<f64>() - m) / scratch.len() as f64;
     }
-    tau
 }
 
 /// Projects onto the probability simplex.

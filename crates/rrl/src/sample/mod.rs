@@ -40,21 +40,21 @@ impl AliasTables {
             threshold: vec![0.0; weights.len()],
             alias: vec![0; weights.len()],
         };
-        let (mut small, mut large) = (Vec::new(), Vec::new());
+        let (mut small, mut large, mut p) = (Vec::new(), Vec::new(), Vec::new());
         for r in ranges {
-            t.fill(&weights[r.clone()], r.start, &mut small, &mut large);
+            t.fill(&weights[r.clone()], r.start, &mut small, &mut large, &mut p);
         }
         t
     }
 
-    fn fill(&mut self, w: &[f64], base: usize, small: &mut Vec<usize>, large: &mut Vec<usize>) {
+    fn fill(&mut self, w: &[f64], base: usize, small: &mut Vec<usize>, large: &mut Vec<usize>, p: &mut Vec<f64>) {
         let n = w.len();
         if n == 0 {
             return;
         }
         let total: f64 = w.iter().sum();
-        let scaled: Vec<f64> = w.iter().map(|x| x / total * n as f64).collect();
-        let mut p = scaled;
+        p.clear();
+        p.extend(w.iter().map(|x| x / total * n as f64));
         small.clear();
         large.clear();
         for (i, &v) in p.iter().enumerate() {
