@@ -7,12 +7,19 @@ use common::*;
 use rrl::ambiguity::{AmbiguityError, AmbiguitySet, L2Ball, Radius, Support};
 
 /// Feasible points: ξ⁰ plus a row-sum-zero direction, scaled into the ball and the simplex.
-fn feasible(set: &L2Ball, r: &mut rand_chacha::ChaCha8Rng, kappa: f64, blocks_by_state: bool) -> Vec<f64> {
+fn feasible(
+    set: &L2Ball,
+    r: &mut rand_chacha::ChaCha8Rng,
+    kappa: f64,
+    blocks_by_state: bool,
+) -> Vec<f64> {
     let x0 = set.nominal().values().to_vec();
     let p = set.pattern().clone();
     let mut z = x0.clone();
     let blocks: Vec<Vec<std::ops::Range<usize>>> = if blocks_by_state {
-        (0..p.n_states()).map(|s| (0..p.n_actions()).map(|a| p.row(s, a)).collect()).collect()
+        (0..p.n_states())
+            .map(|s| (0..p.n_actions()).map(|a| p.row(s, a)).collect())
+            .collect()
     } else {
         let mut v = Vec::new();
         for s in 0..p.n_states() {
@@ -53,15 +60,26 @@ fn check(set: &L2Ball, kappa: f64, by_state: bool, seed: u64) {
     let n = set.nominal().values().len();
     for trial in 0..50 {
         let scale = [0.01, 0.1, 1.0][trial % 3];
-        let y: Vec<f64> = set.nominal().values().iter().map(|v| v + scale * (unif(&mut r) - 0.5)).collect();
+        let y: Vec<f64> = set
+            .nominal()
+            .values()
+            .iter()
+            .map(|v| v + scale * (unif(&mut r) - 0.5))
+            .collect();
         let mut x = y.clone();
         set.project(&mut x);
-        assert!(set.contains(&x, 1e-9), "projection left the set (trial {trial})");
+        assert!(
+            set.contains(&x, 1e-9),
+            "projection left the set (trial {trial})"
+        );
         for _ in 0..20 {
             let z = feasible(set, &mut r, kappa, by_state);
             assert!(set.contains(&z, 1e-9));
             let vi: f64 = (0..n).map(|k| (y[k] - x[k]) * (z[k] - x[k])).sum();
-            assert!(vi <= 1e-9, "variational inequality violated: {vi:e} (trial {trial})");
+            assert!(
+                vi <= 1e-9,
+                "variational inequality violated: {vi:e} (trial {trial})"
+            );
         }
         // Projecting a feasible point leaves it where it is.
         let z = feasible(set, &mut r, kappa, by_state);
@@ -75,7 +93,8 @@ fn check(set: &L2Ball, kappa: f64, by_state: bool, seed: u64) {
 fn s_rect_l2_projection_is_feasible_and_optimal() {
     for (seed, kappa) in [(1, 0.01), (2, 0.1), (3, 0.5)] {
         let mdp = random_mdp(seed, 6, 3, 0.9);
-        let set = L2Ball::s_rect(mdp.kernel(), &Radius::Scalar(kappa), Support::Nominal, 0.0).unwrap();
+        let set =
+            L2Ball::s_rect(mdp.kernel(), &Radius::Scalar(kappa), Support::Nominal, 0.0).unwrap();
         check(&set, kappa, true, seed + 100);
     }
 }
@@ -99,11 +118,33 @@ fn radius_zero_projects_to_the_nominal_kernel() {
 #[test]
 fn invalid_settings_name_the_place() {
     let mdp = random_mdp(6, 3, 2, 0.9);
-    let e = L2Ball::s_rect(mdp.kernel(), &Radius::PerBlock(vec![0.1, -0.2, 0.1]), Support::Nominal, 0.0).unwrap_err();
+    let e = L2Ball::s_rect(
+        mdp.kernel(),
+        &Radius::PerBlock(vec![0.1, -0.2, 0.1]),
+        Support::Nominal,
+        0.0,
+    )
+    .unwrap_err();
     assert!(matches!(e, AmbiguityError::Radius { .. }));
-    assert_eq!(e.to_string(), "s-rect-l2: radius -0.2 for state 1 is negative or not finite");
-    let e = L2Ball::s_rect(mdp.kernel(), &Radius::PerBlock(vec![0.1]), Support::Nominal, 0.0).unwrap_err();
-    assert_eq!(e.to_string(), "s-rect-l2: 3 radii needed (one per state), got 1");
+    assert_eq!(
+        e.to_string(),
+        "s-rect-l2: radius -0.2 for state 1 is negative or not finite"
+    );
+    let e = L2Ball::s_rect(
+        mdp.kernel(),
+        &Radius::PerBlock(vec![0.1]),
+        Support::Nominal,
+        0.0,
+    )
+    .unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "s-rect-l2: 3 radii needed (one per state), got 1"
+    );
     let e = L2Ball::sa_rect(mdp.kernel(), &Radius::Scalar(0.1), Support::Nominal, 0.5).unwrap_err();
-    assert!(e.to_string().contains("floor 0.5 on row (s=0, a=0) with 3 next states leaves no kernel"), "{e}");
+    assert!(
+        e.to_string()
+            .contains("floor 0.5 on row (s=0, a=0) with 3 next states leaves no kernel"),
+        "{e}"
+    );
 }

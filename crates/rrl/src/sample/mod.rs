@@ -47,7 +47,14 @@ impl AliasTables {
         t
     }
 
-    fn fill(&mut self, w: &[f64], base: usize, small: &mut Vec<usize>, large: &mut Vec<usize>, p: &mut Vec<f64>) {
+    fn fill(
+        &mut self,
+        w: &[f64],
+        base: usize,
+        small: &mut Vec<usize>,
+        large: &mut Vec<usize>,
+        p: &mut Vec<f64>,
+    ) {
         let n = w.len();
         if n == 0 {
             return;
