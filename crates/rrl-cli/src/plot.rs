@@ -118,7 +118,8 @@ where
         })
         .draw()
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    for (name, ys, color) in &series {
+    // The total last, so that it stays visible where it meets a component.
+    for (name, ys, color) in series.iter().rev() {
         let pts: Vec<(f64, f64)> = xs
             .iter()
             .zip(ys)
