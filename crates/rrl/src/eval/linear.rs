@@ -106,6 +106,31 @@ pub(crate) fn for_row_chunks(out: &mut [f64], body: impl Fn(usize, &mut [f64]) +
     }
 }
 
+/// Splits `out` (one entry per pattern entry) into pieces of `chunk` whole rows, so that each
+/// piece can be written in parallel: `(first_row, end_row, entries)`.
+pub(crate) fn row_pieces<'o>(
+    out: &'o mut [f64],
+    ptr: &[usize],
+    rows: usize,
+    chunk: usize,
+) -> Vec<(usize, usize, &'o mut [f64])> {
+    let mut pieces = Vec::with_capacity(rows.div_ceil(chunk.max(1)));
+    let mut rest = out;
+    let mut r0 = 0;
+    while r0 < rows {
+        let r1 = (r0 + chunk.max(1)).min(rows);
+        let (head, tail) = rest.split_at_mut(ptr[r1] - ptr[r0]);
+        pieces.push((r0, r1, head));
+        rest = tail;
+        r0 = r1;
+    }
+    pieces
+}
+
+fn n_rows(p: &Pattern) -> usize {
+    p.n_states() * p.n_actions()
+}
+
 impl PolicyMatrix<'_> {
     pub fn n(&self) -> usize {
         self.pattern.n_states()
@@ -122,22 +147,10 @@ impl PolicyMatrix<'_> {
         let na = pattern.n_actions();
         weights.resize(pattern.nnz(), 0.0);
         let ptr = pattern.row_ptr();
-        // Chunks of whole states: each chunk writes its own contiguous entry range.
-        let n = pattern.n_states();
-        let mut rest: &mut [f64] = weights;
-        let mut pieces = Vec::new();
-        let mut s0 = 0;
-        while s0 < n {
-            let s1 = (s0 + ROW_CHUNK).min(n);
-            let len = ptr[s1 * na] - ptr[s0 * na];
-            let (head, tail) = rest.split_at_mut(len);
-            pieces.push((s0, s1, head));
-            rest = tail;
-            s0 = s1;
-        }
-        pieces.into_par_iter().for_each(|(s0, s1, out)| {
-            let base = ptr[s0 * na];
-            for r in s0 * na..s1 * na {
+        let pieces = row_pieces(weights, ptr, n_rows(pattern), ROW_CHUNK * na);
+        pieces.into_par_iter().for_each(|(r0, r1, out)| {
+            let base = ptr[r0];
+            for r in r0..r1 {
                 let w = pi[r];
                 for k in ptr[r]..ptr[r + 1] {
                     out[k - base] = w * kernel[k];

@@ -116,17 +116,7 @@ impl Evaluation {
     pub fn direct_kernel_gradient(&self, p: &Pattern, out: &mut [f64]) {
         let (ns, ptr, cols) = (self.shape.n_states, p.row_ptr(), p.cols());
         let rows = self.shape.len();
-        // Chunks of whole rows, each writing its own contiguous entry range.
-        let mut pieces = Vec::new();
-        let mut rest = out;
-        let mut r0 = 0;
-        while r0 < rows {
-            let r1 = (r0 + 64).min(rows);
-            let (head, tail) = rest.split_at_mut(ptr[r1] - ptr[r0]);
-            pieces.push((r0, r1, head));
-            rest = tail;
-            r0 = r1;
-        }
+        let pieces = linear::row_pieces(out, ptr, rows, 64);
         let (v, occ, g) = (&self.v, &self.occupancy, self.gamma);
         use rayon::prelude::*;
         pieces.into_par_iter().for_each(|(r0, r1, o)| {
