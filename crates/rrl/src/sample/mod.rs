@@ -193,8 +193,8 @@ pub struct EstimatorSettings {
 }
 
 /// Runs `m` trajectories of estimator call `call`, each folded into a per-group accumulator of
-/// length `dim` by `visit(steps, horizon_used, acc)`; returns the sum and the number of sampled
-/// transitions.
+/// length `dim` by `visit(steps, scratch, acc)`; returns the mean in the chosen convention
+/// (`scale / m` times the sum) and the number of sampled transitions.
 fn batch<F>(
     sampler: &Sampler<'_>,
     seed: u64,
@@ -205,13 +205,14 @@ fn batch<F>(
     visit: F,
 ) -> (Vec<f64>, u64)
 where
-    F: Fn(&[Step], &mut [f64]) + Sync,
+    F: Fn(&[Step], &mut Vec<f64>, &mut [f64]) + Sync,
 {
     let groups = b.trajectories.div_ceil(GROUP);
     let log_gamma = s.gamma.ln();
     let group = |g: usize| {
         let mut acc = vec![0.0; dim];
         let mut steps = Vec::with_capacity(b.horizon + 1);
+        let mut scratch = Vec::with_capacity(b.horizon + 1);
         let mut count = 0u64;
         for t in g * GROUP..((g + 1) * GROUP).min(b.trajectories) {
             let mut rng = stream(seed, call, t as u64);
@@ -230,7 +231,7 @@ where
             };
             sampler.trajectory(&mut rng, len, &mut steps);
             count += len as u64;
-            visit(&steps, &mut acc);
+            visit(&steps, &mut scratch, &mut acc);
         }
         (acc, count)
     };
@@ -248,8 +249,8 @@ where
         }
         count += c;
     }
-    let inv = 1.0 / b.trajectories as f64;
-    total.iter_mut().for_each(|x| *x *= inv);
+    let factor = s.scale / b.trajectories as f64;
+    total.iter_mut().for_each(|x| *x *= factor);
     (total, count)
 }
 
@@ -277,13 +278,11 @@ pub fn occupancy_estimate(
     shape: Shape,
 ) -> (Vec<f64>, u64) {
     let na = shape.n_actions;
-    let (mut lam, n) = batch(sampler, seed, call, b, s, shape.len(), |steps, acc| {
+    batch(sampler, seed, call, b, s, shape.len(), |steps, _, acc| {
         for (st, w) in steps.iter().zip(weights(s, steps.len())) {
             acc[st.state as usize * na + st.action as usize] += w;
         }
-    });
-    lam.iter_mut().for_each(|x| *x *= s.scale);
-    (lam, n)
+    })
 }
 
 /// `r̂ = ∇f(max(λ̂, δ))` with `δ = floor × total mass` (SPEC §4).
@@ -314,6 +313,29 @@ fn returns_to_go(steps: &[Step], r: &[f64], na: usize, s: &EstimatorSettings, ou
     }
 }
 
+/// A score-function batch: `add(steps, G, acc)` receives each trajectory with its discounted
+/// reward-to-go `G_j = Σ_{h ≥ j} w_h r̂(s_h, a_h)`.
+#[allow(clippy::too_many_arguments)]
+fn score_batch<F>(
+    sampler: &Sampler<'_>,
+    seed: u64,
+    call: u64,
+    b: Batch,
+    s: &EstimatorSettings,
+    dim: usize,
+    r_hat: &[f64],
+    na: usize,
+    add: F,
+) -> (Vec<f64>, u64)
+where
+    F: Fn(&[Step], &[f64], &mut [f64]) + Sync,
+{
+    batch(sampler, seed, call, b, s, dim, |steps, ret, acc| {
+        returns_to_go(steps, r_hat, na, s, ret);
+        add(steps, ret, acc);
+    })
+}
+
 /// `ĝ_θ = (1/m) Σ_i Σ_j ∇log π(a_j|s_j) Σ_{h≥j} w_h r̂(s_h,a_h)`, scaled to the convention.
 #[allow(clippy::too_many_arguments)]
 pub fn policy_gradient_estimate(
@@ -328,23 +350,21 @@ pub fn policy_gradient_estimate(
     r_hat: &[f64],
 ) -> (Vec<f64>, u64) {
     let na = policy.shape().n_actions;
-    let (mut g, n) = batch(
+    score_batch(
         sampler,
         seed,
         call,
         b,
         s,
         policy.n_params(),
-        |steps, acc| {
-            let mut ret = Vec::with_capacity(steps.len());
-            returns_to_go(steps, r_hat, na, s, &mut ret);
-            for (st, &gj) in steps.iter().zip(&ret) {
+        r_hat,
+        na,
+        |steps, ret, acc| {
+            for (st, &gj) in steps.iter().zip(ret) {
                 policy.add_score(theta, pi, st.state as usize, st.action as usize, gj, acc);
             }
         },
-    );
-    g.iter_mut().for_each(|x| *x *= s.scale);
-    (g, n)
+    )
 }
 
 /// `ĝ_ξ = (1/m) Σ_i Σ_j ∇log p(s_{j+1}|s_j,a_j) Σ_{h≥j+1} w_h r̂(s_h,a_h)`, scaled to the
@@ -361,21 +381,19 @@ pub fn kernel_gradient_estimate(
     r_hat: &[f64],
     na: usize,
 ) -> (Vec<f64>, u64) {
-    let (mut g, n) = batch(
+    score_batch(
         sampler,
         seed,
         call,
         b,
         s,
         kernel.n_params(),
-        |steps, acc| {
-            let mut ret = Vec::with_capacity(steps.len());
-            returns_to_go(steps, r_hat, na, s, &mut ret);
+        r_hat,
+        na,
+        |steps, ret, acc| {
             for j in 0..steps.len().saturating_sub(1) {
                 kernel.add_score(xi, steps[j].entry as usize, ret[j + 1], acc);
             }
         },
-    );
-    g.iter_mut().for_each(|x| *x *= s.scale);
-    (g, n)
+    )
 }
