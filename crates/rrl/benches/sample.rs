@@ -50,36 +50,28 @@ fn preset_sampling_one_thread(b: divan::Bencher) {
         });
 }
 
+fn run_preset(p: &PaperAppendixA) -> f64 {
+    let alg = Algorithm1::new(
+        &p.problem,
+        &p.set,
+        p.settings.clone(),
+        p.theta0.clone(),
+        p.xi0.clone(),
+    )
+    .unwrap();
+    run(alg, &mut [], Limits::default()).unwrap().objective
+}
+
 /// The full preset (31.2M sampled transitions plus exact metrics every outer iteration).
 #[divan::bench(sample_count = 5)]
 fn preset_full_sampled(b: divan::Bencher) {
     let p = PaperAppendixA::new();
-    b.bench_local(|| {
-        let alg = Algorithm1::new(
-            &p.problem,
-            &p.set,
-            p.settings.clone(),
-            p.theta0.clone(),
-            p.xi0.clone(),
-        )
-        .unwrap();
-        run(alg, &mut [], Limits::default()).unwrap().samples
-    });
+    b.bench_local(|| run_preset(&p));
 }
 
 /// The full preset in exact mode.
 #[divan::bench(sample_count = 5)]
 fn preset_full_exact(b: divan::Bencher) {
     let p = PaperAppendixA::new().exact();
-    b.bench_local(|| {
-        let alg = Algorithm1::new(
-            &p.problem,
-            &p.set,
-            p.settings.clone(),
-            p.theta0.clone(),
-            p.xi0.clone(),
-        )
-        .unwrap();
-        run(alg, &mut [], Limits::default()).unwrap().objective
-    });
+    b.bench_local(|| run_preset(&p));
 }
