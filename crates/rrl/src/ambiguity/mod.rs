@@ -1,12 +1,18 @@
 //! Ambiguity sets around a nominal kernel (SPEC §3): projection, membership, and (for
 //! polyhedral sets) worst-case oracles.
 
+pub mod kl;
 pub mod l2;
+pub mod polyhedral;
+mod rows;
 pub mod simplex;
+mod srect;
 
 use std::sync::Arc;
 
+pub use kl::KlBall;
 pub use l2::L2Ball;
+pub use polyhedral::{Norm, PolyhedralBall};
 
 use crate::model::{Kernel, Pattern};
 
@@ -53,6 +59,12 @@ pub enum AmbiguityError {
         floor: f64,
         entries: usize,
     },
+    #[error("unknown ambiguity set {name:?}; expected one of sa-rect-l1, sa-rect-l2, sa-rect-linf, sa-rect-kl, s-rect-l1, s-rect-l2, s-rect-linf, none")]
+    UnknownSet { name: String },
+    #[error("floor {floor} is negative or not finite")]
+    FloorValue { floor: f64 },
+    #[error("{set}: {reason}")]
+    Unsupported { set: &'static str, reason: String },
     #[error("{set}: the nominal row (s={state}, a={action}) has an entry {value} below the floor {floor}, so the nominal kernel lies outside its own set")]
     NominalOutside {
         set: &'static str,
@@ -77,6 +89,186 @@ pub trait AmbiguitySet: Send + Sync {
     fn contains(&self, xi: &[f64], tol: f64) -> bool;
 }
 
+/// Whether a set couples the rows of a state (s-rectangular) or not (sa-rectangular).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Rectangularity {
+    StateAction,
+    State,
+}
+
+/// A linear objective for the worst-case oracles: `v` over next states, and optionally every
+/// state sorted by ascending `v` (a hint that makes dense rows linear-time; it may be stale).
+#[derive(Clone, Copy, Debug)]
+pub struct Objective<'a> {
+    pub v: &'a [f64],
+    pub order: Option<&'a [u32]>,
+}
+
+impl<'a> Objective<'a> {
+    pub fn new(v: &'a [f64]) -> Self {
+        Objective { v, order: None }
+    }
+}
+
+/// Reusable buffers for the oracles (one per thread).
+#[derive(Default, Debug)]
+pub struct OracleScratch {
+    idx: Vec<usize>,
+    segs: Vec<(f64, f64)>,
+    seg_ptr: Vec<usize>,
+    eps: Vec<f64>,
+    row: Vec<f64>,
+    y: Vec<f64>,
+    f: Vec<f64>,
+    g: Vec<f64>,
+    h: Vec<f64>,
+    bp: Vec<f64>,
+}
+
+/// A rectangular set of direct kernels with worst-case oracles for linear objectives
+/// (SPEC §3). Internally nature maximizes a cost.
+pub trait RectangularSet: AmbiguitySet {
+    fn rectangularity(&self) -> Rectangularity;
+
+    /// `max ⟨ξ(s,a,·), v⟩` over the kernels of the set whose other rows are nominal (for an
+    /// s-rectangular set: the whole budget of state `s` on row `a`). Writes row `(s, a)` of
+    /// `xi` (full-length kernel values) and returns the maximum.
+    fn row_worst(
+        &self,
+        s: usize,
+        a: usize,
+        obj: Objective<'_>,
+        xi: &mut [f64],
+        sc: &mut OracleScratch,
+    ) -> f64;
+
+    /// `max Σ_a w_a ⟨ξ(s,a,·), v⟩` over the state's kernels, for agent weights `w ≥ 0`. Writes
+    /// the rows of state `s` into `xi` and returns the maximum.
+    fn worst_case(
+        &self,
+        s: usize,
+        w: &[f64],
+        obj: Objective<'_>,
+        xi: &mut [f64],
+        sc: &mut OracleScratch,
+    ) -> f64;
+
+    /// The robust choice at state `s`: `min_{π∈Δ(A)} max_ξ Σ_a π_a (cost_a + γ ⟨ξ(s,a,·), v⟩)`.
+    /// Writes `π` (one weight per action) and a worst kernel for it into `xi`; returns the
+    /// value. Deterministic for sa-rectangular sets, randomized in general for s-rectangular.
+    #[allow(clippy::too_many_arguments)]
+    fn robust_choice(
+        &self,
+        s: usize,
+        cost: &[f64],
+        gamma: f64,
+        obj: Objective<'_>,
+        pi: &mut [f64],
+        xi: &mut [f64],
+        sc: &mut OracleScratch,
+    ) -> f64;
+}
+
+/// The sa-rectangular worst case: each row with positive weight on its own; the others
+/// nominal.
+pub(crate) fn sa_worst_case<S: RectangularSet + ?Sized>(
+    set: &S,
+    s: usize,
+    w: &[f64],
+    obj: Objective<'_>,
+    xi: &mut [f64],
+    sc: &mut OracleScratch,
+) -> f64 {
+    let p = set.nominal().pattern().clone();
+    let x0 = set.nominal().values();
+    let mut value = 0.0;
+    for a in 0..p.n_actions() {
+        if w[a] > 0.0 {
+            value += w[a] * set.row_worst(s, a, obj, xi, sc);
+        } else {
+            let r = p.row(s, a);
+            xi[r.clone()].copy_from_slice(&x0[r]);
+        }
+    }
+    value
+}
+
+/// The sa-rectangular robust choice: the best action against its own worst row (ties to the
+/// lowest index), deterministic.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn sa_robust_choice<S: RectangularSet + ?Sized>(
+    set: &S,
+    s: usize,
+    cost: &[f64],
+    gamma: f64,
+    obj: Objective<'_>,
+    pi: &mut [f64],
+    xi: &mut [f64],
+    sc: &mut OracleScratch,
+) -> f64 {
+    let p = set.nominal().pattern().clone();
+    let na = p.n_actions();
+    let mut best = (f64::INFINITY, 0usize);
+    for a in 0..na {
+        let q = cost[a] + gamma * set.row_worst(s, a, obj, xi, sc);
+        if q < best.0 {
+            best = (q, a);
+        }
+    }
+    pi[..na].fill(0.0);
+    pi[best.1] = 1.0;
+    // Rows of the other actions back to nominal; the chosen row again at its worst.
+    let x0 = set.nominal().values();
+    for a in 0..na {
+        if a != best.1 {
+            let r = p.row(s, a);
+            xi[r.clone()].copy_from_slice(&x0[r]);
+        }
+    }
+    set.row_worst(s, best.1, obj, xi, sc);
+    best.0
+}
+
+/// The names of SPEC §3, and which builder each one takes.
+pub const SET_NAMES: [&str; 8] = [
+    "sa-rect-l1",
+    "sa-rect-l2",
+    "sa-rect-linf",
+    "sa-rect-kl",
+    "s-rect-l1",
+    "s-rect-l2",
+    "s-rect-linf",
+    "none",
+];
+
+/// Builds a set of SPEC §3 by name.
+pub fn build(
+    name: &str,
+    nominal: &Kernel,
+    radius: &Radius,
+    support: Support,
+    floor: f64,
+) -> Result<Box<dyn RectangularSet>, AmbiguityError> {
+    if !(floor.is_finite() && floor >= 0.0) {
+        return Err(AmbiguityError::FloorValue { floor });
+    }
+    Ok(match name {
+        "sa-rect-l1" => Box::new(PolyhedralBall::sa_rect_l1(nominal, radius, support, floor)?),
+        "s-rect-l1" => Box::new(PolyhedralBall::s_rect_l1(nominal, radius, support, floor)?),
+        "sa-rect-linf" => Box::new(PolyhedralBall::sa_rect_linf(nominal, radius, support, floor)?),
+        "s-rect-linf" => Box::new(PolyhedralBall::s_rect_linf(nominal, radius, support, floor)?),
+        "sa-rect-l2" => Box::new(L2Ball::sa_rect(nominal, radius, support, floor)?),
+        "s-rect-l2" => Box::new(L2Ball::s_rect(nominal, radius, support, floor)?),
+        "sa-rect-kl" => Box::new(KlBall::sa_rect(nominal, radius, support, floor)?),
+        "none" => Box::new(NoAmbiguity::new(nominal_on_support(nominal, support))),
+        other => {
+            return Err(AmbiguityError::UnknownSet {
+                name: other.to_string(),
+            })
+        }
+    })
+}
+
 /// The nominal kernel on the pattern the support rule allows.
 pub fn nominal_on_support(nominal: &Kernel, support: Support) -> Kernel {
     match support {
@@ -97,6 +289,48 @@ pub struct NoAmbiguity {
 impl NoAmbiguity {
     pub fn new(nominal: Kernel) -> Self {
         NoAmbiguity { nominal }
+    }
+}
+
+impl RectangularSet for NoAmbiguity {
+    fn rectangularity(&self) -> Rectangularity {
+        Rectangularity::StateAction
+    }
+    fn row_worst(
+        &self,
+        s: usize,
+        a: usize,
+        obj: Objective<'_>,
+        xi: &mut [f64],
+        _sc: &mut OracleScratch,
+    ) -> f64 {
+        let p = self.nominal.pattern();
+        let r = p.row(s, a);
+        xi[r.clone()].copy_from_slice(&self.nominal.values()[r.clone()]);
+        r.map(|k| self.nominal.values()[k] * obj.v[p.cols()[k] as usize])
+            .sum()
+    }
+    fn worst_case(
+        &self,
+        s: usize,
+        w: &[f64],
+        obj: Objective<'_>,
+        xi: &mut [f64],
+        sc: &mut OracleScratch,
+    ) -> f64 {
+        sa_worst_case(self, s, w, obj, xi, sc)
+    }
+    fn robust_choice(
+        &self,
+        s: usize,
+        cost: &[f64],
+        gamma: f64,
+        obj: Objective<'_>,
+        pi: &mut [f64],
+        xi: &mut [f64],
+        sc: &mut OracleScratch,
+    ) -> f64 {
+        sa_robust_choice(self, s, cost, gamma, obj, pi, xi, sc)
     }
 }
 

@@ -1,0 +1,474 @@
+//! The polyhedral sets of SPEC §3: `sa-rect-l1`, `s-rect-l1`, `sa-rect-linf`, `s-rect-linf`.
+//!
+//! Worst cases: CRAAM's greedy for an L1 row, a box greedy for an L∞ row, and for the
+//! s-rectangular sets the budget allocation / level homotopy of [`super::srect`] over the rows'
+//! piecewise-linear value curves. Projections: exact, by a multiplier search on the norm budget
+//! with exact per-row subproblems (soft thresholds, box-constrained simplices).
+
+use super::rows::{
+    l1_row_max, l1_row_prox, l1_segments, linf_row_max, linf_segments, project_box_simplex,
+    sorted_row,
+};
+use super::srect::{self, Curves};
+use super::{
+    check_floor, nominal_on_support, resolve_radius, AmbiguityError, AmbiguitySet, Objective,
+    OracleScratch, Radius, RectangularSet, Rectangularity, Support,
+};
+use crate::model::Kernel;
+
+/// Which norm measures the distance of a row to its nominal row.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Norm {
+    L1,
+    Linf,
+}
+
+/// `{ξ : rows in the simplex, ξ ≥ floor, N(ξ_B − ξ⁰_B) ≤ κ_B}` where a block `B` is a row
+/// (sa-rectangular) or a state with `N = Σ_a ‖·‖` over its rows (s-rectangular).
+#[derive(Clone, Debug)]
+pub struct PolyhedralBall {
+    name: &'static str,
+    norm: Norm,
+    by_state: bool,
+    nominal: Kernel,
+    radius: Vec<f64>,
+    floor: f64,
+}
+
+impl PolyhedralBall {
+    /// `sa-rect-l1`: `‖ξ(s,a,·) − ξ⁰(s,a,·)‖₁ ≤ t_{s,a}`.
+    pub fn sa_rect_l1(
+        nominal: &Kernel,
+        radius: &Radius,
+        support: Support,
+        floor: f64,
+    ) -> Result<Self, AmbiguityError> {
+        Self::build("sa-rect-l1", Norm::L1, false, nominal, radius, support, floor)
+    }
+    /// `s-rect-l1`: `Σ_a ‖ξ(s,a,·) − ξ⁰(s,a,·)‖₁ ≤ κ_s`.
+    pub fn s_rect_l1(
+        nominal: &Kernel,
+        radius: &Radius,
+        support: Support,
+        floor: f64,
+    ) -> Result<Self, AmbiguityError> {
+        Self::build("s-rect-l1", Norm::L1, true, nominal, radius, support, floor)
+    }
+    /// `sa-rect-linf`: `‖ξ(s,a,·) − ξ⁰(s,a,·)‖_∞ ≤ t_{s,a}`.
+    pub fn sa_rect_linf(
+        nominal: &Kernel,
+        radius: &Radius,
+        support: Support,
+        floor: f64,
+    ) -> Result<Self, AmbiguityError> {
+        Self::build("sa-rect-linf", Norm::Linf, false, nominal, radius, support, floor)
+    }
+    /// `s-rect-linf`: `Σ_a ‖ξ(s,a,·) − ξ⁰(s,a,·)‖_∞ ≤ κ_s`.
+    pub fn s_rect_linf(
+        nominal: &Kernel,
+        radius: &Radius,
+        support: Support,
+        floor: f64,
+    ) -> Result<Self, AmbiguityError> {
+        Self::build("s-rect-linf", Norm::Linf, true, nominal, radius, support, floor)
+    }
+
+    fn build(
+        name: &'static str,
+        norm: Norm,
+        by_state: bool,
+        nominal: &Kernel,
+        radius: &Radius,
+        support: Support,
+        floor: f64,
+    ) -> Result<Self, AmbiguityError> {
+        let nominal = nominal_on_support(nominal, support);
+        check_floor(name, &nominal, floor)?;
+        let p = nominal.pattern();
+        let (ns, na) = (p.n_states(), p.n_actions());
+        let (blocks, per) = if by_state {
+            (ns, "state")
+        } else {
+            (ns * na, "state-action pair")
+        };
+        let radius = resolve_radius(name, radius, blocks, per, na)?;
+        Ok(PolyhedralBall {
+            name,
+            norm,
+            by_state,
+            nominal,
+            radius,
+            floor,
+        })
+    }
+
+    /// The radius of state `s` (s-rect) or of row `(s, a)` (sa-rect).
+    pub fn radius(&self, s: usize, a: usize) -> f64 {
+        if self.by_state {
+            self.radius[s]
+        } else {
+            self.radius[s * self.nominal.pattern().n_actions() + a]
+        }
+    }
+
+    fn row_dist(&self, x: &[f64], x0: &[f64]) -> f64 {
+        let d = x.iter().zip(x0).map(|(a, b)| (a - b).abs());
+        match self.norm {
+            Norm::L1 => d.sum(),
+            Norm::Linf => d.fold(0.0, f64::max),
+        }
+    }
+
+    /// Writes the worst row `(s, a)` for radius `eps` into `xi`; returns `⟨ξ(s,a,·), v⟩`.
+    fn row_at(
+        &self,
+        s: usize,
+        a: usize,
+        eps: f64,
+        obj: Objective<'_>,
+        xi: &mut [f64],
+        sc: &mut OracleScratch,
+    ) -> f64 {
+        let p = self.nominal.pattern();
+        sorted_row(p.row(s, a), p.cols(), p.n_states(), obj.v, obj.order, &mut sc.idx);
+        let p0 = self.nominal.values();
+        match self.norm {
+            Norm::L1 => l1_row_max(&sc.idx, p.cols(), obj.v, p0, self.floor, eps, xi),
+            Norm::Linf => linf_row_max(&sc.idx, p.cols(), obj.v, p0, self.floor, eps, xi).0,
+        }
+    }
+
+    /// The value curves of every row of state `s` into the scratch (pieces up to `κ_s`), and
+    /// the nominal values `⟨ξ⁰(s,a,·), v⟩` into `sc.f`.
+    fn curves(&self, s: usize, obj: Objective<'_>, sc: &mut OracleScratch) {
+        let p = self.nominal.pattern();
+        let (na, cols, p0) = (p.n_actions(), p.cols(), self.nominal.values());
+        let cap = self.radius[s];
+        sc.segs.clear();
+        sc.seg_ptr.clear();
+        sc.seg_ptr.push(0);
+        sc.f.clear();
+        sc.row.resize(p0.len().max(sc.row.len()), 0.0);
+        for a in 0..na {
+            let r = p.row(s, a);
+            sorted_row(r.clone(), cols, p.n_states(), obj.v, obj.order, &mut sc.idx);
+            sc.f.push(r.clone().map(|k| p0[k] * obj.v[cols[k] as usize]).sum());
+            match self.norm {
+                Norm::L1 => l1_segments(&sc.idx, cols, obj.v, p0, self.floor, cap, &mut sc.segs),
+                Norm::Linf => linf_segments(
+                    &sc.idx,
+                    cols,
+                    obj.v,
+                    p0,
+                    self.floor,
+                    cap,
+                    &mut sc.row,
+                    &mut sc.segs,
+                ),
+            }
+            sc.seg_ptr.push(sc.segs.len());
+        }
+    }
+
+    /// Projection of one block (rows `rows`, each a range of entries) with budget `kappa`.
+    fn project_block(
+        &self,
+        xi: &mut [f64],
+        rows: &[std::ops::Range<usize>],
+        kappa: f64,
+        sc: &mut OracleScratch,
+    ) {
+        let x0 = self.nominal.values();
+        let floor = self.floor;
+        let width = rows.iter().map(|r| r.len()).max().unwrap_or(0);
+        sc.f.resize(width, 0.0);
+        sc.g.resize(width, 0.0);
+        sc.h.resize(width, 0.0);
+        sc.y.clear();
+        for r in rows {
+            sc.y.extend_from_slice(&xi[r.clone()]);
+        }
+        let OracleScratch {
+            y, f, g, h, bp, ..
+        } = sc;
+        let offsets: Vec<usize> = rows
+            .iter()
+            .scan(0, |o, r| {
+                let start = *o;
+                *o += r.len();
+                Some(start)
+            })
+            .collect();
+        match self.norm {
+            Norm::Linf if rows.len() == 1 => {
+                let r = rows[0].clone();
+                let n = r.len();
+                for (i, k) in r.clone().enumerate() {
+                    f[i] = (x0[k] - kappa).max(floor);
+                    g[i] = (x0[k] + kappa).min(1.0);
+                }
+                project_box_simplex(&y[..n], &f[..n], &g[..n], 1.0, &mut xi[r], bp);
+            }
+            Norm::L1 => {
+                // dist(η) = Σ_rows ‖prox_η(y) − x0‖₁ is nonincreasing; find dist = κ.
+                let mut dist_at = |eta: f64, xi: &mut [f64]| -> f64 {
+                    let mut d = 0.0;
+                    for (r, &o) in rows.iter().zip(&offsets) {
+                        let n = r.len();
+                        l1_row_prox(&y[o..o + n], &x0[r.clone()], floor, eta, &mut f[..n], bp);
+                        d += f[..n].iter().zip(&x0[r.clone()]).map(|(a, b)| (a - b).abs()).sum::<f64>();
+                        xi[r.clone()].copy_from_slice(&f[..n]);
+                    }
+                    d
+                };
+                if dist_at(0.0, xi) <= kappa {
+                    return;
+                }
+                let mut hi = 0.0f64;
+                for (r, &o) in rows.iter().zip(&offsets) {
+                    let diff = (0..r.len()).map(|i| y[o + i] - x0[r.start + i]);
+                    let (mn, mx) = diff.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), d| {
+                        (a.min(d), b.max(d))
+                    });
+                    hi = hi.max(0.5 * (mx - mn) + 1e-300);
+                }
+                let eta = bisect_decreasing(|e| dist_at(e, xi), 0.0, hi, kappa);
+                dist_at(eta, xi);
+            }
+            Norm::Linf => {
+                // Σ_a ε_a(η) = κ where ε_a(η) makes the row's marginal gain −D_a'(ε) equal η.
+                let eps_max = |r: &std::ops::Range<usize>| {
+                    r.clone()
+                        .map(|k| (x0[k] - floor).max(1.0 - x0[k]))
+                        .fold(0.0, f64::max)
+                };
+                let mut gain = |r: &std::ops::Range<usize>, o: usize, eps: f64, out: &mut [f64]| {
+                    let n = r.len();
+                    for (i, k) in r.clone().enumerate() {
+                        f[i] = (x0[k] - eps).max(floor);
+                        g[i] = (x0[k] + eps).min(1.0);
+                    }
+                    let mu = project_box_simplex(&y[o..o + n], &f[..n], &g[..n], 1.0, &mut h[..n], bp);
+                    out[r.clone()].copy_from_slice(&h[..n]);
+                    let mut gsum = 0.0;
+                    for (i, k) in r.clone().enumerate() {
+                        let free = y[o + i] - mu;
+                        if h[i] == g[i] && x0[k] + eps < 1.0 {
+                            gsum += free - h[i];
+                        } else if h[i] == f[i] && x0[k] - eps > floor {
+                            gsum += h[i] - free;
+                        }
+                    }
+                    gsum
+                };
+                let mut hi = 0.0f64;
+                for (r, &o) in rows.iter().zip(&offsets) {
+                    hi = hi.max(gain(r, o, 0.0, xi));
+                }
+                let mut spend = |eta: f64, xi: &mut [f64]| -> f64 {
+                    let mut total = 0.0;
+                    for (r, &o) in rows.iter().zip(&offsets) {
+                        let top = eps_max(r);
+                        let e = if gain(r, o, top, xi) > eta {
+                            top
+                        } else if gain(r, o, 0.0, xi) <= eta {
+                            0.0
+                        } else {
+                            bisect_decreasing(|e| gain(r, o, e, xi), 0.0, top, eta)
+                        };
+                        gain(r, o, e, xi);
+                        total += e;
+                    }
+                    total
+                };
+                if spend(0.0, xi) <= kappa {
+                    return;
+                }
+                let eta = bisect_decreasing(|e| spend(e, xi), 0.0, hi * 1.0001 + 1e-300, kappa);
+                spend(eta, xi);
+            }
+        }
+    }
+}
+
+/// For a nonincreasing `f` on `[lo, hi]` with `f(lo) > target ≥ f(hi)`, the smallest point
+/// with `f ≤ target` found by bisection to machine precision, refined by a secant step when
+/// the bracket is one affine piece. The result always satisfies `f ≤ target` (up to rounding).
+fn bisect_decreasing(mut f: impl FnMut(f64) -> f64, lo: f64, hi: f64, target: f64) -> f64 {
+    let (mut lo, mut hi) = (lo, hi);
+    let (mut flo, mut fhi) = (f(lo), f(hi));
+    for _ in 0..200 {
+        if hi - lo <= 2.0 * f64::EPSILON * hi.abs().max(1e-300) {
+            break;
+        }
+        // Secant guess inside the bracket, then bisection as a safeguard.
+        let sec = if flo > fhi {
+            lo + (flo - target) * (hi - lo) / (flo - fhi)
+        } else {
+            0.5 * (lo + hi)
+        };
+        let mid = if sec > lo && sec < hi { sec } else { 0.5 * (lo + hi) };
+        let fm = f(mid);
+        if (fm - target).abs() <= 1e-15 * target.abs().max(1e-300) {
+            return mid;
+        }
+        if fm > target {
+            lo = mid;
+            flo = fm;
+        } else {
+            hi = mid;
+            fhi = fm;
+        }
+        // Plain bisection step as well, so a bad secant cannot stall the bracket.
+        let mid = 0.5 * (lo + hi);
+        let fm = f(mid);
+        if fm > target {
+            lo = mid;
+            flo = fm;
+        } else {
+            hi = mid;
+            fhi = fm;
+        }
+    }
+    hi
+}
+
+impl AmbiguitySet for PolyhedralBall {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+    fn nominal(&self) -> &Kernel {
+        &self.nominal
+    }
+    fn project(&self, xi: &mut [f64]) {
+        let p = self.nominal.pattern().clone();
+        let mut sc = OracleScratch::default();
+        for s in 0..p.n_states() {
+            if self.by_state {
+                let rows: Vec<_> = (0..p.n_actions()).map(|a| p.row(s, a)).collect();
+                self.project_block(xi, &rows, self.radius[s], &mut sc);
+            } else {
+                for a in 0..p.n_actions() {
+                    self.project_block(xi, &[p.row(s, a)], self.radius(s, a), &mut sc);
+                }
+            }
+        }
+    }
+
+    fn contains(&self, xi: &[f64], tol: f64) -> bool {
+        let p = self.nominal.pattern();
+        let x0 = self.nominal.values();
+        (0..p.n_states()).all(|s| {
+            let mut total = 0.0;
+            for a in 0..p.n_actions() {
+                let r = p.row(s, a);
+                let row = &xi[r.clone()];
+                if (row.iter().sum::<f64>() - 1.0).abs() > tol
+                    || row.iter().any(|&v| v < self.floor - tol)
+                {
+                    return false;
+                }
+                let d = self.row_dist(row, &x0[r]);
+                if !self.by_state && d > self.radius(s, a) + tol {
+                    return false;
+                }
+                total += d;
+            }
+            !self.by_state || total <= self.radius[s] + tol
+        })
+    }
+
+}
+
+impl RectangularSet for PolyhedralBall {
+    fn rectangularity(&self) -> Rectangularity {
+        if self.by_state {
+            Rectangularity::State
+        } else {
+            Rectangularity::StateAction
+        }
+    }
+
+    fn row_worst(
+        &self,
+        s: usize,
+        a: usize,
+        obj: Objective<'_>,
+        xi: &mut [f64],
+        sc: &mut OracleScratch,
+    ) -> f64 {
+        self.row_at(s, a, self.radius(s, a), obj, xi, sc)
+    }
+
+    fn worst_case(
+        &self,
+        s: usize,
+        w: &[f64],
+        obj: Objective<'_>,
+        xi: &mut [f64],
+        sc: &mut OracleScratch,
+    ) -> f64 {
+        if !self.by_state {
+            return super::sa_worst_case(self, s, w, obj, xi, sc);
+        }
+        let na = self.nominal.pattern().n_actions();
+        self.curves(s, obj, sc);
+        let mut eps = std::mem::take(&mut sc.eps);
+        eps.resize(na, 0.0);
+        srect::allocate(
+            w,
+            &Curves {
+                segs: &sc.segs,
+                ptr: &sc.seg_ptr,
+            },
+            self.radius[s],
+            &mut eps,
+        );
+        let mut value = 0.0;
+        for a in 0..na {
+            let q = self.row_at(s, a, eps[a], obj, xi, sc);
+            value += w[a] * q;
+        }
+        sc.eps = eps;
+        value
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn robust_choice(
+        &self,
+        s: usize,
+        cost: &[f64],
+        gamma: f64,
+        obj: Objective<'_>,
+        pi: &mut [f64],
+        xi: &mut [f64],
+        sc: &mut OracleScratch,
+    ) -> f64 {
+        if !self.by_state {
+            return super::sa_robust_choice(self, s, cost, gamma, obj, pi, xi, sc);
+        }
+        let na = self.nominal.pattern().n_actions();
+        self.curves(s, obj, sc);
+        let base: Vec<f64> = (0..na).map(|a| cost[a] + gamma * sc.f[a]).collect();
+        let mut eps = std::mem::take(&mut sc.eps);
+        eps.resize(na, 0.0);
+        srect::robust_choice(
+            &base,
+            gamma,
+            &Curves {
+                segs: &sc.segs,
+                ptr: &sc.seg_ptr,
+            },
+            self.radius[s],
+            &mut eps,
+            pi,
+        );
+        let mut value = 0.0;
+        for a in 0..na {
+            let q = self.row_at(s, a, eps[a], obj, xi, sc);
+            value += pi[a] * (cost[a] + gamma * q);
+        }
+        sc.eps = eps;
+        value
+    }
+}

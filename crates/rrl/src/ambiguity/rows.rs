@@ -1,0 +1,289 @@
+//! Row-level primitives shared by the polyhedral sets: sorting a row by the objective, the
+//! greedy worst cases of an L1 or L∞ row, their piecewise-linear value curves in the radius,
+//! and exact projections onto a box-constrained simplex.
+//!
+//! Entries are addressed by their index `k` in the pattern; `v` is indexed by next state.
+
+/// Fills `idx` with the entries of `row` sorted by ascending `v[cols[k]]`. With `order` (all
+/// states by ascending `v`, possibly stale) and a dense row, the hint plus an insertion sort
+/// makes this linear when the hint is right.
+pub(crate) fn sorted_row(
+    row: std::ops::Range<usize>,
+    cols: &[u32],
+    n_states: usize,
+    v: &[f64],
+    order: Option<&[u32]>,
+    idx: &mut Vec<usize>,
+) {
+    idx.clear();
+    match order {
+        Some(ord) if row.len() == n_states && ord.len() == n_states => {
+            idx.extend(ord.iter().map(|&c| row.start + c as usize));
+            // Insertion sort: cheap when the hint is (nearly) right.
+            for i in 1..idx.len() {
+                let k = idx[i];
+                let key = v[cols[k] as usize];
+                let mut j = i;
+                while j > 0 && v[cols[idx[j - 1]] as usize] > key {
+                    idx[j] = idx[j - 1];
+                    j -= 1;
+                }
+                idx[j] = k;
+            }
+        }
+        _ => {
+            idx.extend(row);
+            idx.sort_unstable_by(|&i, &j| v[cols[i] as usize].total_cmp(&v[cols[j] as usize]));
+        }
+    }
+}
+
+/// `max ⟨p, v⟩` over `{p ∈ Δ, p ≥ floor, ‖p − p0‖₁ ≤ t}` (CRAAM's greedy with a floor): move
+/// up to `t/2` of mass from the lowest-valued entries to the highest. `idx` is the row sorted
+/// ascending; writes the row into `out` (indexed like `p0`) and returns the value.
+pub(crate) fn l1_row_max(
+    idx: &[usize],
+    cols: &[u32],
+    v: &[f64],
+    p0: &[f64],
+    floor: f64,
+    t: f64,
+    out: &mut [f64],
+) -> f64 {
+    for &k in idx {
+        out[k] = p0[k];
+    }
+    if let Some(&top) = idx.last() {
+        let vtop = v[cols[top] as usize];
+        let mut budget = 0.5 * t;
+        for &k in idx {
+            if budget <= 0.0 || k == top || v[cols[k] as usize] >= vtop {
+                break;
+            }
+            let take = (p0[k] - floor).max(0.0).min(budget);
+            out[k] -= take;
+            out[top] += take;
+            budget -= take;
+        }
+    }
+    idx.iter().map(|&k| out[k] * v[cols[k] as usize]).sum()
+}
+
+/// The value curve `t ↦ max_{‖p−p0‖₁ ≤ t} ⟨p, v⟩` of an L1 row as (slope, length) pieces with
+/// nonincreasing slopes, up to a total length `cap` (or until it is flat). Appends to `segs`.
+pub(crate) fn l1_segments(
+    idx: &[usize],
+    cols: &[u32],
+    v: &[f64],
+    p0: &[f64],
+    floor: f64,
+    cap: f64,
+    segs: &mut Vec<(f64, f64)>,
+) {
+    let Some(&top) = idx.last() else { return };
+    let vtop = v[cols[top] as usize];
+    let mut used = 0.0;
+    for &k in idx {
+        let vk = v[cols[k] as usize];
+        if used >= cap || k == top || vk >= vtop {
+            break;
+        }
+        let len = 2.0 * (p0[k] - floor).max(0.0);
+        if len > 0.0 {
+            segs.push((0.5 * (vtop - vk), len));
+            used += len;
+        }
+    }
+}
+
+/// `max ⟨p, v⟩` over `{p ∈ Δ, p ≥ floor, ‖p − p0‖_∞ ≤ eps}`: start every entry at its lower
+/// bound and fill the remaining mass into the highest-valued entries up to their upper bounds.
+/// Returns the value and the position (in `idx`, ascending) of the partly filled entry.
+pub(crate) fn linf_row_max(
+    idx: &[usize],
+    cols: &[u32],
+    v: &[f64],
+    p0: &[f64],
+    floor: f64,
+    eps: f64,
+    out: &mut [f64],
+) -> (f64, usize) {
+    let mut rest = 1.0;
+    for &k in idx {
+        out[k] = (p0[k] - eps).max(floor);
+        rest -= out[k];
+    }
+    let mut frac = 0;
+    for (pos, &k) in idx.iter().enumerate().rev() {
+        let room = (p0[k] + eps).min(1.0) - out[k];
+        frac = pos;
+        if room >= rest {
+            out[k] += rest.max(0.0);
+            break;
+        }
+        out[k] += room;
+        rest -= room;
+    }
+    (idx.iter().map(|&k| out[k] * v[cols[k] as usize]).sum(), frac)
+}
+
+/// The value curve of an L∞ row in its radius as (slope, length) pieces, up to `cap`: an event
+/// walk over the radius where an entry reaches the floor or 1, or the partly filled entry
+/// changes. Slopes are chords between exact greedy values. `out` is scratch (indexed like `p0`).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn linf_segments(
+    idx: &[usize],
+    cols: &[u32],
+    v: &[f64],
+    p0: &[f64],
+    floor: f64,
+    cap: f64,
+    out: &mut [f64],
+    segs: &mut Vec<(f64, f64)>,
+) {
+    if idx.len() < 2 {
+        return;
+    }
+    // Beyond this radius no bound moves any more.
+    let eps_max = idx
+        .iter()
+        .map(|&k| (p0[k] - floor).max(1.0 - p0[k]))
+        .fold(0.0, f64::max);
+    let end = cap.min(eps_max);
+    let scale = idx.iter().map(|&k| v[cols[k] as usize].abs()).fold(0.0, f64::max);
+    let (mut eps, mut q) = (0.0, linf_row_max(idx, cols, v, p0, floor, 0.0, out).0);
+    let mut guard = 0;
+    while eps < end && guard < 8 * idx.len() + 16 {
+        guard += 1;
+        // The structure just after `eps`.
+        let h = 1e-9 * (end - eps).min(1e-3);
+        let probe = eps + h;
+        let (_, kpos) = linf_row_max(idx, cols, v, p0, floor, probe, out);
+        let rate_up = |k: usize| f64::from(p0[k] + probe < 1.0);
+        let rate_down = |k: usize| f64::from(p0[k] - probe > floor);
+        let mut dp = 0.0;
+        for (pos, &k) in idx.iter().enumerate() {
+            if pos > kpos {
+                dp -= rate_up(k); // filled entries rise with their upper bound
+            } else if pos < kpos {
+                dp += rate_down(k); // entries at their lower bound release mass
+            }
+        }
+        let kk = idx[kpos];
+        let (lo, hi) = ((p0[kk] - probe).max(floor), (p0[kk] + probe).min(1.0));
+        let mut next = end;
+        if dp > rate_up(kk) {
+            next = next.min(probe + (hi - out[kk]) / (dp - rate_up(kk)));
+        } else if dp < -rate_down(kk) {
+            next = next.min(probe + (out[kk] - lo) / (-rate_down(kk) - dp));
+        }
+        for &k in idx {
+            for e in [p0[k] - floor, 1.0 - p0[k]] {
+                if e > probe && e < next {
+                    next = e;
+                }
+            }
+        }
+        let next = next.max(probe).min(end);
+        let qn = linf_row_max(idx, cols, v, p0, floor, next, out).0;
+        let slope = (qn - q) / (next - eps);
+        if slope <= 1e-15 * scale.max(1e-300) {
+            break;
+        }
+        segs.push((slope, next - eps));
+        eps = next;
+        q = qn;
+    }
+}
+
+/// The root `μ` of a nonincreasing piecewise-linear `f(μ) = target`, given every breakpoint
+/// (in any order) and that `f` is affine between them: exact up to rounding.
+pub(crate) fn pwl_root(
+    f: impl Fn(f64) -> f64,
+    breakpoints: &mut [f64],
+    target: f64,
+) -> f64 {
+    breakpoints.sort_unstable_by(f64::total_cmp);
+    let n = breakpoints.len();
+    if n == 0 {
+        return 0.0;
+    }
+    // Largest breakpoint with f ≥ target (f is nonincreasing).
+    let (mut lo, mut hi) = (0usize, n);
+    if f(breakpoints[0]) < target {
+        // The root lies left of every breakpoint, where `f` is one affine piece.
+        let b0 = breakpoints[0];
+        let (f0, fl) = (f(b0), f(b0 - 1.0));
+        return if f0 == fl { b0 } else { b0 - (target - f0) / (fl - f0) };
+    }
+    while hi - lo > 1 {
+        let mid = (lo + hi) / 2;
+        if f(breakpoints[mid]) >= target {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    let a = breakpoints[lo];
+    let fa = f(a);
+    if hi == n {
+        return a; // f is constant to the right of the last breakpoint
+    }
+    let b = breakpoints[hi];
+    let fb = f(b);
+    if fa == fb {
+        a
+    } else {
+        (a + (fa - target) * (b - a) / (fa - fb)).clamp(a, b)
+    }
+}
+
+/// Euclidean projection of `y` onto `{l ≤ x ≤ u, Σ x = mass}` (needs `Σl ≤ mass ≤ Σu`), exact:
+/// `x = clip(y − μ, l, u)` with `μ` the root of a piecewise-linear equation.
+pub(crate) fn project_box_simplex(
+    y: &[f64],
+    l: &[f64],
+    u: &[f64],
+    mass: f64,
+    x: &mut [f64],
+    bp: &mut Vec<f64>,
+) -> f64 {
+    bp.clear();
+    for i in 0..y.len() {
+        bp.push(y[i] - u[i]);
+        bp.push(y[i] - l[i]);
+    }
+    let f = |mu: f64| -> f64 { (0..y.len()).map(|i| (y[i] - mu).clamp(l[i], u[i])).sum() };
+    let mu = pwl_root(f, bp, mass);
+    for i in 0..y.len() {
+        x[i] = (y[i] - mu).clamp(l[i], u[i]);
+    }
+    mu
+}
+
+/// `argmin ½‖x − y‖² + η‖x − x0‖₁` over `{x ≥ floor, Σ x = 1}`, exact: per entry a soft
+/// threshold towards `x0` shifted by the row multiplier `μ`, clipped at the floor.
+pub(crate) fn l1_row_prox(
+    y: &[f64],
+    x0: &[f64],
+    floor: f64,
+    eta: f64,
+    x: &mut [f64],
+    bp: &mut Vec<f64>,
+) {
+    let at = |i: usize, mu: f64| -> f64 {
+        let w = y[i] - mu - x0[i];
+        let soft = w.signum() * (w.abs() - eta).max(0.0);
+        (x0[i] + soft).max(floor)
+    };
+    bp.clear();
+    for i in 0..y.len() {
+        bp.push(y[i] - x0[i] - eta);
+        bp.push(y[i] - x0[i] + eta);
+        bp.push(y[i] + eta - floor);
+    }
+    let mu = pwl_root(|mu| (0..y.len()).map(|i| at(i, mu)).sum(), bp, 1.0);
+    for i in 0..y.len() {
+        x[i] = at(i, mu);
+    }
+}
