@@ -6,7 +6,7 @@
 //!
 //! Modules, bottom to top: [`model`] and [`utility`]; [`policy`], [`kernel`], [`ambiguity`];
 //! [`eval`] (exact occupancy and Theorem-1 gradients); [`sample`] (trajectory estimators);
-//! [`solve`] (the driver loop and the algorithms); [`io`] (model files).
+//! [`robust`] (robust Bellman operators, robust policy evaluation); [`solve`] (the driver loop and the algorithms); [`io`] (model files).
 
 // Numeric kernels index several arrays in step; explicit ranges read clearer there.
 #![allow(clippy::needless_range_loop)]
@@ -18,6 +18,7 @@ pub mod kernel;
 pub mod model;
 pub mod policy;
 pub mod preset;
+pub mod robust;
 pub mod sample;
 pub mod solve;
 pub mod utility;

@@ -307,6 +307,7 @@ impl<'a> Algorithm1<'a> {
             objective: f,
             grad_map_theta: gt,
             grad_map_xi: gx,
+            residual: None,
             samples: self.samples,
             seconds: clock.elapsed().as_secs_f64(),
         };

@@ -4,10 +4,12 @@
 //! limit and the observers (progress bars, logs), so algorithms hold no I/O.
 
 pub mod algorithm1;
+pub mod robust_dp;
 
 use std::time::Instant;
 
 pub use algorithm1::{Algorithm1, Algorithm1Result, Algorithm1Settings};
+pub use robust_dp::{DpMethod, DpResult, DpSettings, RobustDp};
 
 /// How a solve ended.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -31,10 +33,13 @@ pub struct IterRecord {
     pub iteration: usize,
     /// `F(θ, ξ)` at the iterate, exact.
     pub objective: f64,
-    /// `‖G_θ‖`, exact.
+    /// `‖G_θ‖`, exact (0 for solvers without a gradient mapping: dynamic programming).
     pub grad_map_theta: f64,
-    /// `‖G_ξ‖`, exact.
+    /// `‖G_ξ‖`, exact (0 for solvers without a gradient mapping).
     pub grad_map_xi: f64,
+    /// Bellman residual `‖T v − v‖∞` (dynamic programming only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual: Option<f64>,
     /// Sampled transitions so far.
     pub samples: u64,
     /// Seconds since the solve started.
@@ -112,7 +117,8 @@ pub fn run<S: Solver>(
         let rec = solver.next_iter(&clock)?;
         let bad = !(rec.objective.is_finite()
             && rec.grad_map_theta.is_finite()
-            && rec.grad_map_xi.is_finite());
+            && rec.grad_map_xi.is_finite()
+            && rec.residual.is_none_or(f64::is_finite));
         for o in observers.iter_mut() {
             o.observe(&rec);
         }

@@ -1,0 +1,299 @@
+//! Robust Bellman operators and robust evaluation of a fixed policy (SPEC §9).
+//!
+//! Everything is in the internal cost sense: nature maximizes the cost (`Nature::Adversarial`)
+//! or, for the optimistic variants CRAAM offers, minimizes it (`Nature::Optimistic`). Values
+//! are mapped back to the model's sense by the callers that report them.
+
+use crate::ambiguity::{Objective, OracleScratch, RectangularSet};
+use crate::eval::linear::{LinearSettings, LinearWorkspace, PolicyMatrix};
+use crate::eval::EvalError;
+use crate::model::{Kernel, Mdp};
+
+/// Whether nature works against the agent or for it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Nature {
+    /// Nature picks the worst kernel (robust).
+    #[default]
+    Adversarial,
+    /// Nature picks the best kernel (optimistic).
+    Optimistic,
+}
+
+/// A robust MDP: costs and discount of an [`Mdp`] with an ambiguity set around its kernel.
+pub struct RobustMdp<'a> {
+    pub mdp: &'a Mdp,
+    pub set: &'a dyn RectangularSet,
+    pub nature: Nature,
+}
+
+/// Buffers for the operators.
+#[derive(Default)]
+pub struct BellmanWorkspace {
+    order: Vec<u32>,
+    neg: Vec<f64>,
+    scratch: OracleScratch,
+    unit: Vec<f64>,
+}
+
+impl BellmanWorkspace {
+    /// Sorts the states by ascending `v` (the hint the oracles use for dense rows).
+    fn sort(&mut self, v: &[f64], nature: Nature) {
+        self.order.clear();
+        self.order.extend(0..v.len() as u32);
+        match nature {
+            Nature::Adversarial => self
+                .order
+                .sort_unstable_by(|&i, &j| v[i as usize].total_cmp(&v[j as usize])),
+            Nature::Optimistic => {
+                self.neg.clear();
+                self.neg.extend(v.iter().map(|x| -x));
+                self.order
+                    .sort_unstable_by(|&i, &j| v[j as usize].total_cmp(&v[i as usize]));
+            }
+        }
+    }
+}
+
+impl<'a> RobustMdp<'a> {
+    pub fn new(mdp: &'a Mdp, set: &'a dyn RectangularSet, nature: Nature) -> Self {
+        RobustMdp { mdp, set, nature }
+    }
+    pub fn n_states(&self) -> usize {
+        self.mdp.n_states()
+    }
+    pub fn n_actions(&self) -> usize {
+        self.mdp.n_actions()
+    }
+    pub fn gamma(&self) -> f64 {
+        self.mdp.gamma()
+    }
+    /// A kernel buffer on the set's pattern, holding the nominal kernel.
+    pub fn nominal(&self) -> Kernel {
+        self.set.nominal().clone()
+    }
+
+    /// One state of the fixed-policy operator: `Σ_a π_a c_a + γ · (max or min over the state's
+    /// kernels of Σ_a π_a ⟨ξ_a, v⟩)`. Writes the state's rows of `xi`.
+    fn policy_state(
+        &self,
+        s: usize,
+        pi_s: &[f64],
+        v: &[f64],
+        xi: &mut [f64],
+        ws: &mut BellmanWorkspace,
+    ) -> f64 {
+        let na = self.n_actions();
+        let c = &self.mdp.cost()[s * na..(s + 1) * na];
+        let base: f64 = (0..na).map(|a| pi_s[a] * c[a]).sum();
+        let g = self.gamma();
+        match self.nature {
+            Nature::Adversarial => {
+                let obj = Objective {
+                    v,
+                    order: Some(&ws.order),
+                };
+                base + g * self.set.worst_case(s, pi_s, obj, xi, &mut ws.scratch)
+            }
+            Nature::Optimistic => {
+                let obj = Objective {
+                    v: &ws.neg,
+                    order: Some(&ws.order),
+                };
+                base - g * self.set.worst_case(s, pi_s, obj, xi, &mut ws.scratch)
+            }
+        }
+    }
+
+    /// One state of the optimal operator; writes `π(·|s)` and the state's rows of `xi`.
+    fn optimal_state(
+        &self,
+        s: usize,
+        v: &[f64],
+        pi_s: &mut [f64],
+        xi: &mut [f64],
+        ws: &mut BellmanWorkspace,
+    ) -> f64 {
+        let na = self.n_actions();
+        let c = &self.mdp.cost()[s * na..(s + 1) * na];
+        let g = self.gamma();
+        match self.nature {
+            Nature::Adversarial => {
+                let obj = Objective {
+                    v,
+                    order: Some(&ws.order),
+                };
+                self.set
+                    .robust_choice(s, c, g, obj, pi_s, xi, &mut ws.scratch)
+            }
+            Nature::Optimistic => {
+                // min_π min_ξ: deterministic; each action with the whole budget on its row.
+                let obj = Objective {
+                    v: &ws.neg,
+                    order: Some(&ws.order),
+                };
+                let (mut best, mut arg) = (f64::INFINITY, 0);
+                for a in 0..na {
+                    let q = c[a] - g * self.set.row_worst(s, a, obj, xi, &mut ws.scratch);
+                    if q < best {
+                        (best, arg) = (q, a);
+                    }
+                }
+                pi_s.fill(0.0);
+                pi_s[arg] = 1.0;
+                ws.unit.clear();
+                ws.unit.extend((0..na).map(|a| f64::from(a == arg)));
+                let unit = std::mem::take(&mut ws.unit);
+                self.set.worst_case(s, &unit, obj, xi, &mut ws.scratch);
+                ws.unit = unit;
+                best
+            }
+        }
+    }
+
+    /// `out = T_π v` (robust policy evaluation operator), with nature's response in `xi`.
+    pub fn bellman_policy(
+        &self,
+        pi: &[f64],
+        v: &[f64],
+        out: &mut [f64],
+        xi: &mut [f64],
+        ws: &mut BellmanWorkspace,
+    ) {
+        let na = self.n_actions();
+        ws.sort(v, self.nature);
+        for s in 0..self.n_states() {
+            out[s] = self.policy_state(s, &pi[s * na..(s + 1) * na], v, xi, ws);
+        }
+    }
+
+    /// `out = T v` (robust optimal operator), with the agent's robust choice in `pi` and
+    /// nature's response in `xi`.
+    pub fn bellman_optimal(
+        &self,
+        v: &[f64],
+        out: &mut [f64],
+        pi: &mut [f64],
+        xi: &mut [f64],
+        ws: &mut BellmanWorkspace,
+    ) {
+        let na = self.n_actions();
+        ws.sort(v, self.nature);
+        for s in 0..self.n_states() {
+            out[s] = self.optimal_state(s, v, &mut pi[s * na..(s + 1) * na], xi, ws);
+        }
+    }
+
+    /// One Gauss-Seidel sweep of `T` in place; returns `max_s |v_new(s) − v_old(s)|`.
+    pub fn gauss_seidel_optimal(
+        &self,
+        v: &mut [f64],
+        pi: &mut [f64],
+        xi: &mut [f64],
+        ws: &mut BellmanWorkspace,
+    ) -> f64 {
+        let na = self.n_actions();
+        ws.sort(v, self.nature);
+        let mut change = 0.0f64;
+        for s in 0..self.n_states() {
+            if self.nature == Nature::Optimistic {
+                ws.neg[s] = -v[s];
+            }
+            let new = self.optimal_state(s, v, &mut pi[s * na..(s + 1) * na], xi, ws);
+            change = change.max((new - v[s]).abs());
+            v[s] = new;
+            if self.nature == Nature::Optimistic {
+                ws.neg[s] = -new;
+            }
+        }
+        change
+    }
+
+    /// `v = (I − γ P_{π,ξ})⁻¹ c_π`: the value of `π` under the fixed kernel `ξ` (set pattern).
+    pub fn evaluate_fixed(
+        &self,
+        pi: &[f64],
+        xi: &[f64],
+        v: &mut [f64],
+        lin: &mut LinearEval,
+    ) -> Result<(), EvalError> {
+        let p = self.set.pattern();
+        let (ns, na) = (self.n_states(), self.n_actions());
+        lin.rhs.resize(ns, 0.0);
+        let c = self.mdp.cost();
+        for s in 0..ns {
+            lin.rhs[s] = (0..na).map(|a| pi[s * na + a] * c[s * na + a]).sum();
+        }
+        if LinearWorkspace::needs_weights(&lin.settings, ns) {
+            PolicyMatrix::fill_weights(p, xi, pi, &mut lin.weights, &mut lin.weights_t);
+        }
+        let m = PolicyMatrix {
+            pattern: p,
+            kernel: xi,
+            pi,
+            gamma: self.gamma(),
+            weights: &lin.weights,
+            weights_t: &lin.weights_t,
+        };
+        lin.workspace.prepare(&m, &lin.settings)?;
+        lin.workspace.solve(&m, &lin.settings, false, &lin.rhs, v)?;
+        Ok(())
+    }
+
+    /// Robust evaluation of a fixed policy: the fixed point of `T_π`, by policy iteration for
+    /// nature (respond to `v`, solve the linear system under that kernel, repeat), starting
+    /// from `v`. Stops when `‖T_π v − v‖∞ ≤ residual`; returns the number of linear solves and
+    /// the last residual, with `v = T_π v` and nature's response in `xi`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn evaluate_policy(
+        &self,
+        pi: &[f64],
+        v: &mut [f64],
+        xi: &mut [f64],
+        residual: f64,
+        max_solves: usize,
+        ws: &mut BellmanWorkspace,
+        lin: &mut LinearEval,
+    ) -> Result<(usize, f64), EvalError> {
+        let ns = self.n_states();
+        let mut tv = vec![0.0; ns];
+        let mut solves = 0;
+        loop {
+            self.bellman_policy(pi, v, &mut tv, xi, ws);
+            let r = sup_dist(&tv, v);
+            v.copy_from_slice(&tv);
+            if r <= residual || solves >= max_solves {
+                return Ok((solves, r));
+            }
+            self.evaluate_fixed(pi, xi, v, lin)?;
+            solves += 1;
+        }
+    }
+}
+
+/// Linear-solve state for [`RobustMdp::evaluate_fixed`].
+#[derive(Default)]
+pub struct LinearEval {
+    pub settings: LinearSettings,
+    workspace: LinearWorkspace,
+    weights: Vec<f64>,
+    weights_t: Vec<f64>,
+    rhs: Vec<f64>,
+}
+
+impl LinearEval {
+    pub fn new(settings: LinearSettings) -> Self {
+        LinearEval {
+            settings,
+            ..LinearEval::default()
+        }
+    }
+}
+
+/// `max_i |a_i − b_i|`.
+pub fn sup_dist(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
