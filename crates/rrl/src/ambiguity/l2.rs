@@ -282,6 +282,9 @@ impl RectangularSet for L2Ball {
         if spend(u_hi, &mut reach) <= k2 {
             // Nature can push every action up to the lowest saturated value: that action wins.
             pi[a_end] = 1.0;
+            for a in 0..na {
+                ts[a] = reach(a, u_hi).0;
+            }
             ts[a_end] = t_end[a_end];
         } else {
             let (mut lo, mut hi) = (u_lo, u_hi);
@@ -311,7 +314,7 @@ impl RectangularSet for L2Ball {
         let x0 = self.nominal.values();
         for a in 0..na {
             let r = p.row(s, a);
-            if pi[a] > 0.0 && ts[a] > 0.0 {
+            if ts[a] > 0.0 {
                 self.row_path(s, a, v, ts[a], &mut out, &mut sort);
                 xi[r.clone()].copy_from_slice(&out[..r.len()]);
             } else {

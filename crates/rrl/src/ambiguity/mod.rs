@@ -155,7 +155,8 @@ pub trait RectangularSet: AmbiguitySet {
 
     /// The robust choice at state `s`: `min_{π∈Δ(A)} max_ξ Σ_a π_a (cost_a + γ ⟨ξ(s,a,·), v⟩)`.
     /// Writes `π` (one weight per action) and a worst kernel for it into `xi`; returns the
-    /// value. Deterministic for sa-rectangular sets, randomized in general for s-rectangular.
+    /// value. `(π, ξ)` is a saddle point: no action does better than the value against `ξ`.
+    /// Deterministic for sa-rectangular sets, randomized in general for s-rectangular.
     #[allow(clippy::too_many_arguments)]
     fn robust_choice(
         &self,
@@ -217,15 +218,7 @@ pub(crate) fn sa_robust_choice<S: RectangularSet + ?Sized>(
     }
     pi[..na].fill(0.0);
     pi[best.1] = 1.0;
-    // Rows of the other actions back to nominal; the chosen row again at its worst.
-    let x0 = set.nominal().values();
-    for a in 0..na {
-        if a != best.1 {
-            let r = p.row(s, a);
-            xi[r.clone()].copy_from_slice(&x0[r]);
-        }
-    }
-    set.row_worst(s, best.1, obj, xi, sc);
+    // Every row stays at its worst: a saddle point, not only a response to the chosen action.
     best.0
 }
 

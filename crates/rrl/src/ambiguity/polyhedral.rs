@@ -253,9 +253,9 @@ impl PolyhedralBall {
                     let mut gsum = 0.0;
                     for (i, k) in r.clone().enumerate() {
                         let free = y[o + i] - mu;
-                        if h[i] == g[i] && x0[k] + eps < 1.0 {
+                        if h[i] == g[i] && free > h[i] && x0[k] + eps < 1.0 {
                             gsum += free - h[i];
-                        } else if h[i] == f[i] && x0[k] - eps > floor {
+                        } else if h[i] == f[i] && free < h[i] && x0[k] - eps > floor {
                             gsum += h[i] - free;
                         }
                     }
@@ -263,7 +263,7 @@ impl PolyhedralBall {
                 };
                 let mut hi = 0.0f64;
                 for (r, &o) in rows.iter().zip(&offsets) {
-                    hi = hi.max(gain(r, o, 0.0, xi));
+                    hi = hi.max(gain(r, o, EPS0, xi));
                 }
                 let mut spend = |eta: f64, xi: &mut [f64]| -> f64 {
                     let mut total = 0.0;
@@ -271,10 +271,10 @@ impl PolyhedralBall {
                         let top = eps_max(r);
                         let e = if gain(r, o, top, xi) > eta {
                             top
-                        } else if gain(r, o, 0.0, xi) <= eta {
+                        } else if gain(r, o, EPS0, xi) <= eta {
                             0.0
                         } else {
-                            bisect_decreasing(|e| gain(r, o, e, xi), 0.0, top, eta)
+                            bisect_decreasing(|e| gain(r, o, e, xi), EPS0, top, eta)
                         };
                         gain(r, o, e, xi);
                         total += e;
@@ -290,6 +290,10 @@ impl PolyhedralBall {
         }
     }
 }
+
+/// The radius standing in for `0⁺` where a row's marginal gain is read: at exactly 0 the box
+/// pins every entry and the simplex multiplier is not determined.
+const EPS0: f64 = 1e-14;
 
 /// For a nonincreasing `f` on `[lo, hi]` with `f(lo) > target ≥ f(hi)`, the smallest point
 /// with `f ≤ target` found by bisection to machine precision, refined by a secant step when

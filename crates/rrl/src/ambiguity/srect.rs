@@ -60,7 +60,8 @@ pub(crate) fn allocate(w: &[f64], c: &Curves<'_>, kappa: f64, eps: &mut [f64]) -
 /// the level `u` from `min_a g_a(0)`: every action below `u` spends `g_a⁻¹(u)`, the spending rate
 /// is `Σ 1/(γ slope_a)`, and events are an action entering, a piece ending, the budget running
 /// out, or an action saturating. At the end `π_a ∝ 1/slope_a` over the actions in play (an
-/// action that saturated takes all the weight). Writes `ε` and `π`.
+/// action that saturated takes all the weight). Writes `ε` and `π`; `(π, ε)` is a saddle
+/// point: every action with budget sits at the level `u`, the others start above it.
 pub(crate) fn robust_choice(
     base: &[f64],
     gamma: f64,
@@ -131,13 +132,6 @@ pub(crate) fn robust_choice(
             for &a in &active {
                 pi[a] = 1.0 / slope(a, &cur).unwrap().0 / total;
             }
-        }
-    }
-    // Budget spent on actions that end with zero weight is wasted on them: give it back (their
-    // rows stay nominal), which does not change the value of the mixed choice.
-    for a in 0..na {
-        if pi[a] == 0.0 {
-            eps[a] = 0.0;
         }
     }
 }

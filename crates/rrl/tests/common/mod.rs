@@ -1,6 +1,8 @@
 #![allow(dead_code)]
 //! Seeded random instances shared by the integration tests.
 
+pub mod conic;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
