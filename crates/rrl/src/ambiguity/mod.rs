@@ -97,7 +97,7 @@ pub enum Rectangularity {
 }
 
 /// A linear objective for the worst-case oracles: `v` over next states, and optionally every
-/// state sorted by ascending `v` (a hint that makes dense rows linear-time; it may be stale).
+/// state sorted by ascending `v` (exactly: dense rows are then read off it in linear time).
 #[derive(Clone, Copy, Debug)]
 pub struct Objective<'a> {
     pub v: &'a [f64],

@@ -6,8 +6,8 @@
 //! with exact per-row subproblems (soft thresholds, box-constrained simplices).
 
 use super::rows::{
-    l1_row_max, l1_row_prox, l1_segments, linf_row_max, linf_segments, project_box_simplex,
-    sorted_row,
+    dot_row, l1_row_max, l1_row_prox, l1_segments, linf_row_max, linf_segments, nominal_row,
+    project_box_simplex, sorted_row,
 };
 use super::srect::{self, Curves};
 use super::{
@@ -138,6 +138,25 @@ impl PolyhedralBall {
         }
     }
 
+    /// [`Self::row_at`], or the nominal row (value from `sc.f`) when the row gets no budget.
+    fn row_or_nominal(
+        &self,
+        s: usize,
+        a: usize,
+        eps: f64,
+        obj: Objective<'_>,
+        xi: &mut [f64],
+        sc: &mut OracleScratch,
+    ) -> f64 {
+        if eps > 0.0 {
+            self.row_at(s, a, eps, obj, xi, sc)
+        } else {
+            let p = self.nominal.pattern();
+            nominal_row(p.row(s, a), p.cols(), obj.v, self.nominal.values(), xi);
+            sc.f[a]
+        }
+    }
+
     /// The value curves of every row of state `s` into the scratch (pieces up to `κ_s`), and
     /// the nominal values `⟨ξ⁰(s,a,·), v⟩` into `sc.f`.
     fn curves(&self, s: usize, obj: Objective<'_>, sc: &mut OracleScratch) {
@@ -152,7 +171,7 @@ impl PolyhedralBall {
         for a in 0..na {
             let r = p.row(s, a);
             sorted_row(r.clone(), cols, p.n_states(), obj.v, obj.order, &mut sc.idx);
-            sc.f.push(r.clone().map(|k| p0[k] * obj.v[cols[k] as usize]).sum());
+            sc.f.push(dot_row(r.clone(), cols, obj.v, p0));
             match self.norm {
                 Norm::L1 => l1_segments(&sc.idx, cols, obj.v, p0, self.floor, cap, &mut sc.segs),
                 Norm::Linf => linf_segments(
@@ -430,7 +449,7 @@ impl RectangularSet for PolyhedralBall {
         );
         let mut value = 0.0;
         for a in 0..na {
-            let q = self.row_at(s, a, eps[a], obj, xi, sc);
+            let q = self.row_or_nominal(s, a, eps[a], obj, xi, sc);
             value += w[a] * q;
         }
         sc.eps = eps;
@@ -469,7 +488,7 @@ impl RectangularSet for PolyhedralBall {
         );
         let mut value = 0.0;
         for a in 0..na {
-            let q = self.row_at(s, a, eps[a], obj, xi, sc);
+            let q = self.row_or_nominal(s, a, eps[a], obj, xi, sc);
             value += pi[a] * (cost[a] + gamma * q);
         }
         sc.eps = eps;

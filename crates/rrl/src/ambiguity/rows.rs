@@ -4,9 +4,8 @@
 //!
 //! Entries are addressed by their index `k` in the pattern; `v` is indexed by next state.
 
-/// Fills `idx` with the entries of `row` sorted by ascending `v[cols[k]]`. With `order` (all
-/// states by ascending `v`, possibly stale) and a dense row, the hint plus an insertion sort
-/// makes this linear when the hint is right.
+/// Fills `idx` with the entries of `row` sorted by ascending `v[cols[k]]`. With `order` (every
+/// state sorted by ascending `v`) a dense row is read off it in linear time.
 pub(crate) fn sorted_row(
     row: std::ops::Range<usize>,
     cols: &[u32],
@@ -18,23 +17,38 @@ pub(crate) fn sorted_row(
     idx.clear();
     match order {
         Some(ord) if row.len() == n_states && ord.len() == n_states => {
+            // A dense row lists every state in index order: entry = start + state.
             idx.extend(ord.iter().map(|&c| row.start + c as usize));
-            // Insertion sort: cheap when the hint is (nearly) right.
-            for i in 1..idx.len() {
-                let k = idx[i];
-                let key = v[cols[k] as usize];
-                let mut j = i;
-                while j > 0 && v[cols[idx[j - 1]] as usize] > key {
-                    idx[j] = idx[j - 1];
-                    j -= 1;
-                }
-                idx[j] = k;
-            }
         }
         _ => {
             idx.extend(row);
             idx.sort_unstable_by(|&i, &j| v[cols[i] as usize].total_cmp(&v[cols[j] as usize]));
         }
+    }
+}
+
+/// `⟨p0_row, v⟩` and a copy of the nominal row into `out`.
+#[inline]
+pub(crate) fn nominal_row(
+    row: std::ops::Range<usize>,
+    cols: &[u32],
+    v: &[f64],
+    p0: &[f64],
+    out: &mut [f64],
+) -> f64 {
+    out[row.clone()].copy_from_slice(&p0[row.clone()]);
+    dot_row(row, cols, v, p0)
+}
+
+/// `⟨p_row, v⟩` over a row's entries.
+#[inline]
+pub(crate) fn dot_row(row: std::ops::Range<usize>, cols: &[u32], v: &[f64], p: &[f64]) -> f64 {
+    let (p, c) = (&p[row.clone()], &cols[row]);
+    if p.len() == v.len() {
+        // Dense rows: the columns are 0..n, so read v directly (vectorizes).
+        p.iter().zip(v).map(|(a, b)| a * b).sum()
+    } else {
+        p.iter().zip(c).map(|(a, &j)| a * v[j as usize]).sum()
     }
 }
 
@@ -50,23 +64,23 @@ pub(crate) fn l1_row_max(
     t: f64,
     out: &mut [f64],
 ) -> f64 {
+    let Some(&top) = idx.last() else { return 0.0 };
+    let (lo, hi) = idx.iter().fold((usize::MAX, 0), |(a, b), &k| (a.min(k), b.max(k + 1)));
+    let mut value = nominal_row(lo..hi, cols, v, p0, out);
+    let vtop = v[cols[top] as usize];
+    let mut budget = 0.5 * t;
     for &k in idx {
-        out[k] = p0[k];
-    }
-    if let Some(&top) = idx.last() {
-        let vtop = v[cols[top] as usize];
-        let mut budget = 0.5 * t;
-        for &k in idx {
-            if budget <= 0.0 || k == top || v[cols[k] as usize] >= vtop {
-                break;
-            }
-            let take = (p0[k] - floor).max(0.0).min(budget);
-            out[k] -= take;
-            out[top] += take;
-            budget -= take;
+        let vk = v[cols[k] as usize];
+        if budget <= 0.0 || k == top || vk >= vtop {
+            break;
         }
+        let take = (p0[k] - floor).max(0.0).min(budget);
+        out[k] -= take;
+        out[top] += take;
+        value += take * (vtop - vk);
+        budget -= take;
     }
-    idx.iter().map(|&k| out[k] * v[cols[k] as usize]).sum()
+    value
 }
 
 /// The value curve `t ↦ max_{‖p−p0‖₁ ≤ t} ⟨p, v⟩` of an L1 row as (slope, length) pieces with

@@ -25,6 +25,8 @@ pub struct RobustMdp<'a> {
     pub mdp: &'a Mdp,
     pub set: &'a dyn RectangularSet,
     pub nature: Nature,
+    /// Whether some row of the set's pattern lists every state.
+    dense_rows: bool,
 }
 
 /// Buffers for the operators.
@@ -37,27 +39,56 @@ pub struct BellmanWorkspace {
 }
 
 impl BellmanWorkspace {
-    /// Sorts the states by ascending `v` (the hint the oracles use for dense rows).
-    fn sort(&mut self, v: &[f64], nature: Nature) {
+    /// Sorts the states by ascending `v` (by descending `v` for an optimistic nature, which
+    /// maximizes `−v`); only where some row is dense, the rows that read it.
+    fn sort(&mut self, v: &[f64], nature: Nature, dense_rows: bool) {
         self.order.clear();
+        self.neg.clear();
+        self.neg.extend(v.iter().map(|x| -x));
+        if !dense_rows {
+            return;
+        }
         self.order.extend(0..v.len() as u32);
         match nature {
             Nature::Adversarial => self
                 .order
                 .sort_unstable_by(|&i, &j| v[i as usize].total_cmp(&v[j as usize])),
             Nature::Optimistic => {
-                self.neg.clear();
-                self.neg.extend(v.iter().map(|x| -x));
                 self.order
                     .sort_unstable_by(|&i, &j| v[j as usize].total_cmp(&v[i as usize]));
             }
         }
     }
+
+    /// Keeps the order exact after `v[s]` changed (Gauss-Seidel): move `s` to its new place.
+    fn reorder(&mut self, s: usize, v: &[f64], nature: Nature) {
+        if self.order.is_empty() {
+            return;
+        }
+        let key = |i: u32| match nature {
+            Nature::Adversarial => v[i as usize],
+            Nature::Optimistic => -v[i as usize],
+        };
+        let from = self.order.iter().position(|&i| i as usize == s).expect("state in order");
+        self.order.remove(from);
+        let k = key(s as u32);
+        let to = self.order.partition_point(|&i| key(i) < k);
+        self.order.insert(to, s as u32);
+    }
 }
 
 impl<'a> RobustMdp<'a> {
     pub fn new(mdp: &'a Mdp, set: &'a dyn RectangularSet, nature: Nature) -> Self {
-        RobustMdp { mdp, set, nature }
+        let p = set.pattern();
+        let ns = p.n_states();
+        let dense_rows = (0..ns * p.n_actions())
+            .any(|r| p.row_ptr()[r + 1] - p.row_ptr()[r] == ns);
+        RobustMdp {
+            mdp,
+            set,
+            nature,
+            dense_rows,
+        }
     }
     pub fn n_states(&self) -> usize {
         self.mdp.n_states()
@@ -91,14 +122,14 @@ impl<'a> RobustMdp<'a> {
             Nature::Adversarial => {
                 let obj = Objective {
                     v,
-                    order: Some(&ws.order),
+                    order: (!ws.order.is_empty()).then_some(&ws.order[..]),
                 };
                 base + g * self.set.worst_case(s, pi_s, obj, xi, &mut ws.scratch)
             }
             Nature::Optimistic => {
                 let obj = Objective {
                     v: &ws.neg,
-                    order: Some(&ws.order),
+                    order: (!ws.order.is_empty()).then_some(&ws.order[..]),
                 };
                 base - g * self.set.worst_case(s, pi_s, obj, xi, &mut ws.scratch)
             }
@@ -121,7 +152,7 @@ impl<'a> RobustMdp<'a> {
             Nature::Adversarial => {
                 let obj = Objective {
                     v,
-                    order: Some(&ws.order),
+                    order: (!ws.order.is_empty()).then_some(&ws.order[..]),
                 };
                 self.set
                     .robust_choice(s, c, g, obj, pi_s, xi, &mut ws.scratch)
@@ -130,7 +161,7 @@ impl<'a> RobustMdp<'a> {
                 // min_π min_ξ: deterministic; each action with the whole budget on its row.
                 let obj = Objective {
                     v: &ws.neg,
-                    order: Some(&ws.order),
+                    order: (!ws.order.is_empty()).then_some(&ws.order[..]),
                 };
                 let (mut best, mut arg) = (f64::INFINITY, 0);
                 for a in 0..na {
@@ -161,7 +192,7 @@ impl<'a> RobustMdp<'a> {
         ws: &mut BellmanWorkspace,
     ) {
         let na = self.n_actions();
-        ws.sort(v, self.nature);
+        ws.sort(v, self.nature, self.dense_rows);
         for s in 0..self.n_states() {
             out[s] = self.policy_state(s, &pi[s * na..(s + 1) * na], v, xi, ws);
         }
@@ -178,7 +209,7 @@ impl<'a> RobustMdp<'a> {
         ws: &mut BellmanWorkspace,
     ) {
         let na = self.n_actions();
-        ws.sort(v, self.nature);
+        ws.sort(v, self.nature, self.dense_rows);
         for s in 0..self.n_states() {
             out[s] = self.optimal_state(s, v, &mut pi[s * na..(s + 1) * na], xi, ws);
         }
@@ -193,18 +224,14 @@ impl<'a> RobustMdp<'a> {
         ws: &mut BellmanWorkspace,
     ) -> f64 {
         let na = self.n_actions();
-        ws.sort(v, self.nature);
+        ws.sort(v, self.nature, self.dense_rows);
         let mut change = 0.0f64;
         for s in 0..self.n_states() {
-            if self.nature == Nature::Optimistic {
-                ws.neg[s] = -v[s];
-            }
             let new = self.optimal_state(s, v, &mut pi[s * na..(s + 1) * na], xi, ws);
             change = change.max((new - v[s]).abs());
             v[s] = new;
-            if self.nature == Nature::Optimistic {
-                ws.neg[s] = -new;
-            }
+            ws.neg[s] = -new;
+            ws.reorder(s, v, self.nature);
         }
         change
     }

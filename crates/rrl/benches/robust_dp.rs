@@ -1,0 +1,128 @@
+//! Robust dynamic programming on the shared instances (`gen_garnet.py`, copied from
+//! `../shared/bench/`): γ = 0.99, support `nominal`, tolerance 1e-6, one thread, CSV parsing
+//! excluded (as in CRAAM2's figures). Each case prints its iterations, residual and guarantee
+//! once before timing.
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+use rrl::ambiguity::{build, Radius, Support};
+use rrl::io::craam;
+use rrl::model::Mdp;
+use rrl::robust::{Nature, RobustMdp};
+use rrl::solve::robust_dp::{solve, DpMethod, DpSettings};
+
+fn main() {
+    divan::main();
+}
+
+fn instance(name: &str, args: [&str; 4]) -> Mdp {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../target/bench-instances");
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join(format!("{name}.csv"));
+    if !path.exists() {
+        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("benches/gen_garnet.py");
+        let status = std::process::Command::new("python3")
+            .arg(script)
+            .args(args)
+            .arg(&path)
+            .status()
+            .expect("python3 runs gen_garnet.py");
+        assert!(status.success());
+    }
+    craam::parse(&std::fs::read_to_string(&path).unwrap(), 0.99).unwrap()
+}
+
+fn dense() -> &'static Mdp {
+    static M: OnceLock<Mdp> = OnceLock::new();
+    M.get_or_init(|| instance("dense", ["100", "100", "100", "1"]))
+}
+
+fn sparse() -> &'static Mdp {
+    static M: OnceLock<Mdp> = OnceLock::new();
+    M.get_or_init(|| instance("sparse", ["1000", "10", "10", "2"]))
+}
+
+fn case(mdp: &Mdp, set: &str, method: DpMethod) {
+    let set = build(set, mdp.kernel(), &Radius::Scalar(0.1), Support::Nominal, 0.0).unwrap();
+    let settings = DpSettings {
+        method,
+        tolerance: 1e-6,
+        ..DpSettings::default()
+    };
+    let r = solve(RobustMdp::new(mdp, set.as_ref(), Nature::Adversarial), settings).unwrap();
+    divan::black_box(&r.values);
+}
+
+fn report(label: &str, mdp: &Mdp, set: &str, method: DpMethod) {
+    let s = build(set, mdp.kernel(), &Radius::Scalar(0.1), Support::Nominal, 0.0).unwrap();
+    let settings = DpSettings {
+        method,
+        tolerance: 1e-6,
+        ..DpSettings::default()
+    };
+    let r = solve(RobustMdp::new(mdp, s.as_ref(), Nature::Adversarial), settings).unwrap();
+    eprintln!(
+        "{label} {set} {}: {:?}, {} iterations, {} sweeps, {} linear solves, residual {:.2e}, bound {:.2e}, {:.3} s, ρᵀv = {:.9}",
+        method.name(),
+        r.status,
+        r.iterations,
+        r.sweeps,
+        r.linear_solves,
+        r.residual,
+        r.error_bound,
+        r.seconds,
+        r.objective
+    );
+}
+
+const METHODS: [DpMethod; 4] = [
+    DpMethod::PartialPolicyIteration,
+    DpMethod::ModifiedPolicyIteration,
+    DpMethod::ValueIteration,
+    DpMethod::GaussSeidel,
+];
+
+#[divan::bench(args = METHODS, sample_count = 3, sample_size = 1)]
+fn dense_s_rect_l1(m: DpMethod) {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        for m in METHODS {
+            report("dense 100x100", dense(), "s-rect-l1", m)
+        }
+    });
+    case(dense(), "s-rect-l1", m);
+}
+
+#[divan::bench(args = METHODS, sample_count = 3, sample_size = 1)]
+fn dense_sa_rect_l1(m: DpMethod) {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        for m in METHODS {
+            report("dense 100x100", dense(), "sa-rect-l1", m)
+        }
+    });
+    case(dense(), "sa-rect-l1", m);
+}
+
+#[divan::bench(args = METHODS, sample_count = 3, sample_size = 1)]
+fn sparse_s_rect_l1(m: DpMethod) {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        for m in METHODS {
+            report("sparse 1000x10x10", sparse(), "s-rect-l1", m)
+        }
+    });
+    case(sparse(), "s-rect-l1", m);
+}
+
+#[divan::bench(args = METHODS, sample_count = 3, sample_size = 1)]
+fn sparse_sa_rect_l1(m: DpMethod) {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        for m in METHODS {
+            report("sparse 1000x10x10", sparse(), "sa-rect-l1", m)
+        }
+    });
+    case(sparse(), "sa-rect-l1", m);
+}
