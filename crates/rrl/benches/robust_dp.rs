@@ -44,24 +44,46 @@ fn sparse() -> &'static Mdp {
 }
 
 fn case(mdp: &Mdp, set: &str, method: DpMethod) {
-    let set = build(set, mdp.kernel(), &Radius::Scalar(0.1), Support::Nominal, 0.0).unwrap();
+    let set = build(
+        set,
+        mdp.kernel(),
+        &Radius::Scalar(0.1),
+        Support::Nominal,
+        0.0,
+    )
+    .unwrap();
     let settings = DpSettings {
         method,
         tolerance: 1e-6,
         ..DpSettings::default()
     };
-    let r = solve(RobustMdp::new(mdp, set.as_ref(), Nature::Adversarial), settings).unwrap();
+    let r = solve(
+        RobustMdp::new(mdp, set.as_ref(), Nature::Adversarial),
+        settings,
+    )
+    .unwrap();
     divan::black_box(&r.values);
 }
 
 fn report(label: &str, mdp: &Mdp, set: &str, method: DpMethod) {
-    let s = build(set, mdp.kernel(), &Radius::Scalar(0.1), Support::Nominal, 0.0).unwrap();
+    let s = build(
+        set,
+        mdp.kernel(),
+        &Radius::Scalar(0.1),
+        Support::Nominal,
+        0.0,
+    )
+    .unwrap();
     let settings = DpSettings {
         method,
         tolerance: 1e-6,
         ..DpSettings::default()
     };
-    let r = solve(RobustMdp::new(mdp, s.as_ref(), Nature::Adversarial), settings).unwrap();
+    let r = solve(
+        RobustMdp::new(mdp, s.as_ref(), Nature::Adversarial),
+        settings,
+    )
+    .unwrap();
     eprintln!(
         "{label} {set} {}: {:?}, {} iterations, {} sweeps, {} linear solves, residual {:.2e}, bound {:.2e}, {:.3} s, ρᵀv = {:.9}",
         method.name(),

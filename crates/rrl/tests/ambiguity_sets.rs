@@ -7,7 +7,9 @@ mod common;
 
 use common::conic::{Conic, Terms};
 use common::*;
-use rrl::ambiguity::{build, AmbiguityError, Objective, OracleScratch, Radius, RectangularSet, Support};
+use rrl::ambiguity::{
+    build, AmbiguityError, Objective, OracleScratch, Radius, RectangularSet, Support,
+};
 use rrl::model::{Mdp, MdpBuilder, Sense};
 
 const SETS: [&str; 7] = [
@@ -54,17 +56,47 @@ struct Case {
 /// The sets on a few models, supports, floors and per-block radii.
 fn cases() -> Vec<Case> {
     let mut out = Vec::new();
-    let models = [(random_mdp(1, 5, 3, 0.9), Support::Full), (sparse_mdp(2, 6, 3), Support::Nominal), (sparse_mdp(3, 5, 2), Support::Full)];
+    let models = [
+        (random_mdp(1, 5, 3, 0.9), Support::Full),
+        (sparse_mdp(2, 6, 3), Support::Nominal),
+        (sparse_mdp(3, 5, 2), Support::Full),
+    ];
     for (mi, (mdp, support)) in models.iter().enumerate() {
         for name in SETS {
             let by_state = name.starts_with("s-");
-            let blocks = if by_state { mdp.n_states() } else { mdp.n_states() * mdp.n_actions() };
+            let blocks = if by_state {
+                mdp.n_states()
+            } else {
+                mdp.n_states() * mdp.n_actions()
+            };
             let mut r = rng(100 + mi as u64);
-            let scale = if name.ends_with("kl") { 0.3 } else if name.ends_with("linf") { 0.15 } else { 0.4 };
+            let scale = if name.ends_with("kl") {
+                0.3
+            } else if name.ends_with("linf") {
+                0.15
+            } else {
+                0.4
+            };
             let radius: Vec<f64> = (0..blocks).map(|_| scale * (0.05 + unif(&mut r))).collect();
-            let floor = if mi == 0 && !name.ends_with("kl") { 0.01 } else { 0.0 };
-            let set = build(name, mdp.kernel(), &Radius::PerBlock(radius.clone()), *support, floor).unwrap();
-            out.push(Case { set, name, radius, floor });
+            let floor = if mi == 0 && !name.ends_with("kl") {
+                0.01
+            } else {
+                0.0
+            };
+            let set = build(
+                name,
+                mdp.kernel(),
+                &Radius::PerBlock(radius.clone()),
+                *support,
+                floor,
+            )
+            .unwrap();
+            out.push(Case {
+                set,
+                name,
+                radius,
+                floor,
+            });
         }
     }
     out
@@ -77,8 +109,16 @@ fn add_set(cp: &mut Conic, c: &Case, s: usize) {
     let na = p.n_actions();
     let x0 = c.set.nominal().values();
     let base = p.state_rows(s).start;
-    let rows: Vec<std::ops::Range<usize>> = (0..na).map(|a| p.row(s, a).start - base..p.row(s, a).end - base).collect();
-    let radius = |a: usize| if c.name.starts_with("s-") { c.radius[s] } else { c.radius[s * na + a] };
+    let rows: Vec<std::ops::Range<usize>> = (0..na)
+        .map(|a| p.row(s, a).start - base..p.row(s, a).end - base)
+        .collect();
+    let radius = |a: usize| {
+        if c.name.starts_with("s-") {
+            c.radius[s]
+        } else {
+            c.radius[s * na + a]
+        }
+    };
     for r in &rows {
         cp.eq(r.clone().map(|j| (j, 1.0)).collect(), 1.0);
         for j in r.clone() {
@@ -142,7 +182,11 @@ fn add_set(cp: &mut Conic, c: &Case, s: usize) {
                 }
                 let t = cp.var();
                 taus.push((t, 1.0));
-                cp.exp([(vec![(t, 1.0)], 0.0), (vec![(j, -1.0)], 0.0), (Vec::new(), q)]);
+                cp.exp([
+                    (vec![(t, 1.0)], 0.0),
+                    (vec![(j, -1.0)], 0.0),
+                    (Vec::new(), q),
+                ]);
             }
             cp.le(taus, radius(a));
         }
@@ -159,14 +203,39 @@ fn oracles_agree_with_clarabel() {
         for trial in 0..4 {
             let s = trial % ns;
             let v: Vec<f64> = (0..ns).map(|_| 2.0 * unif(&mut r) - 1.0).collect();
-            let w = if trial == 0 { (0..na).map(|a| f64::from(a == 0)).collect() } else { distribution(&mut r, na) };
+            let w = if trial == 0 {
+                (0..na).map(|a| f64::from(a == 0)).collect()
+            } else {
+                distribution(&mut r, na)
+            };
             let mut xi = c.set.nominal().values().to_vec();
-            let got = c.set.worst_case(s, &w, Objective::new(&v), &mut xi, &mut OracleScratch::default());
-            assert!(c.set.contains(&xi, 1e-9), "{} case {ci}: oracle point outside the set", c.name);
+            let got = c.set.worst_case(
+                s,
+                &w,
+                Objective::new(&v),
+                &mut xi,
+                &mut OracleScratch::default(),
+            );
+            assert!(
+                c.set.contains(&xi, 1e-9),
+                "{} case {ci}: oracle point outside the set",
+                c.name
+            );
             let base = p.state_rows(s).start;
             let n = p.state_rows(s).len();
-            let value: f64 = (0..na).map(|a| w[a] * p.row(s, a).map(|k| xi[k] * v[p.cols()[k] as usize]).sum::<f64>()).sum();
-            assert!((value - got).abs() < 1e-12, "{}: returned value {got} vs its point {value}", c.name);
+            let value: f64 = (0..na)
+                .map(|a| {
+                    w[a] * p
+                        .row(s, a)
+                        .map(|k| xi[k] * v[p.cols()[k] as usize])
+                        .sum::<f64>()
+                })
+                .sum();
+            assert!(
+                (value - got).abs() < 1e-12,
+                "{}: returned value {got} vs its point {value}",
+                c.name
+            );
             let mut cp = Conic::new(n);
             for a in 0..na {
                 for k in p.row(s, a) {
@@ -175,7 +244,12 @@ fn oracles_agree_with_clarabel() {
             }
             add_set(&mut cp, c, s);
             let (_, obj) = cp.solve();
-            assert!((got + obj).abs() < 1e-7, "{} case {ci} trial {trial}: rrl {got} vs clarabel {}", c.name, -obj);
+            assert!(
+                (got + obj).abs() < 1e-7,
+                "{} case {ci} trial {trial}: rrl {got} vs clarabel {}",
+                c.name,
+                -obj
+            );
             checked += 1;
         }
     }
@@ -193,7 +267,10 @@ fn feasible_point(c: &Case, r: &mut rand_chacha::ChaCha8Rng) -> Vec<f64> {
     for s in 0..ns {
         for a in 0..na {
             let row = p.row(s, a);
-            let support: Vec<usize> = row.clone().filter(|&k| !c.name.ends_with("kl") || x0[k] > 0.0).collect();
+            let support: Vec<usize> = row
+                .clone()
+                .filter(|&k| !c.name.ends_with("kl") || x0[k] > 0.0)
+                .collect();
             let d = distribution(r, support.len());
             let m = 1.0 - c.floor * row.len() as f64;
             for k in row.clone() {
@@ -220,14 +297,25 @@ fn feasible_point(c: &Case, r: &mut rand_chacha::ChaCha8Rng) -> Vec<f64> {
             } else if c.name.ends_with("l2") {
                 row.clone().map(|k| (x[k] - x0[k]).powi(2)).sum::<f64>()
             } else {
-                row.clone().filter(|&k| x[k] > 0.0).map(|k| x[k] * (x[k] / x0[k]).ln()).sum()
+                row.clone()
+                    .filter(|&k| x[k] > 0.0)
+                    .map(|k| x[k] * (x[k] / x0[k]).ln())
+                    .sum()
             };
         }
-        if c.name.ends_with("l2") { tot.sqrt() } else { tot }
+        if c.name.ends_with("l2") {
+            tot.sqrt()
+        } else {
+            tot
+        }
     };
     let by_state = c.name.starts_with("s-");
     for s in 0..ns {
-        let blocks: Vec<Option<usize>> = if by_state { vec![None] } else { (0..na).map(Some).collect() };
+        let blocks: Vec<Option<usize>> = if by_state {
+            vec![None]
+        } else {
+            (0..na).map(Some).collect()
+        };
         for blk in blocks {
             let rad = match blk {
                 None => c.radius[s],
@@ -258,10 +346,17 @@ fn projections_agree_with_clarabel_and_satisfy_the_variational_inequality() {
         let x0 = c.set.nominal().values();
         for trial in 0..2 {
             let scale = [0.3, 1.5][trial];
-            let y: Vec<f64> = x0.iter().map(|&x| x + scale * (unif(&mut r) - 0.5)).collect();
+            let y: Vec<f64> = x0
+                .iter()
+                .map(|&x| x + scale * (unif(&mut r) - 0.5))
+                .collect();
             let mut x = y.clone();
             c.set.project(&mut x);
-            assert!(c.set.contains(&x, 1e-9), "{} case {ci}: projection outside the set", c.name);
+            assert!(
+                c.set.contains(&x, 1e-9),
+                "{} case {ci}: projection outside the set",
+                c.name
+            );
             for s in 0..ns {
                 let rows = p.state_rows(s);
                 let mut cp = Conic::new(rows.len());
@@ -271,18 +366,36 @@ fn projections_agree_with_clarabel_and_satisfy_the_variational_inequality() {
                 }
                 add_set(&mut cp, c, s);
                 let (sol, _) = cp.solve();
-                let d = rows.clone().map(|k| (sol[k - rows.start] - x[k]).abs()).fold(0.0, f64::max);
+                let d = rows
+                    .clone()
+                    .map(|k| (sol[k - rows.start] - x[k]).abs())
+                    .fold(0.0, f64::max);
                 let ours: f64 = rows.clone().map(|k| (x[k] - y[k]).powi(2)).sum();
-                let theirs: f64 = rows.clone().map(|k| (sol[k - rows.start] - y[k]).powi(2)).sum();
+                let theirs: f64 = rows
+                    .clone()
+                    .map(|k| (sol[k - rows.start] - y[k]).powi(2))
+                    .sum();
                 // Unique minimizer: ours is feasible, so it must be no farther than clarabel's.
-                assert!(ours <= theirs + 1e-9, "{} case {ci} state {s}: ours {ours} vs clarabel {theirs}", c.name);
+                assert!(
+                    ours <= theirs + 1e-9,
+                    "{} case {ci} state {s}: ours {ours} vs clarabel {theirs}",
+                    c.name
+                );
                 assert!(d < 1e-5, "{} case {ci} state {s}: projection differs from clarabel by {d} (ours {ours}, clarabel {theirs})", c.name);
             }
             for _ in 0..50 {
                 let z = feasible_point(c, &mut r);
-                assert!(c.set.contains(&z, 1e-9), "{} case {ci}: test point outside the set", c.name);
+                assert!(
+                    c.set.contains(&z, 1e-9),
+                    "{} case {ci}: test point outside the set",
+                    c.name
+                );
                 let vi: f64 = (0..x.len()).map(|k| (y[k] - x[k]) * (z[k] - x[k])).sum();
-                assert!(vi <= 1e-9, "{} case {ci}: variational inequality {vi}", c.name);
+                assert!(
+                    vi <= 1e-9,
+                    "{} case {ci}: variational inequality {vi}",
+                    c.name
+                );
             }
         }
     }
@@ -302,16 +415,34 @@ fn robust_choices_are_saddle_points() {
             let mut pi = vec![0.0; na];
             let mut xi = c.set.nominal().values().to_vec();
             let mut sc = OracleScratch::default();
-            let value = c.set.robust_choice(s, &cost, gamma, Objective::new(&v), &mut pi, &mut xi, &mut sc);
+            let value = c.set.robust_choice(
+                s,
+                &cost,
+                gamma,
+                Objective::new(&v),
+                &mut pi,
+                &mut xi,
+                &mut sc,
+            );
             assert!(c.set.contains(&xi, 1e-9));
             assert!((pi.iter().sum::<f64>() - 1.0).abs() < 1e-12 && pi.iter().all(|&x| x >= 0.0));
             if pi.iter().filter(|&&x| x > 1e-6).count() > 1 {
                 mixed += 1;
             }
             // The agent cannot beat the value against ξ*.
-            let q = |a: usize| cost[a] + gamma * p.row(s, a).map(|k| xi[k] * v[p.cols()[k] as usize]).sum::<f64>();
+            let q = |a: usize| {
+                cost[a]
+                    + gamma
+                        * p.row(s, a)
+                            .map(|k| xi[k] * v[p.cols()[k] as usize])
+                            .sum::<f64>()
+            };
             let best = (0..na).map(q).fold(f64::INFINITY, f64::min);
-            assert!((best - value).abs() < 1e-7, "{} case {ci} s={s}: best response to ξ* {best} vs value {value}", c.name);
+            assert!(
+                (best - value).abs() < 1e-7,
+                "{} case {ci} s={s}: best response to ξ* {best} vs value {value}",
+                c.name
+            );
             // Nature cannot beat the value against π* (clarabel).
             let base = p.state_rows(s).start;
             let mut cp = Conic::new(p.state_rows(s).len());
@@ -323,7 +454,11 @@ fn robust_choices_are_saddle_points() {
             add_set(&mut cp, c, s);
             let (_, obj) = cp.solve();
             let nature = pi.iter().zip(&cost).map(|(a, b)| a * b).sum::<f64>() - obj;
-            assert!((nature - value).abs() < 1e-7, "{} case {ci} s={s}: nature's best {nature} vs value {value}", c.name);
+            assert!(
+                (nature - value).abs() < 1e-7,
+                "{} case {ci} s={s}: nature's best {nature} vs value {value}",
+                c.name
+            );
         }
     }
     assert!(mixed > 0, "no randomized robust choice was exercised");
@@ -333,23 +468,54 @@ fn robust_choices_are_saddle_points() {
 fn invalid_settings_name_the_row() {
     let mdp = random_mdp(4, 3, 2, 0.9);
     let k = mdp.kernel();
-    let e = build("s-rect-l1", k, &Radius::Scalar(-0.1), Support::Full, 0.0).err().unwrap();
+    let e = build("s-rect-l1", k, &Radius::Scalar(-0.1), Support::Full, 0.0)
+        .err()
+        .unwrap();
     assert!(matches!(e, AmbiguityError::Radius { .. }));
     assert!(e.to_string().contains("state 0"), "{e}");
-    let e = build("sa-rect-linf", k, &Radius::PerBlock(vec![0.1, 0.1, 0.1, 0.1, 0.1, f64::NAN]), Support::Full, 0.0).err().unwrap();
+    let e = build(
+        "sa-rect-linf",
+        k,
+        &Radius::PerBlock(vec![0.1, 0.1, 0.1, 0.1, 0.1, f64::NAN]),
+        Support::Full,
+        0.0,
+    )
+    .err()
+    .unwrap();
     assert!(e.to_string().contains("(s=2, a=1)"), "{e}");
-    let e = build("sa-rect-l1", k, &Radius::PerBlock(vec![0.1; 4]), Support::Full, 0.0).err().unwrap();
+    let e = build(
+        "sa-rect-l1",
+        k,
+        &Radius::PerBlock(vec![0.1; 4]),
+        Support::Full,
+        0.0,
+    )
+    .err()
+    .unwrap();
     assert!(e.to_string().contains("6 radii needed"), "{e}");
-    let e = build("sa-rect-l1", k, &Radius::Scalar(0.1), Support::Full, 0.5).err().unwrap();
-    assert!(e.to_string().contains("(s=0, a=0)") && e.to_string().contains("floor"), "{e}");
-    let e = build("s-rect-linf", k, &Radius::Scalar(0.1), Support::Full, 0.2).err().unwrap();
+    let e = build("sa-rect-l1", k, &Radius::Scalar(0.1), Support::Full, 0.5)
+        .err()
+        .unwrap();
+    assert!(
+        e.to_string().contains("(s=0, a=0)") && e.to_string().contains("floor"),
+        "{e}"
+    );
+    let e = build("s-rect-linf", k, &Radius::Scalar(0.1), Support::Full, 0.2)
+        .err()
+        .unwrap();
     assert!(matches!(e, AmbiguityError::NominalOutside { .. }), "{e}");
     assert!(e.to_string().contains("outside its own set"), "{e}");
-    let e = build("sa-rect-kl", k, &Radius::Scalar(0.1), Support::Full, 0.01).err().unwrap();
+    let e = build("sa-rect-kl", k, &Radius::Scalar(0.1), Support::Full, 0.01)
+        .err()
+        .unwrap();
     assert!(e.to_string().contains("floor"), "{e}");
-    let e = build("l7-ball", k, &Radius::Scalar(0.1), Support::Full, 0.0).err().unwrap();
+    let e = build("l7-ball", k, &Radius::Scalar(0.1), Support::Full, 0.0)
+        .err()
+        .unwrap();
     assert!(e.to_string().contains("unknown ambiguity set"), "{e}");
-    let e = build("sa-rect-l1", k, &Radius::Scalar(0.1), Support::Full, -1.0).err().unwrap();
+    let e = build("sa-rect-l1", k, &Radius::Scalar(0.1), Support::Full, -1.0)
+        .err()
+        .unwrap();
     assert!(e.to_string().contains("floor -1"), "{e}");
 }
 
@@ -367,6 +533,9 @@ fn membership_has_a_tolerance() {
         assert!(!set.contains(&far, 1e-9), "{name}: a far point inside");
         let mut bad = x0.clone();
         bad[row.start] += 1e-6;
-        assert!(!set.contains(&bad, 1e-9) && set.contains(&bad, 1e-5), "{name}: tolerance");
+        assert!(
+            !set.contains(&bad, 1e-9) && set.contains(&bad, 1e-5),
+            "{name}: tolerance"
+        );
     }
 }

@@ -19,7 +19,14 @@ const METHODS: [DpMethod; 4] = [
     DpMethod::PartialPolicyIteration,
 ];
 
-fn run(mdp: &Mdp, set: &str, radius: f64, support: Support, nature: Nature, m: DpMethod) -> DpResult {
+fn run(
+    mdp: &Mdp,
+    set: &str,
+    radius: f64,
+    support: Support,
+    nature: Nature,
+    m: DpMethod,
+) -> DpResult {
     let set = build(set, mdp.kernel(), &Radius::Scalar(radius), support, 0.0).unwrap();
     let settings = DpSettings {
         method: m,
@@ -46,10 +53,26 @@ fn craam_l1_oracle() {
     let cost_v = [-1.0, -2.0, -5.0, -4.0]; // internal cost sense: v = −z
     for (t, expect) in [(0.0, 2.3), (1.0, 1.1), (2.0, 1.0)] {
         for name in ["sa-rect-l1", "s-rect-l1"] {
-            let set = build(name, mdp.kernel(), &Radius::Scalar(t), Support::Nominal, 0.0).unwrap();
+            let set = build(
+                name,
+                mdp.kernel(),
+                &Radius::Scalar(t),
+                Support::Nominal,
+                0.0,
+            )
+            .unwrap();
             let mut xi = set.nominal().values().to_vec();
-            let worst = -set.row_worst(0, 0, Objective::new(&cost_v), &mut xi, &mut OracleScratch::default());
-            assert!((worst - expect).abs() < 1e-12, "{name} t={t}: {worst} vs {expect}");
+            let worst = -set.row_worst(
+                0,
+                0,
+                Objective::new(&cost_v),
+                &mut xi,
+                &mut OracleScratch::default(),
+            );
+            assert!(
+                (worst - expect).abs() < 1e-12,
+                "{name} t={t}: {worst} vs {expect}"
+            );
         }
     }
 }
@@ -63,14 +86,27 @@ fn chain() -> Mdp {
 #[test]
 fn craam_chain_every_method() {
     let mdp = chain();
-    for set in ["sa-rect-l1", "s-rect-l1", "sa-rect-linf", "s-rect-linf", "sa-rect-l2", "s-rect-l2", "sa-rect-kl", "none"] {
+    for set in [
+        "sa-rect-l1",
+        "s-rect-l1",
+        "sa-rect-linf",
+        "s-rect-linf",
+        "sa-rect-l2",
+        "s-rect-l2",
+        "sa-rect-kl",
+        "none",
+    ] {
         for m in METHODS {
             let r = run(&mdp, set, 0.0, Support::Nominal, Nature::Adversarial, m);
             for (got, want) in r.values.iter().zip([8.91, 9.9, 11.0]) {
                 assert!((got - want).abs() < 1e-8, "{set} {m:?}: {:?}", r.values);
             }
             for s in 0..3 {
-                assert!((r.policy[s * 2 + 1] - 1.0).abs() < 1e-12, "{set} {m:?}: policy {:?}", r.policy);
+                assert!(
+                    (r.policy[s * 2 + 1] - 1.0).abs() < 1e-12,
+                    "{set} {m:?}: policy {:?}",
+                    r.policy
+                );
             }
         }
     }
@@ -95,10 +131,32 @@ fn craam_lottery_robust_and_optimistic() {
     let mdp = lottery();
     for (t, robust, optimistic) in [(1.0, 18.0, 36.0), (0.5, 20.25, 29.25), (0.0, 22.5, 22.5)] {
         for m in METHODS {
-            let r = run(&mdp, "sa-rect-l1", t, Support::Nominal, Nature::Adversarial, m);
-            assert!((r.values[0] - robust).abs() < 1e-8, "t={t} {m:?}: {}", r.values[0]);
-            let o = run(&mdp, "sa-rect-l1", t, Support::Nominal, Nature::Optimistic, m);
-            assert!((o.values[0] - optimistic).abs() < 1e-8, "t={t} {m:?}: {}", o.values[0]);
+            let r = run(
+                &mdp,
+                "sa-rect-l1",
+                t,
+                Support::Nominal,
+                Nature::Adversarial,
+                m,
+            );
+            assert!(
+                (r.values[0] - robust).abs() < 1e-8,
+                "t={t} {m:?}: {}",
+                r.values[0]
+            );
+            let o = run(
+                &mdp,
+                "sa-rect-l1",
+                t,
+                Support::Nominal,
+                Nature::Optimistic,
+                m,
+            );
+            assert!(
+                (o.values[0] - optimistic).abs() < 1e-8,
+                "t={t} {m:?}: {}",
+                o.values[0]
+            );
         }
     }
 }
@@ -128,7 +186,13 @@ fn brute_force(mdp: &Mdp) -> Vec<f64> {
             m[s * (ns + 1) + ns] = c[s * na + a];
         }
         for col in 0..ns {
-            let piv = (col..ns).max_by(|&i, &j| m[i * (ns + 1) + col].abs().total_cmp(&m[j * (ns + 1) + col].abs())).unwrap();
+            let piv = (col..ns)
+                .max_by(|&i, &j| {
+                    m[i * (ns + 1) + col]
+                        .abs()
+                        .total_cmp(&m[j * (ns + 1) + col].abs())
+                })
+                .unwrap();
             for k in 0..=ns {
                 m.swap(col * (ns + 1) + k, piv * (ns + 1) + k);
             }
@@ -152,10 +216,23 @@ fn brute_force(mdp: &Mdp) -> Vec<f64> {
 fn radius_zero_is_the_nominal_optimum() {
     let mdp = random_mdp(7, 5, 3, 0.9);
     let want = brute_force(&mdp);
-    for set in ["sa-rect-l1", "s-rect-l1", "sa-rect-linf", "s-rect-linf", "sa-rect-l2", "s-rect-l2", "sa-rect-kl", "none"] {
+    for set in [
+        "sa-rect-l1",
+        "s-rect-l1",
+        "sa-rect-linf",
+        "s-rect-linf",
+        "sa-rect-l2",
+        "s-rect-l2",
+        "sa-rect-kl",
+        "none",
+    ] {
         for m in METHODS {
             let r = run(&mdp, set, 0.0, Support::Full, Nature::Adversarial, m);
-            assert!(rel_err(&r.values, &want) < 1e-9, "{set} {m:?}: {:?} vs {want:?}", r.values);
+            assert!(
+                rel_err(&r.values, &want) < 1e-9,
+                "{set} {m:?}: {:?} vs {want:?}",
+                r.values
+            );
         }
     }
 }
@@ -163,11 +240,34 @@ fn radius_zero_is_the_nominal_optimum() {
 #[test]
 fn s_rect_equals_sa_rect_with_one_action() {
     let mdp = random_mdp(11, 6, 1, 0.9);
-    for (s, sa) in [("s-rect-l1", "sa-rect-l1"), ("s-rect-linf", "sa-rect-linf"), ("s-rect-l2", "sa-rect-l2")] {
+    for (s, sa) in [
+        ("s-rect-l1", "sa-rect-l1"),
+        ("s-rect-linf", "sa-rect-linf"),
+        ("s-rect-l2", "sa-rect-l2"),
+    ] {
         for t in [0.05, 0.3] {
-            let a = run(&mdp, s, t, Support::Full, Nature::Adversarial, DpMethod::PartialPolicyIteration);
-            let b = run(&mdp, sa, t, Support::Full, Nature::Adversarial, DpMethod::PartialPolicyIteration);
-            assert!(rel_err(&a.values, &b.values) < 1e-9, "{s} t={t}: {:?} vs {:?}", a.values, b.values);
+            let a = run(
+                &mdp,
+                s,
+                t,
+                Support::Full,
+                Nature::Adversarial,
+                DpMethod::PartialPolicyIteration,
+            );
+            let b = run(
+                &mdp,
+                sa,
+                t,
+                Support::Full,
+                Nature::Adversarial,
+                DpMethod::PartialPolicyIteration,
+            );
+            assert!(
+                rel_err(&a.values, &b.values) < 1e-9,
+                "{s} t={t}: {:?} vs {:?}",
+                a.values,
+                b.values
+            );
         }
     }
 }
@@ -175,11 +275,33 @@ fn s_rect_equals_sa_rect_with_one_action() {
 #[test]
 fn robust_values_are_monotone_in_the_radius() {
     let mdp = random_mdp(5, 5, 3, 0.9);
-    for set in ["sa-rect-l1", "s-rect-l1", "sa-rect-linf", "s-rect-linf", "sa-rect-l2", "s-rect-l2", "sa-rect-kl"] {
+    for set in [
+        "sa-rect-l1",
+        "s-rect-l1",
+        "sa-rect-linf",
+        "s-rect-linf",
+        "sa-rect-l2",
+        "s-rect-l2",
+        "sa-rect-kl",
+    ] {
         let mut prev: Option<Vec<f64>> = None;
         for t in [0.0, 0.02, 0.1, 0.3, 0.8] {
-            let r = run(&mdp, set, t, Support::Full, Nature::Adversarial, DpMethod::PartialPolicyIteration);
-            let o = run(&mdp, set, t, Support::Full, Nature::Optimistic, DpMethod::PartialPolicyIteration);
+            let r = run(
+                &mdp,
+                set,
+                t,
+                Support::Full,
+                Nature::Adversarial,
+                DpMethod::PartialPolicyIteration,
+            );
+            let o = run(
+                &mdp,
+                set,
+                t,
+                Support::Full,
+                Nature::Optimistic,
+                DpMethod::PartialPolicyIteration,
+            );
             if let Some(p) = &prev {
                 // Costs: robust values rise with the radius.
                 for s in 0..5 {
@@ -187,7 +309,10 @@ fn robust_values_are_monotone_in_the_radius() {
                 }
             }
             for s in 0..5 {
-                assert!(o.values[s] <= r.values[s] + 1e-9, "{set} t={t}: optimistic above robust");
+                assert!(
+                    o.values[s] <= r.values[s] + 1e-9,
+                    "{set} t={t}: optimistic above robust"
+                );
             }
             prev = Some(r.values);
         }
@@ -196,12 +321,31 @@ fn robust_values_are_monotone_in_the_radius() {
 
 #[test]
 fn every_method_agrees_on_random_models() {
-    for (seed, set) in [(1, "s-rect-l1"), (2, "sa-rect-l1"), (3, "s-rect-linf"), (4, "s-rect-l2"), (5, "sa-rect-kl"), (6, "sa-rect-linf")] {
+    for (seed, set) in [
+        (1, "s-rect-l1"),
+        (2, "sa-rect-l1"),
+        (3, "s-rect-linf"),
+        (4, "s-rect-l2"),
+        (5, "sa-rect-kl"),
+        (6, "sa-rect-linf"),
+    ] {
         let mdp = random_mdp(seed, 6, 3, 0.95);
-        let reference = run(&mdp, set, 0.2, Support::Full, Nature::Adversarial, DpMethod::ValueIteration);
+        let reference = run(
+            &mdp,
+            set,
+            0.2,
+            Support::Full,
+            Nature::Adversarial,
+            DpMethod::ValueIteration,
+        );
         for m in METHODS {
             let r = run(&mdp, set, 0.2, Support::Full, Nature::Adversarial, m);
-            let d = r.values.iter().zip(&reference.values).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            let d = r
+                .values
+                .iter()
+                .zip(&reference.values)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
             assert!(d < 2e-9, "{set} {m:?}: {d}");
         }
     }
@@ -213,9 +357,32 @@ fn reward_sense_reports_reward_values() {
     let mdp = random_mdp(9, 4, 2, 0.9);
     let (ns, na) = (4, 2);
     let neg: Vec<f64> = mdp.cost().iter().map(|c| -c).collect();
-    let rew = Mdp::from_dense(ns, na, 0.9, mdp.initial().to_vec(), &mdp.kernel().to_dense(), &neg, Sense::Reward).unwrap();
-    let a = run(&mdp, "s-rect-l1", 0.2, Support::Full, Nature::Adversarial, DpMethod::PartialPolicyIteration);
-    let b = run(&rew, "s-rect-l1", 0.2, Support::Full, Nature::Adversarial, DpMethod::PartialPolicyIteration);
+    let rew = Mdp::from_dense(
+        ns,
+        na,
+        0.9,
+        mdp.initial().to_vec(),
+        &mdp.kernel().to_dense(),
+        &neg,
+        Sense::Reward,
+    )
+    .unwrap();
+    let a = run(
+        &mdp,
+        "s-rect-l1",
+        0.2,
+        Support::Full,
+        Nature::Adversarial,
+        DpMethod::PartialPolicyIteration,
+    );
+    let b = run(
+        &rew,
+        "s-rect-l1",
+        0.2,
+        Support::Full,
+        Nature::Adversarial,
+        DpMethod::PartialPolicyIteration,
+    );
     for s in 0..ns {
         assert!((a.values[s] + b.values[s]).abs() < 1e-9);
     }
@@ -224,13 +391,24 @@ fn reward_sense_reports_reward_values() {
 #[test]
 fn not_converging_is_reported() {
     let mdp = random_mdp(3, 5, 2, 0.99);
-    let set = build("s-rect-l1", mdp.kernel(), &Radius::Scalar(0.1), Support::Full, 0.0).unwrap();
+    let set = build(
+        "s-rect-l1",
+        mdp.kernel(),
+        &Radius::Scalar(0.1),
+        Support::Full,
+        0.0,
+    )
+    .unwrap();
     let settings = DpSettings {
         method: DpMethod::ValueIteration,
         max_iterations: 5,
         ..DpSettings::default()
     };
-    let r = solve(RobustMdp::new(&mdp, set.as_ref(), Nature::Adversarial), settings).unwrap();
+    let r = solve(
+        RobustMdp::new(&mdp, set.as_ref(), Nature::Adversarial),
+        settings,
+    )
+    .unwrap();
     assert_eq!(r.status, Status::MaxIterations);
     assert!(r.message.contains("did not converge"), "{}", r.message);
     assert!(r.error_bound > 1e-6);

@@ -296,7 +296,12 @@ impl RectangularSet for KlBall {
         let r = p.row(s, a);
         sc.y.clear();
         sc.y.extend(p.cols()[r.clone()].iter().map(|&c| obj.v[c as usize]));
-        tilt_worst(&self.nominal.values()[r.clone()], &sc.y, self.t(s, a), &mut xi[r.clone()]);
+        tilt_worst(
+            &self.nominal.values()[r.clone()],
+            &sc.y,
+            self.t(s, a),
+            &mut xi[r.clone()],
+        );
         r.zip(&sc.y).map(|(k, &vk)| xi[k] * vk).sum()
     }
     fn worst_case(

@@ -127,8 +127,16 @@ impl L2Ball {
             out[i] = x0[i] + t * v[c as usize];
         }
         simplex::project_floor(&mut out[..r.len()], self.floor, 1.0, sort);
-        let q = cols.iter().enumerate().map(|(i, &c)| out[i] * v[c as usize]).sum();
-        let r2 = out[..r.len()].iter().zip(x0).map(|(a, b)| (a - b) * (a - b)).sum();
+        let q = cols
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| out[i] * v[c as usize])
+            .sum();
+        let r2 = out[..r.len()]
+            .iter()
+            .zip(x0)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum();
         (q, r2)
     }
 }

@@ -114,6 +114,7 @@ impl<'a> Objective<'a> {
 #[derive(Default, Debug)]
 pub struct OracleScratch {
     idx: Vec<usize>,
+    pairs: Vec<(f64, usize)>,
     segs: Vec<(f64, f64)>,
     seg_ptr: Vec<usize>,
     eps: Vec<f64>,
@@ -248,8 +249,12 @@ pub fn build(
     Ok(match name {
         "sa-rect-l1" => Box::new(PolyhedralBall::sa_rect_l1(nominal, radius, support, floor)?),
         "s-rect-l1" => Box::new(PolyhedralBall::s_rect_l1(nominal, radius, support, floor)?),
-        "sa-rect-linf" => Box::new(PolyhedralBall::sa_rect_linf(nominal, radius, support, floor)?),
-        "s-rect-linf" => Box::new(PolyhedralBall::s_rect_linf(nominal, radius, support, floor)?),
+        "sa-rect-linf" => Box::new(PolyhedralBall::sa_rect_linf(
+            nominal, radius, support, floor,
+        )?),
+        "s-rect-linf" => Box::new(PolyhedralBall::s_rect_linf(
+            nominal, radius, support, floor,
+        )?),
         "sa-rect-l2" => Box::new(L2Ball::sa_rect(nominal, radius, support, floor)?),
         "s-rect-l2" => Box::new(L2Ball::s_rect(nominal, radius, support, floor)?),
         "sa-rect-kl" => Box::new(KlBall::sa_rect(nominal, radius, support, floor)?),

@@ -6,8 +6,8 @@
 //! with exact per-row subproblems (soft thresholds, box-constrained simplices).
 
 use super::rows::{
-    dot_row, l1_row_max, l1_row_prox, l1_segments, linf_row_max, linf_segments, nominal_row,
-    project_box_simplex, sorted_row,
+    dot_row, l1_prefix, l1_row_max, l1_row_prox, l1_segments, linf_row_max, linf_segments,
+    nominal_row, project_box_simplex, sorted_row,
 };
 use super::srect::{self, Curves};
 use super::{
@@ -43,7 +43,15 @@ impl PolyhedralBall {
         support: Support,
         floor: f64,
     ) -> Result<Self, AmbiguityError> {
-        Self::build("sa-rect-l1", Norm::L1, false, nominal, radius, support, floor)
+        Self::build(
+            "sa-rect-l1",
+            Norm::L1,
+            false,
+            nominal,
+            radius,
+            support,
+            floor,
+        )
     }
     /// `s-rect-l1`: `Σ_a ‖ξ(s,a,·) − ξ⁰(s,a,·)‖₁ ≤ κ_s`.
     pub fn s_rect_l1(
@@ -61,7 +69,15 @@ impl PolyhedralBall {
         support: Support,
         floor: f64,
     ) -> Result<Self, AmbiguityError> {
-        Self::build("sa-rect-linf", Norm::Linf, false, nominal, radius, support, floor)
+        Self::build(
+            "sa-rect-linf",
+            Norm::Linf,
+            false,
+            nominal,
+            radius,
+            support,
+            floor,
+        )
     }
     /// `s-rect-linf`: `Σ_a ‖ξ(s,a,·) − ξ⁰(s,a,·)‖_∞ ≤ κ_s`.
     pub fn s_rect_linf(
@@ -70,7 +86,15 @@ impl PolyhedralBall {
         support: Support,
         floor: f64,
     ) -> Result<Self, AmbiguityError> {
-        Self::build("s-rect-linf", Norm::Linf, true, nominal, radius, support, floor)
+        Self::build(
+            "s-rect-linf",
+            Norm::Linf,
+            true,
+            nominal,
+            radius,
+            support,
+            floor,
+        )
     }
 
     fn build(
@@ -130,11 +154,30 @@ impl PolyhedralBall {
         sc: &mut OracleScratch,
     ) -> f64 {
         let p = self.nominal.pattern();
-        sorted_row(p.row(s, a), p.cols(), p.n_states(), obj.v, obj.order, &mut sc.idx);
-        let p0 = self.nominal.values();
+        let (r, cols, p0) = (p.row(s, a), p.cols(), self.nominal.values());
         match self.norm {
-            Norm::L1 => l1_row_max(&sc.idx, p.cols(), obj.v, p0, self.floor, eps, xi),
-            Norm::Linf => linf_row_max(&sc.idx, p.cols(), obj.v, p0, self.floor, eps, xi).0,
+            Norm::L1 => {
+                let mass = 0.5 * eps;
+                let (ns, floor) = (p.n_states(), self.floor);
+                let (idx, pairs) = (&mut sc.idx, &mut sc.pairs);
+                l1_prefix(
+                    r.clone(),
+                    cols,
+                    ns,
+                    obj.v,
+                    p0,
+                    floor,
+                    mass,
+                    obj.order,
+                    idx,
+                    pairs,
+                );
+                l1_row_max(r, &sc.idx, cols, obj.v, p0, self.floor, eps, xi)
+            }
+            Norm::Linf => {
+                sorted_row(r, cols, p.n_states(), obj.v, obj.order, &mut sc.idx);
+                linf_row_max(&sc.idx, cols, obj.v, p0, self.floor, eps, xi).0
+            }
         }
     }
 
@@ -170,20 +213,38 @@ impl PolyhedralBall {
         sc.row.resize(p0.len().max(sc.row.len()), 0.0);
         for a in 0..na {
             let r = p.row(s, a);
-            sorted_row(r.clone(), cols, p.n_states(), obj.v, obj.order, &mut sc.idx);
             sc.f.push(dot_row(r.clone(), cols, obj.v, p0));
             match self.norm {
-                Norm::L1 => l1_segments(&sc.idx, cols, obj.v, p0, self.floor, cap, &mut sc.segs),
-                Norm::Linf => linf_segments(
-                    &sc.idx,
-                    cols,
-                    obj.v,
-                    p0,
-                    self.floor,
-                    cap,
-                    &mut sc.row,
-                    &mut sc.segs,
-                ),
+                Norm::L1 => {
+                    let (ns, floor) = (p.n_states(), self.floor);
+                    let (idx, pairs) = (&mut sc.idx, &mut sc.pairs);
+                    l1_prefix(
+                        r,
+                        cols,
+                        ns,
+                        obj.v,
+                        p0,
+                        floor,
+                        0.5 * cap,
+                        obj.order,
+                        idx,
+                        pairs,
+                    );
+                    l1_segments(&sc.idx, cols, obj.v, p0, self.floor, cap, &mut sc.segs)
+                }
+                Norm::Linf => {
+                    sorted_row(r, cols, p.n_states(), obj.v, obj.order, &mut sc.idx);
+                    linf_segments(
+                        &sc.idx,
+                        cols,
+                        obj.v,
+                        p0,
+                        self.floor,
+                        cap,
+                        &mut sc.row,
+                        &mut sc.segs,
+                    )
+                }
             }
             sc.seg_ptr.push(sc.segs.len());
         }
@@ -207,9 +268,7 @@ impl PolyhedralBall {
         for r in rows {
             sc.y.extend_from_slice(&xi[r.clone()]);
         }
-        let OracleScratch {
-            y, f, g, h, bp, ..
-        } = sc;
+        let OracleScratch { y, f, g, h, bp, .. } = sc;
         let offsets: Vec<usize> = rows
             .iter()
             .scan(0, |o, r| {
@@ -235,7 +294,11 @@ impl PolyhedralBall {
                     for (r, &o) in rows.iter().zip(&offsets) {
                         let n = r.len();
                         l1_row_prox(&y[o..o + n], &x0[r.clone()], floor, eta, &mut f[..n], bp);
-                        d += f[..n].iter().zip(&x0[r.clone()]).map(|(a, b)| (a - b).abs()).sum::<f64>();
+                        d += f[..n]
+                            .iter()
+                            .zip(&x0[r.clone()])
+                            .map(|(a, b)| (a - b).abs())
+                            .sum::<f64>();
                         xi[r.clone()].copy_from_slice(&f[..n]);
                     }
                     d
@@ -267,7 +330,8 @@ impl PolyhedralBall {
                         f[i] = (x0[k] - eps).max(floor);
                         g[i] = (x0[k] + eps).min(1.0);
                     }
-                    let mu = project_box_simplex(&y[o..o + n], &f[..n], &g[..n], 1.0, &mut h[..n], bp);
+                    let mu =
+                        project_box_simplex(&y[o..o + n], &f[..n], &g[..n], 1.0, &mut h[..n], bp);
                     out[r.clone()].copy_from_slice(&h[..n]);
                     let mut gsum = 0.0;
                     for (i, k) in r.clone().enumerate() {
@@ -330,7 +394,11 @@ fn bisect_decreasing(mut f: impl FnMut(f64) -> f64, lo: f64, hi: f64, target: f6
         } else {
             0.5 * (lo + hi)
         };
-        let mid = if sec > lo && sec < hi { sec } else { 0.5 * (lo + hi) };
+        let mid = if sec > lo && sec < hi {
+            sec
+        } else {
+            0.5 * (lo + hi)
+        };
         let fm = f(mid);
         if (fm - target).abs() <= 1e-15 * target.abs().max(1e-300) {
             return mid;
@@ -400,7 +468,6 @@ impl AmbiguitySet for PolyhedralBall {
             !self.by_state || total <= self.radius[s] + tol
         })
     }
-
 }
 
 impl RectangularSet for PolyhedralBall {

@@ -55,7 +55,9 @@ pub(crate) fn dot_row(row: std::ops::Range<usize>, cols: &[u32], v: &[f64], p: &
 /// `max ⟨p, v⟩` over `{p ∈ Δ, p ≥ floor, ‖p − p0‖₁ ≤ t}` (CRAAM's greedy with a floor): move
 /// up to `t/2` of mass from the lowest-valued entries to the highest. `idx` is the row sorted
 /// ascending; writes the row into `out` (indexed like `p0`) and returns the value.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn l1_row_max(
+    row: std::ops::Range<usize>,
     idx: &[usize],
     cols: &[u32],
     v: &[f64],
@@ -64,9 +66,8 @@ pub(crate) fn l1_row_max(
     t: f64,
     out: &mut [f64],
 ) -> f64 {
-    let Some(&top) = idx.last() else { return 0.0 };
-    let (lo, hi) = idx.iter().fold((usize::MAX, 0), |(a, b), &k| (a.min(k), b.max(k + 1)));
-    let mut value = nominal_row(lo..hi, cols, v, p0, out);
+    let mut value = nominal_row(row, cols, v, p0, out);
+    let Some(&top) = idx.last() else { return value };
     let vtop = v[cols[top] as usize];
     let mut budget = 0.5 * t;
     for &k in idx {
@@ -81,6 +82,62 @@ pub(crate) fn l1_row_max(
         budget -= take;
     }
     value
+}
+
+/// What the L1 greedy reads of a row: its lowest-valued entries in ascending order until they
+/// hold `mass` above the floor (or the row runs out), then its highest-valued entry. A dense
+/// row with the exact state `order` is read off it; others by repeated selection, which for
+/// the usual small budgets touches only a few entries instead of sorting the row.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn l1_prefix(
+    row: std::ops::Range<usize>,
+    cols: &[u32],
+    n_states: usize,
+    v: &[f64],
+    p0: &[f64],
+    floor: f64,
+    mass: f64,
+    order: Option<&[u32]>,
+    idx: &mut Vec<usize>,
+    pairs: &mut Vec<(f64, usize)>,
+) {
+    idx.clear();
+    if row.is_empty() {
+        return;
+    }
+    match order {
+        Some(ord) if row.len() == n_states && ord.len() == n_states => {
+            let top = row.start + *ord.last().unwrap() as usize;
+            let mut acc = 0.0;
+            for &c in &ord[..ord.len() - 1] {
+                if acc >= mass {
+                    break;
+                }
+                let k = row.start + c as usize;
+                idx.push(k);
+                acc += (p0[k] - floor).max(0.0);
+            }
+            idx.push(top);
+        }
+        _ => {
+            pairs.clear();
+            pairs.extend(row.map(|k| (v[cols[k] as usize], k)));
+            let t = (0..pairs.len())
+                .max_by(|&i, &j| pairs[i].0.total_cmp(&pairs[j].0))
+                .unwrap();
+            let top = pairs.swap_remove(t).1;
+            let mut acc = 0.0;
+            while acc < mass && !pairs.is_empty() {
+                let j = (0..pairs.len())
+                    .min_by(|&i, &j| pairs[i].0.total_cmp(&pairs[j].0))
+                    .unwrap();
+                let k = pairs.swap_remove(j).1;
+                idx.push(k);
+                acc += (p0[k] - floor).max(0.0);
+            }
+            idx.push(top);
+        }
+    }
 }
 
 /// The value curve `t ↦ max_{‖p−p0‖₁ ≤ t} ⟨p, v⟩` of an L1 row as (slope, length) pieces with
@@ -138,7 +195,10 @@ pub(crate) fn linf_row_max(
         out[k] += room;
         rest -= room;
     }
-    (idx.iter().map(|&k| out[k] * v[cols[k] as usize]).sum(), frac)
+    (
+        idx.iter().map(|&k| out[k] * v[cols[k] as usize]).sum(),
+        frac,
+    )
 }
 
 /// The value curve of an L∞ row in its radius as (slope, length) pieces, up to `cap`: an event
@@ -164,7 +224,10 @@ pub(crate) fn linf_segments(
         .map(|&k| (p0[k] - floor).max(1.0 - p0[k]))
         .fold(0.0, f64::max);
     let end = cap.min(eps_max);
-    let scale = idx.iter().map(|&k| v[cols[k] as usize].abs()).fold(0.0, f64::max);
+    let scale = idx
+        .iter()
+        .map(|&k| v[cols[k] as usize].abs())
+        .fold(0.0, f64::max);
     let (mut eps, mut q) = (0.0, linf_row_max(idx, cols, v, p0, floor, 0.0, out).0);
     let mut guard = 0;
     while eps < end && guard < 8 * idx.len() + 16 {
@@ -212,11 +275,7 @@ pub(crate) fn linf_segments(
 
 /// The root `μ` of a nonincreasing piecewise-linear `f(μ) = target`, given every breakpoint
 /// (in any order) and that `f` is affine between them: exact up to rounding.
-pub(crate) fn pwl_root(
-    f: impl Fn(f64) -> f64,
-    breakpoints: &mut [f64],
-    target: f64,
-) -> f64 {
+pub(crate) fn pwl_root(f: impl Fn(f64) -> f64, breakpoints: &mut [f64], target: f64) -> f64 {
     breakpoints.sort_unstable_by(f64::total_cmp);
     let n = breakpoints.len();
     if n == 0 {
@@ -228,7 +287,11 @@ pub(crate) fn pwl_root(
         // The root lies left of every breakpoint, where `f` is one affine piece.
         let b0 = breakpoints[0];
         let (f0, fl) = (f(b0), f(b0 - 1.0));
-        return if f0 == fl { b0 } else { b0 - (target - f0) / (fl - f0) };
+        return if f0 == fl {
+            b0
+        } else {
+            b0 - (target - f0) / (fl - f0)
+        };
     }
     while hi - lo > 1 {
         let mid = (lo + hi) / 2;

@@ -92,9 +92,16 @@ pub(crate) fn robust_choice(
         {
             break Some(a);
         }
-        let rate: f64 = active.iter().map(|&a| 1.0 / slope(a, &cur).unwrap().0).sum();
+        let rate: f64 = active
+            .iter()
+            .map(|&a| 1.0 / slope(a, &cur).unwrap().0)
+            .sum();
         let du_budget = (kappa - used) / rate;
-        let du_enter = if next < na { base[ord[next]] - u } else { f64::INFINITY };
+        let du_enter = if next < na {
+            base[ord[next]] - u
+        } else {
+            f64::INFINITY
+        };
         let (mut du_piece, mut which) = (f64::INFINITY, usize::MAX);
         for &a in &active {
             let (s, l) = slope(a, &cur).unwrap();
@@ -128,7 +135,10 @@ pub(crate) fn robust_choice(
     match saturated {
         Some(a) => pi[a] = 1.0,
         None => {
-            let total: f64 = active.iter().map(|&a| 1.0 / slope(a, &cur).unwrap().0).sum();
+            let total: f64 = active
+                .iter()
+                .map(|&a| 1.0 / slope(a, &cur).unwrap().0)
+                .sum();
             for &a in &active {
                 pi[a] = 1.0 / slope(a, &cur).unwrap().0 / total;
             }

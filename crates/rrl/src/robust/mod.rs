@@ -69,7 +69,11 @@ impl BellmanWorkspace {
             Nature::Adversarial => v[i as usize],
             Nature::Optimistic => -v[i as usize],
         };
-        let from = self.order.iter().position(|&i| i as usize == s).expect("state in order");
+        let from = self
+            .order
+            .iter()
+            .position(|&i| i as usize == s)
+            .expect("state in order");
         self.order.remove(from);
         let k = key(s as u32);
         let to = self.order.partition_point(|&i| key(i) < k);
@@ -81,8 +85,7 @@ impl<'a> RobustMdp<'a> {
     pub fn new(mdp: &'a Mdp, set: &'a dyn RectangularSet, nature: Nature) -> Self {
         let p = set.pattern();
         let ns = p.n_states();
-        let dense_rows = (0..ns * p.n_actions())
-            .any(|r| p.row_ptr()[r + 1] - p.row_ptr()[r] == ns);
+        let dense_rows = (0..ns * p.n_actions()).any(|r| p.row_ptr()[r + 1] - p.row_ptr()[r] == ns);
         RobustMdp {
             mdp,
             set,

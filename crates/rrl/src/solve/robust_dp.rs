@@ -182,8 +182,13 @@ impl<'a> RobustDp<'a> {
 
     /// `tv = T v` with the greedy policy and nature's response, and the residual.
     fn greedy(&mut self) {
-        self.rmdp
-            .bellman_optimal(&self.v, &mut self.tv, &mut self.pi, &mut self.xi, &mut self.ws);
+        self.rmdp.bellman_optimal(
+            &self.v,
+            &mut self.tv,
+            &mut self.pi,
+            &mut self.xi,
+            &mut self.ws,
+        );
         self.sweeps += 1;
         self.residual = sup_dist(&self.tv, &self.v);
     }
@@ -296,12 +301,7 @@ impl Solver for RobustDp<'_> {
         let mdp = self.rmdp.mdp;
         let bound = self.bound();
         let values: Vec<f64> = self.tv.iter().map(|&x| mdp.to_model_sense(x)).collect();
-        let objective = mdp
-            .initial()
-            .iter()
-            .zip(&values)
-            .map(|(a, b)| a * b)
-            .sum();
+        let objective = mdp.initial().iter().zip(&values).map(|(a, b)| a * b).sum();
         let message = match status {
             Status::Converged => format!(
                 "{} converged: residual {:.3e}, values within {:.3e} of the robust optimum after {} iterations",
@@ -339,5 +339,9 @@ impl Solver for RobustDp<'_> {
 
 /// Solves a robust MDP with the driver loop and no observers.
 pub fn solve(rmdp: RobustMdp<'_>, settings: DpSettings) -> Result<DpResult, SolveError> {
-    super::run(RobustDp::new(rmdp, settings)?, &mut [], super::Limits::default())
+    super::run(
+        RobustDp::new(rmdp, settings)?,
+        &mut [],
+        super::Limits::default(),
+    )
 }
