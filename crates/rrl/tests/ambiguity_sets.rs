@@ -3,6 +3,8 @@
 //! points built independently of the projection, robust choices as saddle points, and the
 //! invalid settings.
 
+#![allow(clippy::needless_range_loop)]
+
 mod common;
 
 use common::conic::{Conic, Terms};

@@ -2,6 +2,8 @@
 //! independent brute force over deterministic policies, s- vs sa-rectangular sets where they
 //! coincide, monotonicity in the radius, and agreement of every method.
 
+#![allow(clippy::needless_range_loop)]
+
 mod common;
 
 use common::*;
