@@ -1,5 +1,6 @@
 //! The `rrl` command line: parses, calls the library, prints, plots and shows progress.
 
+mod commands;
 mod output;
 mod plot;
 mod progress;
@@ -33,6 +34,56 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Solve a problem file (TOML): robust DP for a linear utility (default ppi), Algorithm 1
+    /// for any utility. Prints a summary; writes the result JSON with --out.
+    Solve {
+        /// The problem file (see docs/problem-format.md).
+        problem: PathBuf,
+        /// Result JSON to write (see docs/result-format.md).
+        #[arg(short, long)]
+        out: Option<PathBuf>,
+        /// ppi, robust-vi, robust-vi-gs, robust-mpi or algorithm1 (default: [solver] algorithm).
+        #[arg(long)]
+        algorithm: Option<String>,
+        /// Seed (overrides [solver] seed).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Also write the per-iteration log (JSONL, plottable with `rrl plot`).
+        #[arg(long)]
+        log: Option<PathBuf>,
+    },
+    /// Robust evaluation of a given policy on a problem: its worst case, worst kernel and
+    /// occupancy (exact for a linear utility, successive linearization otherwise).
+    Evaluate {
+        /// The problem file.
+        problem: PathBuf,
+        /// Any JSON with a "policy" field shaped [s][a] (e.g. a result of `rrl solve`).
+        #[arg(long)]
+        policy: PathBuf,
+        /// Result JSON to write.
+        #[arg(short, long)]
+        out: Option<PathBuf>,
+    },
+    /// Convert a model between CRAAM CSV (.csv), JSON (.json) and NumPy (a folder with P.npy
+    /// and c.npy or r.npy); the input may also be a problem file (its [mdp]).
+    Convert {
+        /// Input model (.csv, .json, folder of .npy, or .toml problem).
+        input: PathBuf,
+        /// Output (.csv, .json, or a folder with --to npy).
+        output: PathBuf,
+        /// Output format (default: from the output's extension).
+        #[arg(long, value_enum)]
+        to: Option<commands::Format>,
+        /// Discount factor for formats that do not carry one (CRAAM, NumPy).
+        #[arg(long)]
+        gamma: Option<f64>,
+    },
+    /// Time the built-in benchmark cases on this machine (seeded Garnet instances, the preset).
+    Bench {
+        /// Smaller instances, one run each.
+        #[arg(long)]
+        quick: bool,
+    },
     /// Run the paper's Appendix-A experiment (Algorithm 1 on the built-in preset) and write
     /// log.jsonl, summary.json and figure.png/.svg.
     Reproduce {
@@ -92,6 +143,34 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             batch,
             out,
         } => pool.install(|| reproduce(quick, exact, seed, batch, &out, quiet)),
+        Command::Solve {
+            problem,
+            out,
+            algorithm,
+            seed,
+            log,
+        } => pool.install(|| {
+            commands::solve(
+                &problem,
+                out.as_deref(),
+                algorithm.as_deref(),
+                seed,
+                log.as_deref(),
+                quiet,
+            )
+        }),
+        Command::Evaluate {
+            problem,
+            policy,
+            out,
+        } => pool.install(|| commands::evaluate(&problem, &policy, out.as_deref(), quiet)),
+        Command::Convert {
+            input,
+            output,
+            to,
+            gamma,
+        } => commands::convert(&input, &output, to, gamma, quiet),
+        Command::Bench { quick } => pool.install(|| commands::bench(quick)),
         Command::Plot { log, output, title } => {
             let records = plot::read_log(&log)?;
             output::write_figure(&output, |p| plot::plot_records(&records, &title, p))?;

@@ -60,3 +60,21 @@ pub fn write_figure(dest: &Path, draw: impl FnOnce(&Path) -> Result<()>) -> Resu
     draw(s.path()).with_context(|| format!("drawing {}", dest.display()))?;
     s.commit()
 }
+
+/// Writes `files` into the folder `dest` (created if needed), each file staged and renamed;
+/// a model file of the other kind left there (`c.npy` vs `r.npy`) is removed afterwards.
+pub fn write_dir(dest: &Path, files: &[(&str, Vec<u8>)]) -> Result<()> {
+    std::fs::create_dir_all(dest).with_context(|| format!("creating {}", dest.display()))?;
+    for (name, bytes) in files {
+        let path = dest.join(name);
+        let s = Staged::new(&path)?;
+        std::fs::write(s.path(), bytes).with_context(|| format!("writing {}", path.display()))?;
+        s.commit()?;
+    }
+    for stale in ["c.npy", "r.npy"] {
+        if !files.iter().any(|(n, _)| *n == stale) {
+            let _ = std::fs::remove_file(dest.join(stale));
+        }
+    }
+    Ok(())
+}

@@ -21,9 +21,15 @@ impl Bar {
 impl Observer for Bar {
     fn start(&mut self, total: usize) {
         if let Some(b) = &mut self.bar {
+            // Solvers that stop on convergence plan far more records than they use: a counter.
+            let template = if total > 10_000 {
+                "{elapsed_precise} {spinner} iteration {pos} {msg}"
+            } else {
+                "{elapsed_precise} [{bar:40}] {pos}/{len} {msg}"
+            };
             *b = ProgressBar::new(total as u64);
             b.set_style(
-                ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} {msg}")
+                ProgressStyle::with_template(template)
                     .expect("valid template")
                     .progress_chars("=> "),
             );
@@ -32,12 +38,15 @@ impl Observer for Bar {
     fn observe(&mut self, r: &IterRecord) {
         if let Some(b) = &self.bar {
             b.inc(1);
-            b.set_message(format!(
-                "phase {} F={:.5} |G|={:.3e}",
-                r.phase,
-                r.objective,
-                r.grad_map_theta.hypot(r.grad_map_xi)
-            ));
+            b.set_message(match r.residual {
+                Some(res) => format!("objective={:.6} residual={res:.3e}", r.objective),
+                None => format!(
+                    "phase {} F={:.5} |G|={:.3e}",
+                    r.phase,
+                    r.objective,
+                    r.grad_map_theta.hypot(r.grad_map_xi)
+                ),
+            });
         }
     }
     fn finish(&mut self) {

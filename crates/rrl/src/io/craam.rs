@@ -82,3 +82,21 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
     }
     Ok(b.build()?)
 }
+
+/// Writes a model as CRAAM CSV (every pattern entry, rewards in the reward sense; a cost model
+/// is written with reward = −cost). The expected reward of each row is repeated on its lines.
+pub fn write(mdp: &Mdp) -> String {
+    let mut out = String::from("idstatefrom,idaction,idstateto,probability,reward\n");
+    let p = mdp.kernel().pattern();
+    let na = mdp.n_actions();
+    for s in 0..mdp.n_states() {
+        for a in 0..na {
+            let r = -mdp.cost()[s * na + a];
+            for k in p.row(s, a) {
+                let v = mdp.kernel().values()[k];
+                out.push_str(&format!("{s},{a},{},{v:?},{r:?}\n", p.cols()[k]));
+            }
+        }
+    }
+    out
+}

@@ -5,6 +5,7 @@
 //! kernel's *pattern*; parameterizations and ambiguity sets work on the values over a pattern.
 
 mod builder;
+pub mod domains;
 pub mod generators;
 
 use std::sync::{Arc, OnceLock};
@@ -342,6 +343,21 @@ impl Mdp {
         check_gamma(gamma)?;
         Ok(Mdp {
             gamma,
+            ..self.clone()
+        })
+    }
+    /// A copy with another internal cost `c(s, a)` (cost sense, flattened `[s][a]`), e.g. a
+    /// utility's pseudo-cost for a linear oracle.
+    pub fn with_cost(&self, cost: Vec<f64>) -> Result<Mdp, ModelError> {
+        if cost.len() != self.cost.len() {
+            return Err(ModelError::Dimension {
+                what: "costs",
+                expected: self.cost.len(),
+                got: cost.len(),
+            });
+        }
+        Ok(Mdp {
+            cost,
             ..self.clone()
         })
     }

@@ -4,6 +4,10 @@
 //! or, for the optimistic variants CRAAM offers, minimizes it (`Nature::Optimistic`). Values
 //! are mapped back to the model's sense by the callers that report them.
 
+pub mod evaluate;
+
+pub use evaluate::{robust_evaluate, RobustEvalSettings, RobustEvaluation};
+
 use crate::ambiguity::{Objective, OracleScratch, RectangularSet};
 use crate::eval::linear::{LinearSettings, LinearWorkspace, PolicyMatrix};
 use crate::eval::EvalError;

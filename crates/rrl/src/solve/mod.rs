@@ -4,6 +4,7 @@
 //! limit and the observers (progress bars, logs), so algorithms hold no I/O.
 
 pub mod algorithm1;
+pub mod dispatch;
 pub mod robust_dp;
 
 use std::time::Instant;

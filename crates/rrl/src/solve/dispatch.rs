@@ -1,0 +1,341 @@
+//! Running a loaded problem file: pick the algorithm by name, run it in the driver loop with
+//! the caller's observers, and assemble a [`Solution`] (with the worst case of the returned
+//! policy). Also the robust evaluation of a given policy.
+
+use std::sync::Arc;
+
+use super::algorithm1::{Algorithm1, Algorithm1Settings};
+use super::robust_dp::{DpSettings, RobustDp};
+use super::{run, Limits, Observer, SolveError, Status};
+use crate::eval::{Evaluator, Problem};
+use crate::io::problem::LoadedProblem;
+use crate::io::result::{dense_kernel, rows, Solution};
+use crate::kernel::DirectKernel;
+use crate::model::{Kernel, Sense};
+use crate::robust::{
+    robust_evaluate, BellmanWorkspace, LinearEval, Nature, RobustEvalSettings, RobustMdp,
+};
+use crate::utility::Shape;
+
+/// Algorithm names `solve` accepts.
+pub const ALGORITHMS: [&str; 5] = [
+    "ppi",
+    "robust-vi",
+    "robust-vi-gs",
+    "robust-mpi",
+    "algorithm1",
+];
+
+/// Why a problem could not be run.
+#[derive(Debug, thiserror::Error)]
+pub enum DispatchError {
+    #[error(transparent)]
+    Problem(#[from] crate::io::problem::ProblemError),
+    #[error(transparent)]
+    Solve(#[from] SolveError),
+    #[error(transparent)]
+    Eval(#[from] crate::eval::EvalError),
+}
+
+/// The default algorithm: exact robust DP for a linear utility, Algorithm 1 otherwise.
+pub fn default_algorithm(lp: &LoadedProblem) -> &'static str {
+    if lp.is_linear() {
+        "ppi"
+    } else {
+        "algorithm1"
+    }
+}
+
+fn settings_of<T: for<'de> serde::Deserialize<'de>>(
+    lp: &LoadedProblem,
+    algorithm: &str,
+) -> Result<T, DispatchError> {
+    toml::Value::Table(lp.solver.settings.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| {
+            lp.error(
+                "[solver]",
+                format!("{} (settings of {algorithm})", e.message()),
+            )
+            .into()
+        })
+}
+
+/// Reported objective: model sense for a linear utility, `f` otherwise.
+fn report(lp: &LoadedProblem, f: f64) -> (f64, &'static str) {
+    if lp.is_linear() && lp.mdp.sense() == Sense::Reward {
+        (-f, "reward")
+    } else {
+        (f, "cost")
+    }
+}
+
+/// Runs `algorithm` (or the problem's, or the default) on a loaded problem.
+pub fn solve(
+    lp: &LoadedProblem,
+    algorithm: Option<&str>,
+    seed: Option<u64>,
+    observers: &mut [&mut dyn Observer],
+    limits: Limits,
+) -> Result<Solution, DispatchError> {
+    let name = algorithm
+        .map(str::to_string)
+        .or_else(|| lp.solver.algorithm.clone())
+        .unwrap_or_else(|| default_algorithm(lp).to_string());
+    let seed = seed.or(lp.solver.seed);
+    let na = lp.mdp.n_actions();
+    let dp_method = match name.as_str() {
+        "ppi" => Some(super::DpMethod::PartialPolicyIteration),
+        "robust-vi" => Some(super::DpMethod::ValueIteration),
+        "robust-vi-gs" => Some(super::DpMethod::GaussSeidel),
+        "robust-mpi" => Some(super::DpMethod::ModifiedPolicyIteration),
+        _ => None,
+    };
+    if let Some(method) = dp_method {
+        if !lp.is_linear() {
+            return Err(lp
+                .error(
+                    "[solver] algorithm",
+                    format!(
+                        "{name} solves linear utilities only; [utility] kind is {:?} (use algorithm1)",
+                        lp.utility_spec.kind
+                    ),
+                )
+                .into());
+        }
+        let mut s: DpSettings = settings_of(lp, &name)?;
+        s.method = method;
+        let cost = lp.utility.linear_cost().expect("linear").to_vec();
+        let mdp = lp
+            .mdp
+            .with_cost(cost)
+            .expect("the utility's cost has the model's shape");
+        let rm = RobustMdp::new(&mdp, lp.set.as_ref(), s.nature);
+        let settings_json = serde_json::to_value(&s).expect("settings serialize");
+        let r = run(RobustDp::new(rm, s.clone())?, observers, limits)?;
+        // The worst case of the returned policy, by robust policy evaluation.
+        let (v, xi, _) = policy_worst_case(lp, &mdp, s.nature, &r.policy, s.tolerance)?;
+        let kernel = Kernel::new(lp.set.pattern().clone(), xi);
+        let occ = occupancy(lp, &kernel, &r.policy)?;
+        let rho = lp.mdp.initial();
+        let worst: f64 = rho.iter().zip(&v).map(|(a, b)| a * b).sum();
+        let (objective, sense) = report(lp, r.objective * lp.mdp.sense().sign());
+        return Ok(Solution {
+            status: r.status,
+            message: r.message,
+            command: "solve".into(),
+            algorithm: name,
+            objective,
+            objective_sense: sense.into(),
+            worst_case: report(lp, worst).0,
+            lower_bound: None,
+            gap: None,
+            policy: rows(&r.policy, na),
+            kernel: dense_kernel(&kernel),
+            values: Some(v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect()),
+            occupancy: rows(&occ, na),
+            iterations: r.iterations,
+            samples: 0,
+            seconds: r.seconds,
+            seed,
+            settings: serde_json::json!({ "problem": lp.spec, "solver": settings_json }),
+            rrl_version: crate::VERSION.into(),
+        });
+    }
+    match name.as_str() {
+        "algorithm1" => {
+            let mut s: Algorithm1Settings = settings_of(lp, &name)?;
+            if let Some(seed) = seed {
+                s.seed = seed;
+            }
+            let problem = Problem::new(
+                &lp.mdp,
+                lp.utility.clone(),
+                lp.policy.clone(),
+                Arc::new(DirectKernel::new(lp.set.pattern().clone())),
+                lp.eval.clone(),
+            );
+            let theta0 = lp.policy.uniform();
+            let xi0 = lp.set.nominal().values().to_vec();
+            let settings_json = serde_json::to_value(&s).expect("settings serialize");
+            let alg = Algorithm1::new(&problem, lp.set.as_ref(), s.clone(), theta0, xi0)?;
+            let r = run(alg, observers, limits)?;
+            let ev = robust_evaluate(
+                &lp.mdp,
+                lp.set.as_ref(),
+                lp.utility.as_ref(),
+                &r.policy,
+                &RobustEvalSettings {
+                    eval: lp.eval.clone(),
+                    seed: s.seed,
+                    ..RobustEvalSettings::default()
+                },
+            )?;
+            let (objective, sense) = report(lp, r.objective);
+            let values = if lp.is_linear() {
+                let (v, _, _) = policy_worst_case(lp, &lp.mdp, Nature::Adversarial, &r.policy, 1e-9)?;
+                Some(v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect())
+            } else {
+                None
+            };
+            Ok(Solution {
+                status: r.status,
+                message: format!(
+                    "algorithm1 finished ({:?}): F = {:.6e} at the returned iterate, gradient mappings ‖G_θ‖ = {:.3e}, ‖G_ξ‖ = {:.3e}; worst case of the policy {:.6e}",
+                    r.status, r.objective, r.grad_map_theta, r.grad_map_xi, ev.value
+                ),
+                command: "solve".into(),
+                algorithm: name,
+                objective,
+                objective_sense: sense.into(),
+                worst_case: report(lp, ev.value).0,
+                lower_bound: None,
+                gap: None,
+                policy: rows(&r.policy, na),
+                kernel: dense_kernel(&ev.kernel),
+                values,
+                occupancy: rows(&ev.occupancy, na),
+                iterations: s.k + s.k2,
+                samples: r.samples,
+                seconds: r.seconds,
+                seed: Some(s.seed),
+                settings: serde_json::json!({ "problem": lp.spec, "solver": settings_json }),
+                rrl_version: crate::VERSION.into(),
+            })
+        }
+        "algorithm2" | "double-loop" => Err(lp
+            .error(
+                "[solver] algorithm",
+                format!("{name} is not available yet (Algorithm 2 and the double loop are planned); use one of {}", ALGORITHMS.join(", ")),
+            )
+            .into()),
+        other => Err(lp
+            .error(
+                "[solver] algorithm",
+                format!("{other:?} is not one of {}", ALGORITHMS.join(", ")),
+            )
+            .into()),
+    }
+}
+
+/// Robust values and nature's worst kernel for a fixed policy (linear utility), to the given
+/// accuracy of the values.
+fn policy_worst_case(
+    lp: &LoadedProblem,
+    mdp: &crate::model::Mdp,
+    nature: Nature,
+    pi: &[f64],
+    tolerance: f64,
+) -> Result<(Vec<f64>, Vec<f64>, f64), DispatchError> {
+    let rm = RobustMdp::new(mdp, lp.set.as_ref(), nature);
+    let mut v = vec![0.0; mdp.n_states()];
+    let mut xi = lp.set.nominal().values().to_vec();
+    let g = mdp.gamma();
+    let residual = tolerance * (1.0 - g) / g.max(1e-300) * 1e-3;
+    let (_, r) = rm.evaluate_policy(
+        pi,
+        &mut v,
+        &mut xi,
+        residual,
+        10_000,
+        &mut BellmanWorkspace::default(),
+        &mut LinearEval::new(lp.eval.linear.clone()),
+    )?;
+    Ok((v, xi, r))
+}
+
+fn occupancy(lp: &LoadedProblem, kernel: &Kernel, pi: &[f64]) -> Result<Vec<f64>, DispatchError> {
+    let shape = Shape::new(lp.mdp.n_states(), lp.mdp.n_actions());
+    let mut ev = Evaluator::new(shape, lp.eval.clone());
+    let e = ev.evaluate(
+        lp.mdp.gamma(),
+        lp.mdp.initial(),
+        kernel,
+        pi,
+        lp.utility.as_ref(),
+    )?;
+    Ok(e.occupancy.clone())
+}
+
+/// Robust evaluation of a given policy: exact for a linear utility, successive linearization
+/// otherwise (SPEC §9).
+pub fn evaluate(lp: &LoadedProblem, pi: &[f64]) -> Result<Solution, DispatchError> {
+    let clock = std::time::Instant::now();
+    let na = lp.mdp.n_actions();
+    if lp.is_linear() {
+        let cost = lp.utility.linear_cost().expect("linear").to_vec();
+        let mdp = lp
+            .mdp
+            .with_cost(cost)
+            .expect("the utility's cost has the model's shape");
+        let (v, xi, residual) = policy_worst_case(lp, &mdp, Nature::Adversarial, pi, 1e-9)?;
+        let kernel = Kernel::new(lp.set.pattern().clone(), xi);
+        let occ = occupancy(lp, &kernel, pi)?;
+        let worst: f64 = lp.mdp.initial().iter().zip(&v).map(|(a, b)| a * b).sum();
+        let (w, sense) = report(lp, worst);
+        return Ok(Solution {
+            status: Status::Converged,
+            message: format!(
+                "robust policy evaluation: worst case {w:.9} (Bellman residual {residual:.2e})"
+            ),
+            command: "evaluate".into(),
+            algorithm: "robust-policy-evaluation".into(),
+            objective: w,
+            objective_sense: sense.into(),
+            worst_case: w,
+            lower_bound: None,
+            gap: None,
+            policy: rows(pi, na),
+            kernel: dense_kernel(&kernel),
+            values: Some(v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect()),
+            occupancy: rows(&occ, na),
+            iterations: 1,
+            samples: 0,
+            seconds: clock.elapsed().as_secs_f64(),
+            seed: None,
+            settings: serde_json::json!({ "problem": lp.spec }),
+            rrl_version: crate::VERSION.into(),
+        });
+    }
+    let s = RobustEvalSettings {
+        eval: lp.eval.clone(),
+        ..RobustEvalSettings::default()
+    };
+    let ev = robust_evaluate(&lp.mdp, lp.set.as_ref(), lp.utility.as_ref(), pi, &s)?;
+    let status = if ev.converged {
+        Status::Converged
+    } else {
+        Status::MaxIterations
+    };
+    Ok(Solution {
+        status,
+        message: format!(
+            "successive linearization from {} starts: worst case f = {:.9e} after {} steps{}",
+            1 + s.extra_starts,
+            ev.value,
+            ev.iterations,
+            if ev.converged {
+                ""
+            } else {
+                " (some start hit the step limit)"
+            }
+        ),
+        command: "evaluate".into(),
+        algorithm: "successive-linearization".into(),
+        objective: ev.value,
+        objective_sense: "cost".into(),
+        worst_case: ev.value,
+        lower_bound: None,
+        gap: None,
+        policy: rows(pi, na),
+        kernel: dense_kernel(&ev.kernel),
+        values: None,
+        occupancy: rows(&ev.occupancy, na),
+        iterations: ev.iterations,
+        samples: 0,
+        seconds: clock.elapsed().as_secs_f64(),
+        seed: None,
+        settings: serde_json::json!({ "problem": lp.spec, "evaluation": s }),
+        rrl_version: crate::VERSION.into(),
+    })
+}
