@@ -1,0 +1,469 @@
+//! The real `rrl` binary: every command, every example, every bad-input case (exit code,
+//! message, and no output file left behind).
+
+use std::path::{Path, PathBuf};
+
+use assert_cmd::Command;
+use serde_json::Value;
+
+fn rrl() -> Command {
+    let mut c = Command::cargo_bin("rrl").unwrap();
+    c.arg("--quiet");
+    c
+}
+
+fn examples() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../examples")
+}
+
+fn read_json(p: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+fn floats(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+#[test]
+fn every_example_solves() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut n = 0;
+    for entry in std::fs::read_dir(examples()).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+            continue;
+        }
+        let out = dir.path().join(format!(
+            "{}.json",
+            path.file_stem().unwrap().to_string_lossy()
+        ));
+        rrl()
+            .arg("solve")
+            .arg(&path)
+            .arg("--out")
+            .arg(&out)
+            .assert()
+            .success();
+        let r = read_json(&out);
+        for key in [
+            "status",
+            "objective",
+            "worst_case",
+            "policy",
+            "kernel",
+            "occupancy",
+            "iterations",
+            "seconds",
+            "settings",
+            "rrl_version",
+        ] {
+            assert!(r.get(key).is_some(), "{}: no {key}", path.display());
+        }
+        let pol = r["policy"].as_array().unwrap();
+        for row in pol {
+            let s: f64 = floats(row).iter().sum();
+            assert!(
+                (s - 1.0).abs() < 1e-9,
+                "{}: policy row sums to {s}",
+                path.display()
+            );
+        }
+        assert_eq!(r["kernel"].as_array().unwrap().len(), pol.len());
+        n += 1;
+    }
+    assert!(n >= 10, "only {n} examples");
+}
+
+#[test]
+fn known_answers_through_the_binary() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("r.json");
+    // The public two-state check: robust optimum 3.36, values (3.36, 2.16), π(1|s) = (1, 0).
+    rrl()
+        .args(["solve"])
+        .arg(examples().join("two-state.toml"))
+        .arg("-o")
+        .arg(&out)
+        .assert()
+        .success();
+    let r = read_json(&out);
+    let v = floats(&r["values"]);
+    assert!(
+        (v[0] - 3.36).abs() < 1e-9 && (v[1] - 2.16).abs() < 1e-9,
+        "{v:?}"
+    );
+    assert!((r["objective"].as_f64().unwrap() - 3.36).abs() < 1e-9);
+    assert!((r["worst_case"].as_f64().unwrap() - 3.36).abs() < 1e-9);
+    assert_eq!(floats(&r["policy"][0]), vec![0.0, 1.0]);
+    assert_eq!(floats(&r["policy"][1]), vec![1.0, 0.0]);
+    // CRAAM's chain.
+    rrl()
+        .args(["solve"])
+        .arg(examples().join("craam-chain.toml"))
+        .arg("-o")
+        .arg(&out)
+        .assert()
+        .success();
+    let v = floats(&read_json(&out)["values"]);
+    for (a, b) in v.iter().zip([8.91, 9.9, 11.0]) {
+        assert!((a - b).abs() < 1e-8, "{v:?}");
+    }
+    // Sutton and Barto: V*(A) = 24.4, for every DP method.
+    for alg in ["ppi", "robust-vi", "robust-vi-gs", "robust-mpi"] {
+        rrl()
+            .args(["solve", "--algorithm", alg])
+            .arg(examples().join("grid-world.toml"))
+            .arg("-o")
+            .arg(&out)
+            .assert()
+            .success();
+        let r = read_json(&out);
+        assert_eq!(format!("{:.1}", floats(&r["values"])[1]), "24.4", "{alg}");
+        assert_eq!(r["algorithm"], alg);
+    }
+}
+
+#[test]
+fn evaluate_a_policy_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let res = dir.path().join("r.json");
+    rrl()
+        .arg("solve")
+        .arg(examples().join("two-state.toml"))
+        .arg("-o")
+        .arg(&res)
+        .assert()
+        .success();
+    let ev = dir.path().join("e.json");
+    rrl()
+        .arg("evaluate")
+        .arg(examples().join("two-state.toml"))
+        .arg("--policy")
+        .arg(&res)
+        .arg("-o")
+        .arg(&ev)
+        .assert()
+        .success();
+    let e = read_json(&ev);
+    assert!((e["worst_case"].as_f64().unwrap() - 3.36).abs() < 1e-9);
+    assert_eq!(e["command"], "evaluate");
+    // A uniform policy on a convex utility: the worst case is at least the nominal value.
+    let pol = dir.path().join("p.json");
+    let rows: Vec<Vec<f64>> = vec![vec![1.0 / 3.0; 3]; 8];
+    std::fs::write(&pol, serde_json::json!({ "policy": rows }).to_string()).unwrap();
+    rrl()
+        .arg("evaluate")
+        .arg(examples().join("garnet-exploration.toml"))
+        .arg("--policy")
+        .arg(&pol)
+        .arg("-o")
+        .arg(&ev)
+        .assert()
+        .success();
+    let e = read_json(&ev);
+    assert_eq!(e["algorithm"], "successive-linearization");
+    assert!(e["worst_case"].as_f64().unwrap().is_finite());
+}
+
+#[test]
+fn convert_between_formats() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let csv = examples().join("data/chain.csv");
+    rrl()
+        .arg("convert")
+        .arg(&csv)
+        .arg(d.join("m.json"))
+        .args(["--gamma", "0.9"])
+        .assert()
+        .success();
+    rrl()
+        .arg("convert")
+        .arg(d.join("m.json"))
+        .arg(d.join("npy"))
+        .args(["--to", "npy"])
+        .assert()
+        .success();
+    assert!(d.join("npy/P.npy").exists() && d.join("npy/r.npy").exists());
+    rrl()
+        .arg("convert")
+        .arg(d.join("npy"))
+        .arg(d.join("back.json"))
+        .args(["--gamma", "0.9"])
+        .assert()
+        .success();
+    let a = read_json(&d.join("m.json"));
+    let b = read_json(&d.join("back.json"));
+    assert_eq!(a["transitions"], b["transitions"]);
+    assert_eq!(a["reward"], b["reward"]);
+    // A problem file's domain as a CRAAM file: RiverSwim has 22 listed transitions.
+    rrl()
+        .arg("convert")
+        .arg(examples().join("river-swim.toml"))
+        .arg(d.join("rs.csv"))
+        .assert()
+        .success();
+    let text = std::fs::read_to_string(d.join("rs.csv")).unwrap();
+    assert_eq!(text.lines().count(), 1 + 22);
+    assert!(text.contains("5,1,5,0.3,3000.0"), "{text}");
+}
+
+#[test]
+fn log_plot_and_bench() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("log.jsonl");
+    rrl()
+        .arg("solve")
+        .arg(examples().join("garnet-exploration.toml"))
+        .arg("--log")
+        .arg(&log)
+        .assert()
+        .success();
+    let lines = std::fs::read_to_string(&log).unwrap();
+    assert_eq!(lines.lines().count(), 1 + 20 + 20);
+    let fig = dir.path().join("f.png");
+    rrl()
+        .arg("plot")
+        .arg(&log)
+        .arg("-o")
+        .arg(&fig)
+        .assert()
+        .success();
+    assert_eq!(&std::fs::read(&fig).unwrap()[..4], b"\x89PNG");
+    let out = Command::cargo_bin("rrl")
+        .unwrap()
+        .args(["bench", "--quick"])
+        .assert()
+        .success();
+    let text = String::from_utf8(out.get_output().stdout.clone()).unwrap();
+    assert!(
+        text.contains("ppi") && text.contains("paper-appendix-a"),
+        "{text}"
+    );
+}
+
+#[test]
+fn seeds_reproduce_whatever_the_thread_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("p.toml");
+    let text = std::fs::read_to_string(examples().join("garnet-exploration.toml"))
+        .unwrap()
+        .replace("mode = \"exact\"", "mode = \"sampled\"");
+    std::fs::write(&p, text).unwrap();
+    let mut pols = Vec::new();
+    for (threads, seed) in [("1", "5"), ("2", "5"), ("2", "6")] {
+        let out = dir.path().join(format!("r{threads}{seed}.json"));
+        rrl()
+            .arg("--threads")
+            .arg(threads)
+            .arg("solve")
+            .arg(&p)
+            .args(["--seed", seed])
+            .arg("-o")
+            .arg(&out)
+            .assert()
+            .success();
+        pols.push(read_json(&out)["policy"].clone());
+    }
+    assert_eq!(pols[0], pols[1]);
+    assert_ne!(pols[0], pols[2]);
+}
+
+#[test]
+fn not_converging_exits_one_and_still_writes() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("p.toml");
+    std::fs::write(&p, "[mdp]\nsource = \"river-swim\"\ngamma = 0.99\n[solver]\nalgorithm = \"robust-vi\"\nmax_iterations = 3\n").unwrap();
+    let out = dir.path().join("r.json");
+    rrl()
+        .arg("solve")
+        .arg(&p)
+        .arg("-o")
+        .arg(&out)
+        .assert()
+        .code(1);
+    let r = read_json(&out);
+    assert_eq!(r["status"], "max-iterations");
+    assert!(r["message"].as_str().unwrap().contains("did not converge"));
+}
+
+/// Runs `solve` on a problem text (with extra files) and checks exit 2, the message, and that
+/// no result file appears.
+fn bad_problem(text: &str, files: &[(&str, &str)], expect: &[&str]) {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, body) in files {
+        std::fs::write(dir.path().join(name), body).unwrap();
+    }
+    let p = dir.path().join("bad.toml");
+    std::fs::write(&p, text).unwrap();
+    let out = dir.path().join("r.json");
+    let a = Command::cargo_bin("rrl")
+        .unwrap()
+        .arg("solve")
+        .arg(&p)
+        .arg("-o")
+        .arg(&out)
+        .assert()
+        .code(2);
+    let err = String::from_utf8(a.get_output().stderr.clone()).unwrap();
+    for e in expect {
+        assert!(err.contains(e), "expected {e:?} in: {err}");
+    }
+    assert!(err.contains("bad.toml"), "the file is not named: {err}");
+    assert!(!out.exists(), "a result was written");
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(
+        leftovers.len(),
+        1 + files.len(),
+        "stray files: {leftovers:?}"
+    );
+}
+
+#[test]
+fn bad_input_is_named_and_writes_nothing() {
+    bad_problem(
+        "[mdp]\nsource = \"grid-world\"\ncolour = 3\n",
+        &[],
+        &["[mdp]", "colour"],
+    );
+    bad_problem(
+        "[mdp]\nsource = \"grid-world\"\n[extra]\n",
+        &[],
+        &["extra", "unknown section"],
+    );
+    bad_problem(
+        "[mdp]\nsource = \"tic-tac-toe\"\n",
+        &[],
+        &["[mdp] source", "tic-tac-toe"],
+    );
+    bad_problem(
+        "[mdp]\nsource = \"grid-world\"\n[ambiguity]\nset = \"s-rect-l1\"\nradius = -0.1\n",
+        &[],
+        &["[ambiguity]", "radius -0.1", "state 0"],
+    );
+    bad_problem("[mdp]\nsource = \"grid-world\"\n[ambiguity]\nset = \"sa-rect-l1\"\nradius = 0.1\nfloor = 0.6\n", &[], &["floor", "(s=0, a=0)"]);
+    bad_problem(
+        "[mdp]\nsource = \"craam\"\npath = \"missing.csv\"\ngamma = 0.9\n",
+        &[],
+        &["[mdp] path", "missing.csv"],
+    );
+    bad_problem(
+        "[mdp]\nsource = \"craam\"\npath = \"m.csv\"\n",
+        &[("m.csv", "0,0,0,1,0\n")],
+        &["[mdp] gamma", "required"],
+    );
+    bad_problem(
+        "[mdp]\nsource = \"craam\"\npath = \"m.csv\"\ngamma = 0.9\n",
+        &[(
+            "m.csv",
+            "idstatefrom,idaction,idstateto,probability,reward\n0,0,0,1,0\n0,1,0,one,0\n",
+        )],
+        &["m.csv", "line 3", "probability", "one"],
+    );
+    bad_problem(
+        "[mdp]\nsource = \"craam\"\npath = \"m.csv\"\ngamma = 0.9\n",
+        &[(
+            "m.csv",
+            "idstatefrom,idaction,idoutcome,idstateto,probability,reward\n0,0,0,0,1,0\n",
+        )],
+        &["idoutcome"],
+    );
+    bad_problem(
+        "[mdp]\nsource = \"craam\"\npath = \"m.csv\"\ngamma = 0.9\n",
+        &[("m.csv", "0,0,0,0.5,0\n0,0,1,0.3,0\n1,0,1,1,0\n")],
+        &["(s=0, a=0)", "0.8"],
+    );
+    bad_problem(
+        "[mdp]\nsource = \"grid-world\"\ninitial = 40\n",
+        &[],
+        &["[mdp] initial", "state 40"],
+    );
+    bad_problem("[mdp]\nsource = \"grid-world\"\n[utility]\nkind = \"state-entropy\"\n[solver]\nalgorithm = \"ppi\"\n", &[], &["linear utilities only", "state-entropy"]);
+    bad_problem(
+        "[mdp]\nsource = \"grid-world\"\n[solver]\nalgorithm = \"ppi\"\ntolerence = 1e-6\n",
+        &[],
+        &["[solver]", "tolerence"],
+    );
+    bad_problem("[mdp\nsource = 1\n", &[], &["(syntax)"]);
+    bad_problem(
+        "[mdp]\nsource = \"grid-world\"\n[utility]\nkind = \"kl-imitation\"\n",
+        &[],
+        &["expert_policy"],
+    );
+    bad_problem(
+        "[mdp]\nsource = \"river-swim\"\ngamma = 0.9\nsense = \"cost\"\n",
+        &[],
+        &["[mdp] sense", "reward"],
+    );
+    bad_problem(
+        "[mdp]\nsource = \"garnet\"\ngamma = 1.5\n",
+        &[],
+        &["gamma", "1.5"],
+    );
+}
+
+#[test]
+fn bad_policy_files_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("e.json");
+    for (body, expect) in [
+        (
+            r#"{"policy": [[0.5, 0.5]]}"#,
+            "1 rows, the model has 2 states",
+        ),
+        (
+            r#"{"policy": [[0.5, 0.5], [0.7, 0.7]]}"#,
+            "state 1 sums to 1.4",
+        ),
+        (
+            r#"{"policy": [[0.5, 0.5], [1.5, -0.5]]}"#,
+            "(s=1, a=1) = -0.5",
+        ),
+        (r#"{"values": []}"#, "no \"policy\" field"),
+    ] {
+        let pol = dir.path().join("pol.json");
+        std::fs::write(&pol, body).unwrap();
+        let a = Command::cargo_bin("rrl")
+            .unwrap()
+            .arg("evaluate")
+            .arg(examples().join("two-state.toml"))
+            .arg("--policy")
+            .arg(&pol)
+            .arg("-o")
+            .arg(&out)
+            .assert()
+            .code(2);
+        let err = String::from_utf8(a.get_output().stderr.clone()).unwrap();
+        assert!(err.contains(expect) && err.contains("pol.json"), "{err}");
+        assert!(!out.exists());
+    }
+}
+
+#[test]
+fn the_paper_example_is_the_reproduce_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("r.json");
+    rrl()
+        .arg("solve")
+        .arg(examples().join("paper-appendix-a.toml"))
+        .arg("-o")
+        .arg(&out)
+        .assert()
+        .success();
+    let rep = dir.path().join("rep");
+    rrl()
+        .arg("reproduce")
+        .arg("--out")
+        .arg(&rep)
+        .assert()
+        .success();
+    let summary = read_json(&rep.join("summary.json"));
+    assert_eq!(read_json(&out)["policy"], summary["policy"]);
+}
