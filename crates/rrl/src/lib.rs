@@ -6,12 +6,14 @@
 //!
 //! Modules, bottom to top: [`model`] and [`utility`]; [`policy`], [`kernel`], [`ambiguity`];
 //! [`eval`] (exact occupancy and Theorem-1 gradients); [`sample`] (trajectory estimators);
-//! [`robust`] (robust Bellman operators, robust policy evaluation); [`solve`] (the driver loop and the algorithms); [`io`] (model files).
+//! [`robust`] (robust Bellman operators, robust policy evaluation); [`certify`] (conic lower
+//! bounds, certificates); [`solve`] (the driver loop and the algorithms); [`io`] (model files).
 
 // Numeric kernels index several arrays in step; explicit ranges read clearer there.
 #![allow(clippy::needless_range_loop)]
 
 pub mod ambiguity;
+pub mod certify;
 pub mod eval;
 pub mod io;
 pub mod kernel;

@@ -1,4 +1,4 @@
-use super::{check_len, Shape, Utility, UtilityError};
+use super::{check_len, ConicForm, Shape, Utility, UtilityError};
 
 /// How constraints `⟨c_i, λ⟩ ≤ τ_i` enter the objective.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -95,5 +95,13 @@ impl Utility for Constrained {
     }
     fn is_convex(&self) -> bool {
         self.mu >= 0.0
+    }
+    fn conic_form(&self) -> Option<ConicForm> {
+        Some(ConicForm::Constrained {
+            objective: self.objective.clone(),
+            constraints: self.constraints.clone(),
+            mu: self.mu,
+            form: self.form,
+        })
     }
 }

@@ -1,4 +1,4 @@
-use super::{check_len, Shape, Utility, UtilityError};
+use super::{check_len, ConicForm, Shape, Utility, UtilityError};
 
 /// `f(λ) = ½‖λ − λ_E‖²`.
 #[derive(Clone, Debug)]
@@ -48,5 +48,8 @@ impl Utility for Distance {
     }
     fn is_convex(&self) -> bool {
         true
+    }
+    fn conic_form(&self) -> Option<ConicForm> {
+        Some(ConicForm::Distance(self.target.clone()))
     }
 }

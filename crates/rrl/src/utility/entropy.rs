@@ -1,4 +1,4 @@
-use super::{check_nonnegative, state_occupancy, Shape, Utility, UtilityError};
+use super::{check_nonnegative, state_occupancy, ConicForm, Shape, Utility, UtilityError};
 
 /// Pure exploration: `f(λ) = Σ_s λ(s) log λ(s)` (negative state entropy, minimized).
 #[derive(Clone, Copy, Debug, Default)]
@@ -50,6 +50,9 @@ impl Utility for StateEntropy {
     fn is_convex(&self) -> bool {
         true
     }
+    fn conic_form(&self) -> Option<ConicForm> {
+        Some(ConicForm::StateEntropy)
+    }
 }
 
 impl Utility for StateActionEntropy {
@@ -83,5 +86,8 @@ impl Utility for StateActionEntropy {
     }
     fn is_convex(&self) -> bool {
         true
+    }
+    fn conic_form(&self) -> Option<ConicForm> {
+        Some(ConicForm::StateActionEntropy)
     }
 }

@@ -1,4 +1,4 @@
-use super::{check_len, check_nonnegative, Shape, Utility, UtilityError};
+use super::{check_len, check_nonnegative, ConicForm, Shape, Utility, UtilityError};
 
 /// Entropy-regularized cost: `f(λ) = Σ λ(s,a)[c(s,a) + μ log(λ(s,a)/λ(s))]`, whose pseudo-cost is
 /// `c(s,a) + μ log π(a|s)`.
@@ -86,5 +86,11 @@ impl Utility for EntropyRegularized {
     }
     fn is_convex(&self) -> bool {
         true
+    }
+    fn conic_form(&self) -> Option<ConicForm> {
+        Some(ConicForm::EntropyRegularized {
+            cost: self.cost.clone(),
+            mu: self.mu,
+        })
     }
 }

@@ -1,4 +1,4 @@
-use super::{check_len, check_nonnegative, Shape, Utility, UtilityError};
+use super::{check_len, check_nonnegative, ConicForm, Shape, Utility, UtilityError};
 
 /// Imitation: `f(λ) = Σ λ log(λ / λ_E)` with `λ_E` an expert occupancy.
 #[derive(Clone, Debug)]
@@ -73,5 +73,8 @@ impl Utility for KlImitation {
     }
     fn is_convex(&self) -> bool {
         true
+    }
+    fn conic_form(&self) -> Option<ConicForm> {
+        Some(ConicForm::KlImitation(self.expert.clone()))
     }
 }

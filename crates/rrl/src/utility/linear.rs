@@ -1,4 +1,4 @@
-use super::{check_len, Shape, Utility, UtilityError};
+use super::{check_len, ConicForm, Shape, Utility, UtilityError};
 
 /// `f(λ) = ⟨c, λ⟩`: plain and robust MDPs.
 #[derive(Clone, Debug)]
@@ -38,6 +38,9 @@ impl Utility for Linear {
     }
     fn is_convex(&self) -> bool {
         true
+    }
+    fn conic_form(&self) -> Option<ConicForm> {
+        Some(ConicForm::Linear(self.cost.clone()))
     }
     fn linear_cost(&self) -> Option<&[f64]> {
         Some(&self.cost)

@@ -20,6 +20,32 @@ pub use kl::KlImitation;
 pub use linear::Linear;
 pub use sum::Sum;
 
+/// A utility written for a conic solver: LP, exponential cones, second-order cone / quadratic.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ConicForm {
+    /// `⟨c, λ⟩`.
+    Linear(Vec<f64>),
+    /// `Σ_s λ(s) log λ(s)`.
+    StateEntropy,
+    /// `Σ λ(s,a) log λ(s,a)`.
+    StateActionEntropy,
+    /// `Σ λ log(λ/λ_E)`.
+    KlImitation(Vec<f64>),
+    /// `½‖λ − λ_E‖²`.
+    Distance(Vec<f64>),
+    /// `Σ λ(s,a)[c(s,a) + μ log(λ(s,a)/λ(s))]`.
+    EntropyRegularized { cost: Vec<f64>, mu: f64 },
+    /// `⟨c₀, λ⟩` with a barrier or penalty on `⟨c_i, λ⟩ ≤ τ_i`.
+    Constrained {
+        objective: Vec<f64>,
+        constraints: Vec<(Vec<f64>, f64)>,
+        mu: f64,
+        form: ConstraintForm,
+    },
+    /// `Σ_j w_j f_j`.
+    Sum(Vec<(f64, ConicForm)>),
+}
+
 /// Sizes of the occupancy array `λ[s * n_actions + a]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Shape {
@@ -90,6 +116,11 @@ pub trait Utility: Send + Sync {
     fn is_convex(&self) -> bool;
     /// The cost vector when `f` is linear, `f(λ) = ⟨c, λ⟩` (enables exact robust DP).
     fn linear_cost(&self) -> Option<&[f64]> {
+        None
+    }
+    /// The utility as a conic program (for the lower bounds of SPEC §9); `None` for a utility
+    /// without one, which then gets a first-order method.
+    fn conic_form(&self) -> Option<ConicForm> {
         None
     }
     /// Checks that `λ` lies where value and pseudo-cost are finite.

@@ -1,4 +1,4 @@
-use super::{Shape, Utility, UtilityError};
+use super::{ConicForm, Shape, Utility, UtilityError};
 
 /// `f(λ) = Σ_j w_j f_j(λ)` with `w_j ≥ 0`.
 pub struct Sum {
@@ -48,5 +48,12 @@ impl Utility for Sum {
     }
     fn is_convex(&self) -> bool {
         self.terms.iter().all(|(_, u)| u.is_convex())
+    }
+    fn conic_form(&self) -> Option<ConicForm> {
+        let mut terms = Vec::new();
+        for (w, u) in &self.terms {
+            terms.push((*w, u.conic_form()?));
+        }
+        Some(ConicForm::Sum(terms))
     }
 }

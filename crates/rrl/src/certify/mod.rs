@@ -1,0 +1,504 @@
+//! Lower bounds and certificates (SPEC §9).
+//!
+//! For a fixed kernel `ξ`, `min_π f(λ_{π,ξ})` is a convex program over the occupancy polytope
+//! `{λ ≥ 0 : Σ_a λ(s',a) − γ Σ_{s,a} p(s'|s,a) λ(s,a) = m ρ(s')}` (`m = 1`, or `1 − γ` for
+//! normalized occupancies), and it is at most the min-max value. Built-in utilities are solved
+//! with clarabel (LP, exponential cones, quadratic objective); a utility without a conic form gets
+//! Frank-Wolfe with the exact linear oracle, whose duality gap gives a valid bound. A certificate
+//! pairs the worst case of a policy (upper bound) with the best such lower bound.
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettings, DefaultSolver, IPSolver, SolverStatus,
+    SupportedConeT::{self, ExponentialConeT, NonnegativeConeT, ZeroConeT},
+};
+
+use crate::ambiguity::RectangularSet;
+use crate::eval::{EvalError, EvalSettings, Evaluator, OccupancyMode};
+use crate::model::{Kernel, Mdp};
+use crate::robust::{
+    robust_evaluate, BellmanWorkspace, LinearEval, Nature, RobustEvalSettings, RobustMdp,
+};
+use crate::utility::{ConicForm, ConstraintForm, Linear, Shape, Utility};
+
+/// Why a bound could not be computed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CertifyError {
+    #[error("the conic solver did not solve the lower-bound program: {status}")]
+    Conic { status: String },
+    #[error(transparent)]
+    Eval(#[from] EvalError),
+}
+
+/// `min_π f(λ_{π,ξ})` for one kernel.
+#[derive(Clone, Debug)]
+pub struct LowerBound {
+    /// A valid lower bound (the conic solver's dual objective, or Frank-Wolfe's best gap bound).
+    pub value: f64,
+    /// `f` at the recovered policy (an upper estimate of the same minimum).
+    pub primal: f64,
+    /// The policy recovered from the optimal occupancy, `π(a|s) = λ(s,a)/λ(s)`.
+    pub policy: Vec<f64>,
+    pub occupancy: Vec<f64>,
+    /// `conic (solved)`, `conic (almost solved)` or `frank-wolfe (gap ...)`.
+    pub method: String,
+}
+
+/// A small conic program: `min ½ Σ p_i x_i² + qᵀx + constant` s.t. `b − A x ∈ K`.
+struct Program {
+    n: usize,
+    p_diag: Vec<f64>,
+    q: Vec<f64>,
+    constant: f64,
+    rows: Vec<(Vec<(usize, f64)>, f64)>,
+    cones: Vec<SupportedConeT<f64>>,
+}
+
+impl Program {
+    fn var(&mut self) -> usize {
+        self.n += 1;
+        self.p_diag.push(0.0);
+        self.q.push(0.0);
+        self.n - 1
+    }
+    fn zero(&mut self, terms: Vec<(usize, f64)>, rhs: f64) {
+        self.rows.push((terms, rhs));
+        self.cones.push(ZeroConeT(1));
+    }
+    fn le(&mut self, terms: Vec<(usize, f64)>, rhs: f64) {
+        self.rows.push((terms, rhs));
+        self.cones.push(NonnegativeConeT(1));
+    }
+    /// `(u, v, w) = b − A x ∈ K_exp`, i.e. `v e^{u/v} ≤ w`.
+    fn exp(
+        &mut self,
+        u: (Vec<(usize, f64)>, f64),
+        v: (Vec<(usize, f64)>, f64),
+        w: (Vec<(usize, f64)>, f64),
+    ) {
+        self.rows.extend([u, v, w]);
+        self.cones.push(ExponentialConeT());
+    }
+    /// Adds `weight · x log(x / y)` for affine `x = Σ xs`, `y = Σ ys + y0` (relative entropy).
+    fn rel_entropy(&mut self, weight: f64, xs: Vec<(usize, f64)>, ys: Vec<(usize, f64)>, y0: f64) {
+        let t = self.var();
+        self.q[t] += weight;
+        let neg = |v: Vec<(usize, f64)>| v.into_iter().map(|(j, c)| (j, -c)).collect();
+        self.exp((vec![(t, 1.0)], 0.0), (neg(xs), 0.0), (neg(ys), y0));
+    }
+    fn solve(self) -> Result<(Vec<f64>, f64, f64, SolverStatus), CertifyError> {
+        let m = self.rows.len();
+        let mut trip = std::collections::BTreeMap::<(usize, usize), f64>::new();
+        let mut b = Vec::with_capacity(m);
+        for (r, (terms, rhs)) in self.rows.iter().enumerate() {
+            for &(j, v) in terms {
+                *trip.entry((j, r)).or_insert(0.0) += v;
+            }
+            b.push(*rhs);
+        }
+        let (mut ii, mut jj, mut vv) = (Vec::new(), Vec::new(), Vec::new());
+        for ((j, r), v) in trip {
+            if v != 0.0 {
+                ii.push(r);
+                jj.push(j);
+                vv.push(v);
+            }
+        }
+        let a = CscMatrix::new_from_triplets(m, self.n, ii, jj, vv);
+        let idx: Vec<usize> = (0..self.n).filter(|&i| self.p_diag[i] != 0.0).collect();
+        let pv: Vec<f64> = idx.iter().map(|&i| self.p_diag[i]).collect();
+        let p = CscMatrix::new_from_triplets(self.n, self.n, idx.clone(), idx, pv);
+        let settings = DefaultSettings {
+            verbose: false,
+            tol_gap_abs: 1e-10,
+            tol_gap_rel: 1e-10,
+            tol_feas: 1e-10,
+            max_iter: 400,
+            ..DefaultSettings::default()
+        };
+        let mut solver =
+            DefaultSolver::new(&p, &self.q, &a, &b, &self.cones, settings).map_err(|e| {
+                CertifyError::Conic {
+                    status: format!("setup failed: {e:?}"),
+                }
+            })?;
+        solver.solve();
+        let sol = &solver.solution;
+        Ok((
+            sol.x.clone(),
+            sol.obj_val + self.constant,
+            sol.obj_val_dual + self.constant,
+            sol.status,
+        ))
+    }
+}
+
+/// Adds `weight · f(λ)` for a conic form to the program (λ = variables `0..len`).
+fn add_form(pr: &mut Program, form: &ConicForm, weight: f64, shape: Shape) -> Result<(), String> {
+    let (ns, na) = (shape.n_states, shape.n_actions);
+    let lam = |s: usize, a: usize| s * na + a;
+    match form {
+        ConicForm::Linear(c) => {
+            for (k, &ck) in c.iter().enumerate() {
+                pr.q[k] += weight * ck;
+            }
+        }
+        ConicForm::StateEntropy => {
+            for s in 0..ns {
+                pr.rel_entropy(
+                    weight,
+                    (0..na).map(|a| (lam(s, a), 1.0)).collect(),
+                    vec![],
+                    1.0,
+                );
+            }
+        }
+        ConicForm::StateActionEntropy => {
+            for k in 0..ns * na {
+                pr.rel_entropy(weight, vec![(k, 1.0)], vec![], 1.0);
+            }
+        }
+        ConicForm::KlImitation(e) => {
+            for k in 0..ns * na {
+                if e[k] > 0.0 {
+                    pr.rel_entropy(weight, vec![(k, 1.0)], vec![], e[k]);
+                } else {
+                    pr.zero(vec![(k, 1.0)], 0.0);
+                }
+            }
+        }
+        ConicForm::Distance(t) => {
+            for k in 0..ns * na {
+                pr.p_diag[k] += weight;
+                pr.q[k] -= weight * t[k];
+                pr.constant += 0.5 * weight * t[k] * t[k];
+            }
+        }
+        ConicForm::EntropyRegularized { cost, mu } => {
+            for k in 0..ns * na {
+                pr.q[k] += weight * cost[k];
+            }
+            for s in 0..ns {
+                for a in 0..na {
+                    let ys = (0..na).map(|b| (lam(s, b), 1.0)).collect();
+                    pr.rel_entropy(weight * mu, vec![(lam(s, a), 1.0)], ys, 0.0);
+                }
+            }
+        }
+        ConicForm::Constrained {
+            objective,
+            constraints,
+            mu,
+            form,
+        } => {
+            for (k, &c) in objective.iter().enumerate() {
+                pr.q[k] += weight * c;
+            }
+            for (c, tau) in constraints {
+                match form {
+                    ConstraintForm::LogBarrier => {
+                        // −log(τ − ⟨c, λ⟩) ≤ t ⇔ (−t, 1, τ − ⟨c, λ⟩) ∈ K_exp.
+                        let t = pr.var();
+                        pr.q[t] += weight * mu;
+                        let terms = c.iter().enumerate().map(|(k, &v)| (k, v)).collect();
+                        pr.exp((vec![(t, 1.0)], 0.0), (vec![], 1.0), (terms, *tau));
+                    }
+                    ConstraintForm::QuadraticPenalty => {
+                        // (μ/2) e² with e ≥ ⟨c, λ⟩ − τ, e ≥ 0.
+                        let e = pr.var();
+                        pr.p_diag[e] += weight * mu;
+                        let mut terms: Vec<(usize, f64)> =
+                            c.iter().enumerate().map(|(k, &v)| (k, v)).collect();
+                        terms.push((e, -1.0));
+                        pr.le(terms, *tau);
+                        pr.le(vec![(e, -1.0)], 0.0);
+                    }
+                }
+            }
+        }
+        ConicForm::Sum(terms) => {
+            for (w, f) in terms {
+                add_form(pr, f, weight * w, shape)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+fn policy_from(shape: Shape, lambda: &[f64]) -> Vec<f64> {
+    let na = shape.n_actions;
+    let mut pi = vec![0.0; shape.len()];
+    for s in 0..shape.n_states {
+        let row = &lambda[s * na..(s + 1) * na];
+        let d: f64 = row.iter().map(|x| x.max(0.0)).sum();
+        for a in 0..na {
+            pi[s * na + a] = if d > 1e-300 {
+                row[a].max(0.0) / d
+            } else {
+                1.0 / na as f64
+            };
+        }
+    }
+    pi
+}
+
+/// `min_π f(λ_{π,ξ})` for the kernel `kernel` (on any pattern).
+pub fn lower_bound(
+    mdp: &Mdp,
+    kernel: &Kernel,
+    utility: &dyn Utility,
+    eval: &EvalSettings,
+) -> Result<LowerBound, CertifyError> {
+    let shape = Shape::new(mdp.n_states(), mdp.n_actions());
+    let Some(form) = utility.conic_form() else {
+        return frank_wolfe(mdp, kernel, utility, eval, 1e-9, 10_000);
+    };
+    let (ns, na) = (shape.n_states, shape.n_actions);
+    let g = mdp.gamma();
+    let mass = match eval.occupancy {
+        OccupancyMode::Unnormalized => 1.0,
+        OccupancyMode::Normalized => 1.0 - g,
+    };
+    let mut pr = Program {
+        n: ns * na,
+        p_diag: vec![0.0; ns * na],
+        q: vec![0.0; ns * na],
+        constant: 0.0,
+        rows: Vec::new(),
+        cones: Vec::new(),
+    };
+    // Flow: Σ_a λ(s',a) − γ Σ p(s'|s,a) λ(s,a) = m ρ(s').
+    let p = kernel.pattern();
+    let mut flow: Vec<Vec<(usize, f64)>> = (0..ns)
+        .map(|s| (0..na).map(|a| (s * na + a, 1.0)).collect())
+        .collect();
+    for s in 0..ns {
+        for a in 0..na {
+            for k in p.row(s, a) {
+                flow[p.cols()[k] as usize].push((s * na + a, -g * kernel.values()[k]));
+            }
+        }
+    }
+    for (s, terms) in flow.into_iter().enumerate() {
+        pr.zero(terms, mass * mdp.initial()[s]);
+    }
+    for k in 0..ns * na {
+        pr.le(vec![(k, -1.0)], 0.0);
+    }
+    add_form(&mut pr, &form, 1.0, shape).map_err(|status| CertifyError::Conic { status })?;
+    let (x, primal_obj, dual_obj, status) = pr.solve()?;
+    let method = match status {
+        SolverStatus::Solved => "conic (solved)",
+        SolverStatus::AlmostSolved => "conic (almost solved)",
+        other => {
+            return Err(CertifyError::Conic {
+                status: format!("{other:?}"),
+            })
+        }
+    };
+    let policy = policy_from(shape, &x[..ns * na]);
+    let mut ev = Evaluator::new(shape, eval.clone());
+    let e = ev.evaluate(g, mdp.initial(), kernel, &policy, utility)?;
+    Ok(LowerBound {
+        value: dual_obj.min(primal_obj).min(e.objective),
+        primal: e.objective,
+        policy,
+        occupancy: e.occupancy.clone(),
+        method: method.into(),
+    })
+}
+
+/// Frank-Wolfe on the occupancy polytope of `kernel`: the linear oracle is an MDP solve with
+/// cost `∇f(λ)`; `f(λ) + ⟨∇f(λ), λ_oracle − λ⟩ ≤ min f` for convex `f`, the bound returned.
+pub fn frank_wolfe(
+    mdp: &Mdp,
+    kernel: &Kernel,
+    utility: &dyn Utility,
+    eval: &EvalSettings,
+    tolerance: f64,
+    max_iterations: usize,
+) -> Result<LowerBound, CertifyError> {
+    let shape = Shape::new(mdp.n_states(), mdp.n_actions());
+    let mut ev = Evaluator::new(shape, eval.clone());
+    let mut pi = vec![1.0 / shape.n_actions as f64; shape.len()];
+    let mut lam = ev
+        .evaluate(mdp.gamma(), mdp.initial(), kernel, &pi, utility)?
+        .occupancy
+        .clone();
+    let mut best_lower = f64::NEG_INFINITY;
+    let mut gap = f64::INFINITY;
+    let mut f = 0.0;
+    for k in 0..max_iterations {
+        let e = ev.evaluate(
+            mdp.gamma(),
+            mdp.initial(),
+            kernel,
+            &policy_from(shape, &lam),
+            utility,
+        )?;
+        f = e.objective;
+        let r = e.pseudo_cost.clone();
+        // Oracle: the occupancy of the optimal deterministic policy for cost r under `kernel`.
+        let vertex = best_response(mdp, kernel, &r, eval)?;
+        let lin = Linear::new(r.clone());
+        let lv = ev
+            .evaluate(mdp.gamma(), mdp.initial(), kernel, &vertex, &lin)?
+            .occupancy
+            .clone();
+        let dir: f64 = r
+            .iter()
+            .zip(lv.iter().zip(&lam))
+            .map(|(g, (a, b))| g * (a - b))
+            .sum();
+        gap = -dir;
+        best_lower = best_lower.max(f + dir);
+        if gap <= tolerance * f.abs().max(1.0) {
+            break;
+        }
+        // 2/(k+3): never a full step, so the iterate keeps the uniform start's support.
+        let step = 2.0 / (k as f64 + 3.0);
+        for (l, v) in lam.iter_mut().zip(&lv) {
+            *l += step * (v - *l);
+        }
+        pi = policy_from(shape, &lam);
+    }
+    let e = ev.evaluate(mdp.gamma(), mdp.initial(), kernel, &pi, utility)?;
+    Ok(LowerBound {
+        value: best_lower.min(f),
+        primal: e.objective,
+        policy: pi,
+        occupancy: e.occupancy.clone(),
+        method: format!("frank-wolfe (gap {gap:.2e})"),
+    })
+}
+
+/// The optimal deterministic policy for cost `r` under a fixed kernel: policy iteration with
+/// exact linear solves (finite; stops when the greedy policy repeats).
+fn best_response(
+    mdp: &Mdp,
+    kernel: &Kernel,
+    r: &[f64],
+    eval: &EvalSettings,
+) -> Result<Vec<f64>, CertifyError> {
+    let m = mdp
+        .with_cost(r.to_vec())
+        .expect("cost has the model's shape");
+    let set = crate::ambiguity::NoAmbiguity::new(kernel.clone());
+    let rm = RobustMdp::new(&m, &set, Nature::Adversarial);
+    let (ns, na) = (m.n_states(), m.n_actions());
+    let mut v = vec![0.0; ns];
+    let mut tv = vec![0.0; ns];
+    let mut pi = vec![0.0; ns * na];
+    let mut prev = vec![f64::NAN; ns * na];
+    let mut xi = kernel.values().to_vec();
+    let mut ws = BellmanWorkspace::default();
+    let mut lin = LinearEval::new(eval.linear.clone());
+    for _ in 0..10_000 {
+        rm.bellman_optimal(&v, &mut tv, &mut pi, &mut xi, &mut ws);
+        if pi == prev {
+            break;
+        }
+        rm.evaluate_fixed(&pi, kernel.values(), &mut v, &mut lin)?;
+        prev.copy_from_slice(&pi);
+    }
+    Ok(pi)
+}
+
+/// Upper bound, lower bound and gap for a policy (SPEC §9).
+#[derive(Clone, Debug)]
+pub struct Certificate {
+    /// `Φ(π)`, the worst case of the policy (internal cost sense).
+    pub upper: f64,
+    /// `max` over the kernels tried of `min_π f(λ_{π,ξ})`.
+    pub lower: f64,
+    pub gap: f64,
+    /// The worst kernel found for the policy.
+    pub worst_kernel: Kernel,
+    /// The kernel that gave the lower bound, and the best response to it.
+    pub bound_kernel: Kernel,
+    pub bound_policy: Vec<f64>,
+    /// How each kernel's bound was computed, with its value.
+    pub bounds: Vec<(String, f64)>,
+}
+
+/// Certifies `pi`: the worst case by robust evaluation, and lower bounds at the nominal kernel,
+/// the worst kernel of `pi`, the saddle kernel of one robust Bellman step at the policy's
+/// robust values (linear utility), and any `extra` kernels (e.g. an algorithm's own iterate).
+pub fn certify(
+    mdp: &Mdp,
+    set: &dyn RectangularSet,
+    utility: &dyn Utility,
+    eval: &EvalSettings,
+    pi: &[f64],
+    extra: &[Vec<f64>],
+) -> Result<Certificate, CertifyError> {
+    let ev = robust_evaluate(
+        mdp,
+        set,
+        utility,
+        pi,
+        &RobustEvalSettings {
+            eval: eval.clone(),
+            ..RobustEvalSettings::default()
+        },
+    )?;
+    let pattern = set.pattern().clone();
+    let mut kernels: Vec<(String, Vec<f64>)> = vec![
+        ("nominal".into(), set.nominal().values().to_vec()),
+        ("worst-for-policy".into(), ev.kernel.values().to_vec()),
+    ];
+    if let Some(c) = utility.linear_cost() {
+        // Saddle kernel at the robust values of π: each state's robust choice against v^π.
+        let m = mdp
+            .with_cost(c.to_vec())
+            .expect("cost has the model's shape");
+        let rm = RobustMdp::new(&m, set, Nature::Adversarial);
+        let mut v = vec![0.0; m.n_states()];
+        let mut xi = set.nominal().values().to_vec();
+        let scale = c.iter().fold(1.0f64, |a, x| a.max(x.abs())) / (1.0 - m.gamma());
+        rm.evaluate_policy(
+            pi,
+            &mut v,
+            &mut xi,
+            1e-13 * scale,
+            10_000,
+            &mut BellmanWorkspace::default(),
+            &mut LinearEval::new(eval.linear.clone()),
+        )?;
+        let (ns, na) = (m.n_states(), m.n_actions());
+        let mut tv = vec![0.0; ns];
+        let mut pol = vec![0.0; ns * na];
+        let mut saddle = xi.clone();
+        rm.bellman_optimal(
+            &v,
+            &mut tv,
+            &mut pol,
+            &mut saddle,
+            &mut BellmanWorkspace::default(),
+        );
+        kernels.push(("saddle-at-policy-values".into(), saddle));
+    }
+    for (i, x) in extra.iter().enumerate() {
+        kernels.push((format!("extra-{i}"), x.clone()));
+    }
+    let mut best: Option<(f64, Kernel, Vec<f64>)> = None;
+    let mut bounds = Vec::new();
+    for (name, values) in kernels {
+        let k = Kernel::new(pattern.clone(), values);
+        let lb = lower_bound(mdp, &k, utility, eval)?;
+        bounds.push((format!("{name}: {}", lb.method), lb.value));
+        if best.as_ref().is_none_or(|b| lb.value > b.0) {
+            best = Some((lb.value, k, lb.policy));
+        }
+    }
+    let (lower, bound_kernel, bound_policy) = best.expect("at least the nominal kernel");
+    Ok(Certificate {
+        upper: ev.value,
+        lower,
+        gap: ev.value - lower,
+        worst_kernel: ev.kernel,
+        bound_kernel,
+        bound_policy,
+        bounds,
+    })
+}

@@ -1,0 +1,292 @@
+//! Lower bounds and certificates: the conic programs against Frank-Wolfe and against the
+//! policies they recover, the public two-state check, certificates of exact robust DP, and the
+//! monotonicity of successive linearization.
+
+#![allow(clippy::needless_range_loop)]
+
+mod common;
+
+use std::sync::Arc;
+
+use common::*;
+use rrl::ambiguity::{build, Radius, Support};
+use rrl::certify::{certify, frank_wolfe, lower_bound};
+use rrl::eval::{EvalSettings, Evaluator, OccupancyMode};
+use rrl::io::model_json;
+use rrl::model::Mdp;
+use rrl::robust::{robust_evaluate, Nature, RobustEvalSettings, RobustMdp};
+use rrl::solve::robust_dp::{solve, DpSettings};
+use rrl::utility::*;
+
+fn utilities(mdp: &Mdp) -> Vec<(&'static str, Arc<dyn Utility>)> {
+    let (ns, na) = (mdp.n_states(), mdp.n_actions());
+    let shape = Shape::new(ns, na);
+    let mut ev = Evaluator::new(shape, EvalSettings::default());
+    let expert_pi = random_policy(77, ns, na);
+    let expert = ev
+        .evaluate(
+            mdp.gamma(),
+            mdp.initial(),
+            mdp.kernel(),
+            &expert_pi,
+            &Linear::new(vec![0.0; ns * na]),
+        )
+        .unwrap()
+        .occupancy
+        .clone();
+    let c = mdp.cost().to_vec();
+    let c1: Vec<f64> = (0..ns * na).map(|k| ((k * 7) % 5) as f64 / 5.0).collect();
+    vec![
+        ("linear", Arc::new(Linear::new(c.clone()))),
+        ("state-entropy", Arc::new(StateEntropy)),
+        ("state-action-entropy", Arc::new(StateActionEntropy)),
+        ("kl-imitation", Arc::new(KlImitation::new(expert.clone()))),
+        ("distance", Arc::new(Distance::new(expert))),
+        (
+            "entropy-regularized",
+            Arc::new(EntropyRegularized::new(c.clone(), 0.3)),
+        ),
+        (
+            "barrier",
+            Arc::new(Constrained::new(
+                c.clone(),
+                vec![(c1.clone(), 6.0)],
+                0.5,
+                ConstraintForm::LogBarrier,
+            )),
+        ),
+        (
+            "penalty",
+            Arc::new(Constrained::new(
+                c,
+                vec![(c1, 3.0)],
+                2.0,
+                ConstraintForm::QuadraticPenalty,
+            )),
+        ),
+    ]
+}
+
+#[test]
+fn conic_bounds_match_their_policies_and_frank_wolfe() {
+    let mdp = random_mdp(21, 5, 3, 0.9);
+    let shape = Shape::new(5, 3);
+    for mode in [OccupancyMode::Unnormalized, OccupancyMode::Normalized] {
+        let eval = EvalSettings {
+            occupancy: mode,
+            ..EvalSettings::default()
+        };
+        for (name, u) in utilities(&mdp) {
+            if name == "barrier" && mode == OccupancyMode::Normalized {
+                continue; // the threshold is set for unnormalized occupancies
+            }
+            let lb = lower_bound(&mdp, mdp.kernel(), u.as_ref(), &eval).unwrap();
+            // The bound is attained (to solver accuracy) by the recovered policy...
+            assert!(
+                (lb.primal - lb.value).abs() <= 1e-6 * lb.value.abs().max(1.0),
+                "{name} {mode:?}: {} vs {}",
+                lb.primal,
+                lb.value
+            );
+            // ...and no random policy beats it.
+            let mut ev = Evaluator::new(shape, eval.clone());
+            for seed in 0..20 {
+                let pi = random_policy(seed, 5, 3);
+                let f = ev
+                    .evaluate(mdp.gamma(), mdp.initial(), mdp.kernel(), &pi, u.as_ref())
+                    .unwrap()
+                    .objective;
+                assert!(
+                    f >= lb.value - 1e-9 * f.abs().max(1.0),
+                    "{name}: random policy {f} below the bound {}",
+                    lb.value
+                );
+            }
+            // Frank-Wolfe brackets the same minimum from both sides.
+            if name != "barrier" {
+                let fw = frank_wolfe(&mdp, mdp.kernel(), u.as_ref(), &eval, 1e-7, 20_000).unwrap();
+                assert!(
+                    fw.value <= lb.primal + 1e-7 * lb.primal.abs().max(1.0),
+                    "{name}: FW bound {} above the optimum {}",
+                    fw.value,
+                    lb.primal
+                );
+                assert!(
+                    fw.primal >= lb.value - 1e-7 * lb.value.abs().max(1.0),
+                    "{name}: FW point {} below the bound {}",
+                    fw.primal,
+                    lb.value
+                );
+                assert!(
+                    (fw.primal - lb.primal).abs() < 1e-3 * lb.primal.abs().max(1.0),
+                    "{name}: FW {} vs conic {}",
+                    fw.primal,
+                    lb.primal
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn radius_zero_certificates_close() {
+    let mdp = random_mdp(22, 4, 3, 0.9);
+    let eval = EvalSettings::default();
+    let set = build(
+        "s-rect-l1",
+        mdp.kernel(),
+        &Radius::Scalar(0.0),
+        Support::Full,
+        0.0,
+    )
+    .unwrap();
+    for (name, u) in utilities(&mdp) {
+        let lb = lower_bound(&mdp, mdp.kernel(), u.as_ref(), &eval).unwrap();
+        let c = certify(&mdp, set.as_ref(), u.as_ref(), &eval, &lb.policy, &[]).unwrap();
+        assert!(
+            c.gap.abs() <= 1e-6 * c.upper.abs().max(1.0),
+            "{name}: upper {} lower {}",
+            c.upper,
+            c.lower
+        );
+        assert!(
+            (c.lower - lb.value).abs() <= 1e-6 * lb.value.abs().max(1.0),
+            "{name}"
+        );
+    }
+}
+
+#[test]
+fn public_two_state_check() {
+    let text = r#"{"gamma":0.9,"initial":[1.0,0.0],"transitions":[[[0.9,0.1],[0.1,0.9]],[[0.1,0.9],[0.9,0.1]]],"cost":[[1.0,1.2],[0.0,0.2]]}"#;
+    let mdp = model_json::parse(text, None).unwrap();
+    let set = build(
+        "sa-rect-l1",
+        mdp.kernel(),
+        &Radius::Scalar(0.2),
+        Support::Full,
+        0.0,
+    )
+    .unwrap();
+    let r = solve(
+        RobustMdp::new(&mdp, set.as_ref(), Nature::Adversarial),
+        DpSettings {
+            tolerance: 1e-12,
+            ..DpSettings::default()
+        },
+    )
+    .unwrap();
+    assert!(
+        (r.values[0] - 3.36).abs() < 1e-10 && (r.values[1] - 2.16).abs() < 1e-10,
+        "{:?}",
+        r.values
+    );
+    assert_eq!(r.policy, vec![0.0, 1.0, 1.0, 0.0]);
+    let u = Linear::new(mdp.cost().to_vec());
+    let c = certify(
+        &mdp,
+        set.as_ref(),
+        &u,
+        &EvalSettings::default(),
+        &r.policy,
+        &[],
+    )
+    .unwrap();
+    assert!((c.upper - 3.36).abs() < 1e-9, "upper {}", c.upper);
+    assert!((c.lower - 3.36).abs() < 1e-6, "lower {}", c.lower);
+    assert!(c.gap < 1e-6);
+}
+
+#[test]
+fn robust_dp_solutions_certify_with_zero_gap() {
+    for (seed, name) in [
+        (1, "s-rect-l1"),
+        (2, "sa-rect-l1"),
+        (3, "s-rect-l1"),
+        (4, "sa-rect-linf"),
+        (5, "s-rect-linf"),
+    ] {
+        let mdp = random_mdp(seed, 6, 3, 0.9);
+        let set = build(name, mdp.kernel(), &Radius::Scalar(0.3), Support::Full, 0.0).unwrap();
+        let r = solve(
+            RobustMdp::new(&mdp, set.as_ref(), Nature::Adversarial),
+            DpSettings {
+                tolerance: 1e-11,
+                ..DpSettings::default()
+            },
+        )
+        .unwrap();
+        let u = Linear::new(mdp.cost().to_vec());
+        let c = certify(
+            &mdp,
+            set.as_ref(),
+            &u,
+            &EvalSettings::default(),
+            &r.policy,
+            &[],
+        )
+        .unwrap();
+        let rho_v: f64 = mdp
+            .initial()
+            .iter()
+            .zip(&r.values)
+            .map(|(a, b)| a * b)
+            .sum();
+        assert!(
+            (c.upper - rho_v).abs() < 1e-8,
+            "{name}: upper {} vs DP {rho_v}",
+            c.upper
+        );
+        assert!(
+            c.gap < 1e-6 * c.upper.abs(),
+            "{name}: gap {} (bounds {:?})",
+            c.gap,
+            c.bounds
+        );
+    }
+}
+
+#[test]
+fn successive_linearization_never_decreases() {
+    let mut checked = 0;
+    for seed in 0..4u64 {
+        let mdp = random_mdp(30 + seed, 5, 3, 0.9);
+        let pi = random_policy(40 + seed, 5, 3);
+        for (name, u) in utilities(&mdp) {
+            if name == "linear" || name == "barrier" {
+                continue;
+            }
+            for set_name in ["s-rect-l1", "sa-rect-linf", "s-rect-l2", "sa-rect-kl"] {
+                let set = build(
+                    set_name,
+                    mdp.kernel(),
+                    &Radius::Scalar(0.2),
+                    Support::Full,
+                    0.0,
+                )
+                .unwrap();
+                let ev = robust_evaluate(
+                    &mdp,
+                    set.as_ref(),
+                    u.as_ref(),
+                    &pi,
+                    &RobustEvalSettings::default(),
+                )
+                .unwrap();
+                for w in ev.trace.windows(2) {
+                    assert!(w[1] >= w[0], "{name} {set_name}: {:?}", ev.trace);
+                }
+                // The worst case is at least the nominal value.
+                let mut e = Evaluator::new(Shape::new(5, 3), EvalSettings::default());
+                let f0 = e
+                    .evaluate(mdp.gamma(), mdp.initial(), mdp.kernel(), &pi, u.as_ref())
+                    .unwrap()
+                    .objective;
+                assert!(ev.value >= f0 - 1e-12);
+                assert!(set.contains(ev.kernel.values(), 1e-9));
+                checked += 1;
+            }
+        }
+    }
+    assert_eq!(checked, 4 * 6 * 4);
+}
