@@ -53,6 +53,7 @@ pub fn solve(
     algorithm: Option<&str>,
     seed: Option<u64>,
     log: Option<&Path>,
+    certify: bool,
     quiet: bool,
 ) -> Result<ExitCode> {
     let lp = problem::load(file)?;
@@ -76,6 +77,32 @@ pub fn solve(
         drop(j);
         staged.commit()?;
     }
+    let mut solution = solution;
+    if certify {
+        dispatch::add_certificate(&lp, &mut solution)?;
+    }
+    if let Some(out) = out {
+        write_result(out, &solution)?;
+    }
+    if !quiet {
+        print_summary(&solution, &lp);
+        if let Some(out) = out {
+            println!("  wrote {}", out.display());
+        }
+    }
+    Ok(exit_for(solution.status))
+}
+
+/// `rrl certify`.
+pub fn certify(file: &Path, policy: &Path, out: Option<&Path>, quiet: bool) -> Result<ExitCode> {
+    let lp = problem::load(file)?;
+    let text =
+        std::fs::read_to_string(policy).with_context(|| format!("reading {}", policy.display()))?;
+    let pi = rrl::io::result::read_policy(&text, &lp.mdp, &policy.display().to_string())
+        .map_err(anyhow::Error::msg)?;
+    let mut solution = dispatch::evaluate(&lp, &pi)?;
+    solution.command = "certify".into();
+    dispatch::add_certificate(&lp, &mut solution)?;
     if let Some(out) = out {
         write_result(out, &solution)?;
     }

@@ -42,7 +42,8 @@ enum Command {
         /// Result JSON to write (see docs/result-format.md).
         #[arg(short, long)]
         out: Option<PathBuf>,
-        /// ppi, robust-vi, robust-vi-gs, robust-mpi or algorithm1 (default: [solver] algorithm).
+        /// ppi, robust-vi, robust-vi-gs, robust-mpi, algorithm1, algorithm2 or double-loop
+        /// (default: [solver] algorithm).
         #[arg(long)]
         algorithm: Option<String>,
         /// Seed (overrides [solver] seed).
@@ -51,6 +52,21 @@ enum Command {
         /// Also write the per-iteration log (JSONL, plottable with `rrl plot`).
         #[arg(long)]
         log: Option<PathBuf>,
+        /// Certify the solution: add a lower bound and the gap (conic programs, SPEC §9).
+        #[arg(long)]
+        certify: bool,
+    },
+    /// Certify a given policy on a problem: its worst case (upper bound), the best lower bound
+    /// over several kernels (conic programs with clarabel) and the gap.
+    Certify {
+        /// The problem file.
+        problem: PathBuf,
+        /// Any JSON with a "policy" field shaped [s][a] (e.g. a result of `rrl solve`).
+        #[arg(long)]
+        policy: PathBuf,
+        /// Result JSON to write.
+        #[arg(short, long)]
+        out: Option<PathBuf>,
     },
     /// Robust evaluation of a given policy on a problem: its worst case, worst kernel and
     /// occupancy (exact for a linear utility, successive linearization otherwise).
@@ -149,6 +165,7 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             algorithm,
             seed,
             log,
+            certify,
         } => pool.install(|| {
             commands::solve(
                 &problem,
@@ -156,9 +173,15 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
                 algorithm.as_deref(),
                 seed,
                 log.as_deref(),
+                certify,
                 quiet,
             )
         }),
+        Command::Certify {
+            problem,
+            policy,
+            out,
+        } => pool.install(|| commands::certify(&problem, &policy, out.as_deref(), quiet)),
         Command::Evaluate {
             problem,
             policy,

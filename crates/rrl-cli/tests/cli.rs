@@ -467,3 +467,56 @@ fn the_paper_example_is_the_reproduce_run() {
     let summary = read_json(&rep.join("summary.json"));
     assert_eq!(read_json(&out)["policy"], summary["policy"]);
 }
+
+#[test]
+fn certify_and_the_global_methods() {
+    let dir = tempfile::tempdir().unwrap();
+    let res = dir.path().join("r.json");
+    let two = examples().join("two-state.toml");
+    for alg in ["algorithm2", "double-loop", "ppi"] {
+        rrl()
+            .args(["solve", "--certify", "--algorithm", alg])
+            .arg(&two)
+            .arg("-o")
+            .arg(&res)
+            .assert()
+            .success();
+        let r = read_json(&res);
+        assert!(
+            (r["worst_case"].as_f64().unwrap() - 3.36).abs() < 1e-9,
+            "{alg}"
+        );
+        assert!(
+            (r["lower_bound"].as_f64().unwrap() - 3.36).abs() < 1e-6,
+            "{alg}"
+        );
+        assert!(r["gap"].as_f64().unwrap().abs() < 1e-6, "{alg}");
+    }
+    let cert = dir.path().join("c.json");
+    rrl()
+        .arg("certify")
+        .arg(&two)
+        .arg("--policy")
+        .arg(&res)
+        .arg("-o")
+        .arg(&cert)
+        .assert()
+        .success();
+    let c = read_json(&cert);
+    assert_eq!(c["command"], "certify");
+    assert!(c["gap"].as_f64().unwrap().abs() < 1e-6);
+    // A convex problem: the bounds bracket, the gap is reported.
+    rrl()
+        .args(["solve", "--certify"])
+        .arg(examples().join("robust-entropy-algorithm2.toml"))
+        .arg("-o")
+        .arg(&res)
+        .assert()
+        .success();
+    let r = read_json(&res);
+    let (up, lo) = (
+        r["worst_case"].as_f64().unwrap(),
+        r["lower_bound"].as_f64().unwrap(),
+    );
+    assert!(lo <= up + 1e-9, "lower {lo} above upper {up}");
+}

@@ -385,6 +385,30 @@ impl AmbiguitySet for L2Ball {
     }
 }
 
+/// Euclidean projection of `y` onto `{every row in the floored simplex} ∩ {‖x − x0‖₂ ≤ κ}` (one
+/// ball over all rows), in place; `rows` are ranges of `y`. `x0` must satisfy the row
+/// constraints. Used for trust-region steps on direct policies.
+pub fn project_simplices_ball(
+    y: &mut [f64],
+    x0: &[f64],
+    rows: &[std::ops::Range<usize>],
+    kappa: f64,
+    floor: f64,
+) {
+    let d: Vec<f64> = y.iter().zip(x0).map(|(a, b)| a - b).collect();
+    solve_path(
+        y,
+        x0,
+        &d,
+        rows,
+        0,
+        kappa,
+        floor,
+        Some(1.0),
+        &mut BallScratch::default(),
+    );
+}
+
 #[derive(Default)]
 struct BallScratch {
     d: Vec<f64>,

@@ -11,7 +11,7 @@ mod srect;
 use std::sync::Arc;
 
 pub use kl::KlBall;
-pub use l2::L2Ball;
+pub use l2::{project_simplices_ball, L2Ball};
 pub use polyhedral::{Norm, PolyhedralBall};
 
 use crate::model::{Kernel, Pattern};

@@ -70,7 +70,13 @@ pub fn robust_evaluate(
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(settings.seed);
     let mut ws = BellmanWorkspace::default();
     let mut lin = LinearEval::new(settings.eval.linear.clone());
-    for _ in 0..settings.extra_starts {
+    // A linear utility is exact from one start (one oracle call).
+    let extra = if utility.linear_cost().is_some() {
+        0
+    } else {
+        settings.extra_starts
+    };
+    for _ in 0..extra {
         let dir: Vec<f64> = (0..shape.len())
             .map(|_| (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64 - 0.5)
             .collect();

@@ -5,6 +5,7 @@
 use std::sync::Arc;
 
 use super::algorithm1::{Algorithm1, Algorithm1Settings};
+use super::algorithm2::{Algorithm2, Algorithm2Settings, DoubleLoop, DoubleLoopSettings};
 use super::robust_dp::{DpSettings, RobustDp};
 use super::{run, Limits, Observer, SolveError, Status};
 use crate::eval::{Evaluator, Problem};
@@ -173,7 +174,8 @@ pub fn solve(
             )?;
             let (objective, sense) = report(lp, r.objective);
             let values = if lp.is_linear() {
-                let (v, _, _) = policy_worst_case(lp, &lp.mdp, Nature::Adversarial, &r.policy, 1e-9)?;
+                let (v, _, _) =
+                    policy_worst_case(lp, &lp.mdp, Nature::Adversarial, &r.policy, 1e-9)?;
                 Some(v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect())
             } else {
                 None
@@ -203,12 +205,66 @@ pub fn solve(
                 rrl_version: crate::VERSION.into(),
             })
         }
-        "algorithm2" | "double-loop" => Err(lp
-            .error(
-                "[solver] algorithm",
-                format!("{name} is not available yet (Algorithm 2 and the double loop are planned); use one of {}", ALGORITHMS.join(", ")),
-            )
-            .into()),
+        "algorithm2" | "double-loop" => {
+            let mut settings_json = serde_json::Value::Null;
+            let r = if name == "algorithm2" {
+                let mut s: Algorithm2Settings = settings_of(lp, &name)?;
+                s.evaluation.eval = lp.eval.clone();
+                settings_json = serde_json::to_value(&s).expect("settings serialize");
+                let alg =
+                    Algorithm2::new(&lp.mdp, lp.set.as_ref(), &lp.utility, lp.policy.clone(), s)?;
+                run(alg, observers, limits)?
+            } else {
+                let mut s: DoubleLoopSettings = settings_of(lp, &name)?;
+                s.evaluation.eval = lp.eval.clone();
+                if settings_json.is_null() {
+                    settings_json = serde_json::to_value(&s).expect("settings serialize");
+                }
+                let alg =
+                    DoubleLoop::new(&lp.mdp, lp.set.as_ref(), &lp.utility, lp.policy.clone(), s)?;
+                run(alg, observers, limits)?
+            };
+            let occ = occupancy(lp, &r.kernel, &r.policy)?;
+            let (w, sense) = report(lp, r.worst_case);
+            let values = if lp.is_linear() {
+                let cost = lp.utility.linear_cost().expect("linear").to_vec();
+                let mdp = lp
+                    .mdp
+                    .with_cost(cost)
+                    .expect("the utility's cost has the model's shape");
+                let (v, _, _) = policy_worst_case(lp, &mdp, Nature::Adversarial, &r.policy, 1e-9)?;
+                Some(v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect())
+            } else {
+                None
+            };
+            Ok(Solution {
+                status: r.status,
+                message: format!(
+                    "{name} ended ({:?}) after {} iterations: worst case of the best policy {:.9e}, {} candidate kernels",
+                    r.status,
+                    r.iterations,
+                    r.worst_case,
+                    r.candidates.len()
+                ),
+                command: "solve".into(),
+                algorithm: name,
+                objective: w,
+                objective_sense: sense.into(),
+                worst_case: w,
+                lower_bound: None,
+                gap: None,
+                policy: rows(&r.policy, na),
+                kernel: dense_kernel(&r.kernel),
+                values,
+                occupancy: rows(&occ, na),
+                iterations: r.iterations,
+                samples: 0,
+                seconds: r.seconds,
+                seed,
+                settings: serde_json::json!({ "problem": lp.spec, "solver": settings_json }),
+                rrl_version: crate::VERSION.into(),
+            })
+        }
         other => Err(lp
             .error(
                 "[solver] algorithm",
@@ -338,4 +394,41 @@ pub fn evaluate(lp: &LoadedProblem, pi: &[f64]) -> Result<Solution, DispatchErro
         settings: serde_json::json!({ "problem": lp.spec, "evaluation": s }),
         rrl_version: crate::VERSION.into(),
     })
+}
+
+/// Adds a certificate (lower bound and gap, SPEC §9) to a solution of `lp`, using the
+/// solution's policy and kernel; bounds are reported in the solution's sense.
+pub fn add_certificate(lp: &LoadedProblem, sol: &mut Solution) -> Result<(), DispatchError> {
+    let pi: Vec<f64> = sol.policy.iter().flatten().copied().collect();
+    let extra: Vec<f64> = sol.kernel.iter().flatten().flatten().copied().collect();
+    // The solution's kernel, on the set's pattern.
+    let p = lp.set.pattern();
+    let (ns, na) = (p.n_states(), p.n_actions());
+    let mut on_pattern = vec![0.0; p.nnz()];
+    for s in 0..ns {
+        for a in 0..na {
+            for k in p.row(s, a) {
+                on_pattern[k] = extra[(s * na + a) * ns + p.cols()[k] as usize];
+            }
+        }
+    }
+    let c = crate::certify::certify(
+        &lp.mdp,
+        lp.set.as_ref(),
+        lp.utility.as_ref(),
+        &lp.eval,
+        &pi,
+        &[on_pattern],
+    )
+    .map_err(|e| lp.error("(certificate)", e.to_string()))?;
+    let (upper, _) = report(lp, c.upper);
+    let (lower, _) = report(lp, c.lower);
+    sol.worst_case = upper;
+    sol.lower_bound = Some(lower);
+    sol.gap = Some(c.gap);
+    sol.message = format!(
+        "{}; certificate: worst case {upper:.9}, bound {lower:.9}, gap {:.3e}",
+        sol.message, c.gap
+    );
+    Ok(())
 }

@@ -4,6 +4,7 @@
 //! limit and the observers (progress bars, logs), so algorithms hold no I/O.
 
 pub mod algorithm1;
+pub mod algorithm2;
 pub mod dispatch;
 pub mod robust_dp;
 
@@ -21,6 +22,8 @@ pub enum Status {
     /// Ran every iteration it was asked for (no convergence criterion, e.g. Algorithm 1).
     Finished,
     MaxIterations,
+    /// A local method could make no further progress before meeting its criterion.
+    Stalled,
     TimeLimit,
     NumericalError,
 }
