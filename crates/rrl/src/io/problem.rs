@@ -13,7 +13,7 @@ use crate::model::{domains, generators, Mdp, Sense};
 use crate::policy::{Direct, LogLinear, PolicyParameterization, Softmax};
 use crate::utility::{
     Constrained, ConstraintForm, Distance, EntropyRegularized, KlImitation, Linear, Shape,
-    StateActionEntropy, StateEntropy, Utility,
+    StateActionEntropy, StateEntropy, Sum, Utility,
 };
 
 /// A problem file that could not be used: the file, the field, and why.
@@ -107,6 +107,10 @@ pub struct UtilitySpec {
     pub constraints: Vec<ConstraintSpec>,
     pub form: ConstraintForm,
     pub mu: Option<f64>,
+    /// For `sum`: the terms, each a utility table with its `weight`.
+    pub terms: Vec<UtilitySpec>,
+    /// This term's weight inside a `sum` (default 1).
+    pub weight: f64,
 }
 
 impl Default for UtilitySpec {
@@ -119,6 +123,8 @@ impl Default for UtilitySpec {
             constraints: Vec::new(),
             form: ConstraintForm::LogBarrier,
             mu: None,
+            terms: Vec::new(),
+            weight: 1.0,
         }
     }
 }
@@ -253,7 +259,7 @@ pub fn load(path: &Path) -> Result<LoadedProblem, ProblemError> {
         occupancy: util.occupancy,
         ..EvalSettings::default()
     };
-    let utility = build_utility(&util, &mdp, &eval, &err)?;
+    let utility: Arc<dyn Utility> = Arc::from(build_utility(&util, &mdp, &eval, &err, "[utility]")?);
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let policy: Arc<dyn PolicyParameterization> = match pol.parameterization.as_str() {
         "direct" => {
@@ -544,7 +550,10 @@ fn build_utility(
     mdp: &Mdp,
     eval: &EvalSettings,
     err: &dyn Fn(&str, String) -> ProblemError,
-) -> Result<Arc<dyn Utility>, ProblemError> {
+    at: &str,
+) -> Result<Box<dyn Utility>, ProblemError> {
+    let err = |field: &str, message: String| err(&field.replacen("[utility]", at, 1), message);
+    let err = &err;
     let (ns, na) = (mdp.n_states(), mdp.n_actions());
     let sign = mdp.sense().sign();
     let cost = || -> Result<Vec<f64>, ProblemError> {
@@ -589,12 +598,12 @@ fn build_utility(
         Ok(m)
     };
     Ok(match u.kind.as_str() {
-        "linear" => Arc::new(Linear::new(cost()?)),
-        "state-entropy" => Arc::new(StateEntropy),
-        "state-action-entropy" => Arc::new(StateActionEntropy),
-        "kl-imitation" => Arc::new(KlImitation::new(expert()?)),
-        "distance" => Arc::new(Distance::new(expert()?)),
-        "entropy-regularized" => Arc::new(EntropyRegularized::new(cost()?, mu(0.1)?)),
+        "linear" => Box::new(Linear::new(cost()?)),
+        "state-entropy" => Box::new(StateEntropy),
+        "state-action-entropy" => Box::new(StateActionEntropy),
+        "kl-imitation" => Box::new(KlImitation::new(expert()?)),
+        "distance" => Box::new(Distance::new(expert()?)),
+        "entropy-regularized" => Box::new(EntropyRegularized::new(cost()?, mu(0.1)?)),
         "constrained" => {
             if u.constraints.is_empty() {
                 return Err(err(
@@ -608,12 +617,24 @@ fn build_utility(
                 let v = flatten2(&c.cost, ns, na, &field, err)?;
                 cons.push((v.into_iter().map(|x| sign * x).collect(), sign * c.threshold));
             }
-            Arc::new(Constrained::new(cost()?, cons, mu(1.0)?, u.form))
+            Box::new(Constrained::new(cost()?, cons, mu(1.0)?, u.form))
+        }
+        "sum" => {
+            if u.terms.is_empty() {
+                return Err(err("[utility] terms", "sum needs at least one term".into()));
+            }
+            let mut terms = Vec::new();
+            for (i, t) in u.terms.iter().enumerate() {
+                let here = format!("{at} terms[{i}]");
+                let b = build_utility(t, mdp, eval, err, &here)?;
+                terms.push((t.weight, b));
+            }
+            Box::new(Sum::new(terms).map_err(|e| err("[utility] terms", e.to_string()))?)
         }
         other => {
             return Err(err(
                 "[utility] kind",
-                format!("{other:?} is not one of linear, state-entropy, state-action-entropy, kl-imitation, distance, constrained, entropy-regularized"),
+                format!("{other:?} is not one of linear, state-entropy, state-action-entropy, kl-imitation, distance, constrained, entropy-regularized, sum"),
             ))
         }
     })
