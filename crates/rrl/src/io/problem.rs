@@ -259,7 +259,8 @@ pub fn load(path: &Path) -> Result<LoadedProblem, ProblemError> {
         occupancy: util.occupancy,
         ..EvalSettings::default()
     };
-    let utility: Arc<dyn Utility> = Arc::from(build_utility(&util, &mdp, &eval, &err, "[utility]")?);
+    let utility: Arc<dyn Utility> =
+        Arc::from(build_utility(&util, &mdp, &eval, &err, "[utility]")?);
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let policy: Arc<dyn PolicyParameterization> = match pol.parameterization.as_str() {
         "direct" => {
