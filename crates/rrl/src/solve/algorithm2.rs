@@ -11,8 +11,8 @@
 //! `σ_k = σ/(k+2)`, `ε_k = ε/(k+2)` (SPEC's simplified forms). Direct policies only.
 //!
 //! The double loop: `θ_{k+1} = Proj_Θ(θ_k − η_k ∇_θ F(θ_k, ξ*(θ_k)))` with `ξ*` the worst kernel
-//! robust evaluation finds, `η_k` adapted by backtracking on the worst case `Φ` (halve on an
-//! increase, grow by 2 after a success). It is a local method on a nonsmooth `Φ`: where no
+//! robust evaluation finds, `η_k` found by backtracking on the worst case `Φ` from a long step
+//! (1024 times the last accepted one, long enough to reach a vertex). It is a local method on a nonsmooth `Φ`: where no
 //! step along the gradient at the worst kernel decreases `Φ` (a kink, typical at randomized
 //! s-rectangular optima) it stops with status `stalled`, and a certificate shows the gap.
 
@@ -491,8 +491,10 @@ impl Solver for DoubleLoop<'_> {
             self.core.moved = 0.0;
             return self.core.record(clock);
         }
-        // Backtracking on the worst case: halve the step until Φ does not increase.
-        for _ in 0..60 {
+        // Backtracking on the worst case from a long step (2¹⁰ times the last accepted one,
+        // which may reach a vertex): halve until Φ decreases.
+        self.eta *= 1024.0;
+        for _ in 0..80 {
             let mut theta: Vec<f64> = self
                 .core
                 .theta
@@ -514,7 +516,6 @@ impl Solver for DoubleLoop<'_> {
                 }
                 self.core.accept(theta, phi, kernel);
                 self.core.moved = f64::INFINITY; // convergence is judged by the gradient mapping
-                self.eta *= 2.0;
                 return self.core.record(clock);
             }
             self.eta *= 0.5;
