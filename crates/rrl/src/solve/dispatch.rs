@@ -206,23 +206,20 @@ pub fn solve(
             })
         }
         "algorithm2" | "double-loop" => {
-            let mut settings_json = serde_json::Value::Null;
-            let r = if name == "algorithm2" {
+            let (r, settings_json) = if name == "algorithm2" {
                 let mut s: Algorithm2Settings = settings_of(lp, &name)?;
                 s.evaluation.eval = lp.eval.clone();
-                settings_json = serde_json::to_value(&s).expect("settings serialize");
+                let json = serde_json::to_value(&s).expect("settings serialize");
                 let alg =
                     Algorithm2::new(&lp.mdp, lp.set.as_ref(), &lp.utility, lp.policy.clone(), s)?;
-                run(alg, observers, limits)?
+                (run(alg, observers, limits)?, json)
             } else {
                 let mut s: DoubleLoopSettings = settings_of(lp, &name)?;
                 s.evaluation.eval = lp.eval.clone();
-                if settings_json.is_null() {
-                    settings_json = serde_json::to_value(&s).expect("settings serialize");
-                }
+                let json = serde_json::to_value(&s).expect("settings serialize");
                 let alg =
                     DoubleLoop::new(&lp.mdp, lp.set.as_ref(), &lp.utility, lp.policy.clone(), s)?;
-                run(alg, observers, limits)?
+                (run(alg, observers, limits)?, json)
             };
             let occ = occupancy(lp, &r.kernel, &r.policy)?;
             let (w, sense) = report(lp, r.worst_case);
