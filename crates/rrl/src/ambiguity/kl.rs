@@ -263,18 +263,17 @@ impl AmbiguitySet for KlBall {
             (0..p.n_actions()).all(|a| {
                 let r = p.row(s, a);
                 let row = &xi[r.clone()];
-                let off = r.clone().any(|k| q[k] <= 0.0 && xi[k].abs() > tol);
+                // Off the nominal support an entry must be (numerically) zero; on it, the
+                // divergence counts the entry's non-negative part.
+                let kl: f64 = r
+                    .clone()
+                    .filter(|&k| q[k] > 0.0 && xi[k] > 0.0)
+                    .map(|k| xi[k] * (xi[k] / q[k]).ln())
+                    .sum();
                 (row.iter().sum::<f64>() - 1.0).abs() <= tol
                     && row.iter().all(|&v| v >= -tol)
-                    && !off
-                    && kl_divergence(
-                        &row.iter().map(|v| v.max(0.0)).collect::<Vec<_>>(),
-                        &q[r.clone()]
-                            .iter()
-                            .zip(row)
-                            .map(|(&qk, &x)| if qk <= 0.0 && x.abs() <= tol { 1.0 } else { qk })
-                            .collect::<Vec<_>>(),
-                    ) <= self.t(s, a) + tol
+                    && r.clone().all(|k| q[k] > 0.0 || xi[k].abs() <= tol)
+                    && kl <= self.t(s, a) + tol
             })
         })
     }
