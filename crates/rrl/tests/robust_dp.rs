@@ -415,3 +415,41 @@ fn not_converging_is_reported() {
     assert!(r.message.contains("did not converge"), "{}", r.message);
     assert!(r.error_bound > 1e-6);
 }
+
+#[test]
+fn results_do_not_depend_on_the_thread_count() {
+    // Large enough for parallel sweeps (≥ 64 states), dense and sparse rows, both set kinds.
+    let dense = random_mdp(12, 70, 3, 0.9);
+    let sparse = rrl::model::generators::garnet(200, 3, 5, 0.9, 3);
+    let cases = [
+        ("s-rect-l1", DpMethod::ValueIteration),
+        ("sa-rect-l1", DpMethod::ValueIteration),
+        ("s-rect-l1", DpMethod::PartialPolicyIteration),
+        ("s-rect-linf", DpMethod::PartialPolicyIteration),
+        ("s-rect-l2", DpMethod::PartialPolicyIteration),
+        ("sa-rect-kl", DpMethod::PartialPolicyIteration),
+    ];
+    for (mdp, support) in [(&dense, Support::Full), (&sparse, Support::Nominal)] {
+        for (set, m) in cases {
+            let runs: Vec<DpResult> = [1, 2]
+                .iter()
+                .map(|&t| {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(t)
+                        .build()
+                        .unwrap();
+                    pool.install(|| run(mdp, set, 0.2, support, Nature::Adversarial, m))
+                })
+                .collect();
+            let bits = |r: &DpResult| {
+                let b = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                (b(&r.values), b(r.kernel.values()), b(&r.policy))
+            };
+            assert!(
+                bits(&runs[0]) == bits(&runs[1]),
+                "{set} {m:?}: 1 and 2 threads differ"
+            );
+            assert_eq!(runs[0].iterations, runs[1].iterations);
+        }
+    }
+}

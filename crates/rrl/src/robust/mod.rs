@@ -38,9 +38,26 @@ pub struct RobustMdp<'a> {
 pub struct BellmanWorkspace {
     order: Vec<u32>,
     neg: Vec<f64>,
+    local: Local,
+}
+
+/// Per-thread buffers of the oracles.
+#[derive(Default)]
+struct Local {
     scratch: OracleScratch,
     unit: Vec<f64>,
+    /// A full-length kernel buffer (parallel sweeps write their states' rows here first).
+    xi: Vec<f64>,
+    pi: Vec<f64>,
 }
+
+thread_local! {
+    static LOCAL: std::cell::RefCell<Local> = std::cell::RefCell::new(Local::default());
+}
+
+/// States per task in a parallel sweep, and the fewest states worth splitting.
+const STATE_CHUNK: usize = 16;
+const PARALLEL_MIN_STATES: usize = 64;
 
 impl BellmanWorkspace {
     /// Sorts the states by ascending `v` (by descending `v` for an optimistic nature, which
@@ -113,13 +130,16 @@ impl<'a> RobustMdp<'a> {
 
     /// One state of the fixed-policy operator: `Σ_a π_a c_a + γ · (max or min over the state's
     /// kernels of Σ_a π_a ⟨ξ_a, v⟩)`. Writes the state's rows of `xi`.
+    #[allow(clippy::too_many_arguments)]
     fn policy_state(
         &self,
         s: usize,
         pi_s: &[f64],
         v: &[f64],
+        order: &[u32],
+        neg: &[f64],
         xi: &mut [f64],
-        ws: &mut BellmanWorkspace,
+        lo: &mut Local,
     ) -> f64 {
         let na = self.n_actions();
         let c = &self.mdp.cost()[s * na..(s + 1) * na];
@@ -129,28 +149,31 @@ impl<'a> RobustMdp<'a> {
             Nature::Adversarial => {
                 let obj = Objective {
                     v,
-                    order: (!ws.order.is_empty()).then_some(&ws.order[..]),
+                    order: (!order.is_empty()).then_some(order),
                 };
-                base + g * self.set.worst_case(s, pi_s, obj, xi, &mut ws.scratch)
+                base + g * self.set.worst_case(s, pi_s, obj, xi, &mut lo.scratch)
             }
             Nature::Optimistic => {
                 let obj = Objective {
-                    v: &ws.neg,
-                    order: (!ws.order.is_empty()).then_some(&ws.order[..]),
+                    v: neg,
+                    order: (!order.is_empty()).then_some(order),
                 };
-                base - g * self.set.worst_case(s, pi_s, obj, xi, &mut ws.scratch)
+                base - g * self.set.worst_case(s, pi_s, obj, xi, &mut lo.scratch)
             }
         }
     }
 
     /// One state of the optimal operator; writes `π(·|s)` and the state's rows of `xi`.
+    #[allow(clippy::too_many_arguments)]
     fn optimal_state(
         &self,
         s: usize,
         v: &[f64],
+        order: &[u32],
+        neg: &[f64],
         pi_s: &mut [f64],
         xi: &mut [f64],
-        ws: &mut BellmanWorkspace,
+        lo: &mut Local,
     ) -> f64 {
         let na = self.n_actions();
         let c = &self.mdp.cost()[s * na..(s + 1) * na];
@@ -159,31 +182,31 @@ impl<'a> RobustMdp<'a> {
             Nature::Adversarial => {
                 let obj = Objective {
                     v,
-                    order: (!ws.order.is_empty()).then_some(&ws.order[..]),
+                    order: (!order.is_empty()).then_some(order),
                 };
                 self.set
-                    .robust_choice(s, c, g, obj, pi_s, xi, &mut ws.scratch)
+                    .robust_choice(s, c, g, obj, pi_s, xi, &mut lo.scratch)
             }
             Nature::Optimistic => {
                 // min_π min_ξ: deterministic; each action with the whole budget on its row.
                 let obj = Objective {
-                    v: &ws.neg,
-                    order: (!ws.order.is_empty()).then_some(&ws.order[..]),
+                    v: neg,
+                    order: (!order.is_empty()).then_some(order),
                 };
                 let (mut best, mut arg) = (f64::INFINITY, 0);
                 for a in 0..na {
-                    let q = c[a] - g * self.set.row_worst(s, a, obj, xi, &mut ws.scratch);
+                    let q = c[a] - g * self.set.row_worst(s, a, obj, xi, &mut lo.scratch);
                     if q < best {
                         (best, arg) = (q, a);
                     }
                 }
                 pi_s.fill(0.0);
                 pi_s[arg] = 1.0;
-                ws.unit.clear();
-                ws.unit.extend((0..na).map(|a| f64::from(a == arg)));
-                let unit = std::mem::take(&mut ws.unit);
-                self.set.worst_case(s, &unit, obj, xi, &mut ws.scratch);
-                ws.unit = unit;
+                lo.unit.clear();
+                lo.unit.extend((0..na).map(|a| f64::from(a == arg)));
+                let unit = std::mem::take(&mut lo.unit);
+                self.set.worst_case(s, &unit, obj, xi, &mut lo.scratch);
+                lo.unit = unit;
                 best
             }
         }
@@ -200,9 +223,74 @@ impl<'a> RobustMdp<'a> {
     ) {
         let na = self.n_actions();
         ws.sort(v, self.nature, self.dense_rows);
-        for s in 0..self.n_states() {
-            out[s] = self.policy_state(s, &pi[s * na..(s + 1) * na], v, xi, ws);
+        let (order, neg) = (&ws.order[..], &ws.neg[..]);
+        self.sweep(out, None, xi, &mut ws.local, |s, _pi_s, xi, lo| {
+            self.policy_state(s, &pi[s * na..(s + 1) * na], v, order, neg, xi, lo)
+        });
+    }
+
+    /// Runs `body(s, π(·|s) buffer, kernel buffer, locals)` for every state into `out` (and `pi`),
+    /// in parallel over fixed chunks of states when the model is large: each task writes its
+    /// states' rows into a thread-local kernel buffer and copies them into its own piece of
+    /// `xi`. Every state is computed alone, so the results do not depend on the thread count.
+    fn sweep(
+        &self,
+        out: &mut [f64],
+        pi: Option<&mut [f64]>,
+        xi: &mut [f64],
+        local: &mut Local,
+        body: impl Fn(usize, &mut [f64], &mut [f64], &mut Local) -> f64 + Sync,
+    ) {
+        use rayon::prelude::*;
+        let (ns, na) = (self.n_states(), self.n_actions());
+        let p = self.set.pattern();
+        let mut no_pi = Vec::new();
+        let pi = match pi {
+            Some(pi) => pi,
+            None => {
+                no_pi.resize(ns * na, 0.0);
+                &mut no_pi[..]
+            }
+        };
+        if ns < PARALLEL_MIN_STATES || rayon::current_num_threads() == 1 {
+            for s in 0..ns {
+                out[s] = body(s, &mut pi[s * na..(s + 1) * na], xi, local);
+            }
+            return;
         }
+        // Pieces of whole state chunks: (first state, values, policy rows, kernel entries).
+        let mut pieces = Vec::with_capacity(ns.div_ceil(STATE_CHUNK));
+        let (mut o, mut q, mut x) = (out, pi, xi);
+        let mut s0 = 0;
+        while s0 < ns {
+            let s1 = (s0 + STATE_CHUNK).min(ns);
+            let entries = p.state_rows(s1 - 1).end - p.state_rows(s0).start;
+            let (oh, ot) = std::mem::take(&mut o).split_at_mut(s1 - s0);
+            let (qh, qt) = std::mem::take(&mut q).split_at_mut((s1 - s0) * na);
+            let (xh, xt) = std::mem::take(&mut x).split_at_mut(entries);
+            pieces.push((s0, oh, qh, xh));
+            (o, q, x) = (ot, qt, xt);
+            s0 = s1;
+        }
+        let nnz = p.nnz();
+        pieces.into_par_iter().for_each(|(s0, oc, qc, xc)| {
+            LOCAL.with(|cell| {
+                let mut lo = cell.borrow_mut();
+                let lo = &mut *lo;
+                lo.xi.resize(nnz, 0.0);
+                lo.pi.resize(na, 0.0);
+                let mut buf = std::mem::take(&mut lo.xi);
+                let mut pib = std::mem::take(&mut lo.pi);
+                for (i, v) in oc.iter_mut().enumerate() {
+                    *v = body(s0 + i, &mut pib, &mut buf, lo);
+                    qc[i * na..(i + 1) * na].copy_from_slice(&pib);
+                }
+                let start = p.state_rows(s0).start;
+                xc.copy_from_slice(&buf[start..start + xc.len()]);
+                lo.xi = buf;
+                lo.pi = pib;
+            })
+        });
     }
 
     /// `out = T v` (robust optimal operator), with the agent's robust choice in `pi` and
@@ -215,11 +303,11 @@ impl<'a> RobustMdp<'a> {
         xi: &mut [f64],
         ws: &mut BellmanWorkspace,
     ) {
-        let na = self.n_actions();
         ws.sort(v, self.nature, self.dense_rows);
-        for s in 0..self.n_states() {
-            out[s] = self.optimal_state(s, v, &mut pi[s * na..(s + 1) * na], xi, ws);
-        }
+        let (order, neg) = (&ws.order[..], &ws.neg[..]);
+        self.sweep(out, Some(pi), xi, &mut ws.local, |s, pi_s, xi, lo| {
+            self.optimal_state(s, v, order, neg, pi_s, xi, lo)
+        });
     }
 
     /// One Gauss-Seidel sweep of `T` in place; returns `max_s |v_new(s) − v_old(s)|`.
@@ -234,7 +322,15 @@ impl<'a> RobustMdp<'a> {
         ws.sort(v, self.nature, self.dense_rows);
         let mut change = 0.0f64;
         for s in 0..self.n_states() {
-            let new = self.optimal_state(s, v, &mut pi[s * na..(s + 1) * na], xi, ws);
+            let new = self.optimal_state(
+                s,
+                v,
+                &ws.order,
+                &ws.neg,
+                &mut pi[s * na..(s + 1) * na],
+                xi,
+                &mut ws.local,
+            );
             change = change.max((new - v[s]).abs());
             v[s] = new;
             ws.neg[s] = -new;
