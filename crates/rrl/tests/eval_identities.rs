@@ -159,26 +159,33 @@ fn gmres_that_cannot_converge_returns_an_error() {
     assert!(err.to_string().contains("did not converge"), "{err}");
 }
 
-#[test]
-fn auto_falls_back_to_lu_when_dense_gmres_stalls() {
-    // A deterministic 300-cycle: P_π is a permutation, so GMRES needs ~300 iterations and the
-    // dense auto path factors instead. Closed forms with ρ = e₀ and c(s) = s mod 7:
-    // V(s) = Σ_{t<n} γ^t c(s+t) / (1 − γⁿ), d(s) = γ^s / (1 − γⁿ).
+/// A deterministic 300-cycle: P_π is a permutation, so GMRES needs ~300 iterations and auto
+/// factors instead. With `listed` every next state is in the pattern (probability 0 off the
+/// cycle, as a CRAAM file may list them): the dense path; else the sparse one. Closed forms
+/// with ρ = e₀ and c(s) = s mod 7: V(s) = Σ_{t<n} γ^t c(s+t) / (1 − γⁿ), d(s) = γ^s / (1 − γⁿ).
+fn cycle_falls_back(listed: bool, method: &str) {
     let (n, g) = (300usize, 0.999f64);
-    let mut p = vec![0.0; n * n];
+    let mut b = rrl::model::MdpBuilder::new(n, 1, Sense::Cost);
     for s in 0..n {
-        p[s * n + (s + 1) % n] = 1.0;
+        for t in 0..n {
+            if t == (s + 1) % n {
+                b.add_transition(s, 0, t, 1.0);
+            } else if listed {
+                b.add_transition(s, 0, t, 0.0);
+            }
+        }
+        b.set_cost(s, 0, (s % 7) as f64);
     }
-    let c: Vec<f64> = (0..n).map(|s| (s % 7) as f64).collect();
     let mut rho = vec![0.0; n];
     rho[0] = 1.0;
-    let mdp = rrl::model::Mdp::from_dense(n, 1, g, rho, &p, &c, Sense::Cost).unwrap();
+    let mdp = b.gamma(g).initial(rho).build().unwrap();
+    let c: Vec<f64> = (0..n).map(|s| (s % 7) as f64).collect();
     let lin = Linear::new(mdp.cost().to_vec());
     let mut ev = Evaluator::new(Shape::new(n, 1), EvalSettings::default());
     let e = ev
         .evaluate(g, mdp.initial(), mdp.kernel(), &vec![1.0; n], &lin)
         .unwrap();
-    assert_eq!(e.report.method, "dense-lu");
+    assert_eq!(e.report.method, method);
     let gn = g.powi(n as i32);
     for s in 0..n {
         let v: f64 = (0..n)
@@ -193,4 +200,14 @@ fn auto_falls_back_to_lu_when_dense_gmres_stalls() {
         let d = g.powi(s as i32) / (1.0 - gn);
         assert!((e.state_occupancy[s] - d).abs() < 1e-9 * d, "d({s})");
     }
+}
+
+#[test]
+fn auto_falls_back_to_lu_when_dense_gmres_stalls() {
+    cycle_falls_back(true, "dense-lu");
+}
+
+#[test]
+fn auto_falls_back_to_sparse_lu_when_sparse_gmres_stalls() {
+    cycle_falls_back(false, "sparse-lu");
 }

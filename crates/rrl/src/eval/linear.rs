@@ -247,7 +247,7 @@ impl LinearWorkspace {
         m: &PolicyMatrix<'_>,
         settings: &LinearSettings,
     ) -> Result<(), LinearError> {
-        let method = Self::choose(settings, m.n());
+        let method = Self::choose(settings, m.pattern);
         match method {
             LinearSolver::DenseLu => {
                 self.build_dense(m);
@@ -356,19 +356,24 @@ impl LinearWorkspace {
         }
     }
 
-    /// The method `prepare` will use for `n` states.
-    pub fn choose(settings: &LinearSettings, n: usize) -> LinearSolver {
+    /// The method `prepare` will use for a pattern: `auto` works densely up to [`DENSE_LIMIT`]
+    /// states unless the rows list fewer than 1/8 of the states (then sparse GMRES, with the
+    /// sparse-LU fallback), sparse above.
+    pub fn choose(settings: &LinearSettings, pattern: &Pattern) -> LinearSolver {
+        let n = pattern.n_states();
+        let rows = (n * pattern.n_actions()).max(1);
+        let sparse = pattern.nnz() * 8 < rows * n;
         match settings.solver {
-            LinearSolver::Auto if n <= DENSE_LIMIT => LinearSolver::Auto,
+            LinearSolver::Auto if n <= DENSE_LIMIT && !sparse => LinearSolver::Auto,
             LinearSolver::Auto => LinearSolver::Krylov,
             other => other,
         }
     }
 
-    /// Whether the method for `n` states works on `P_π` weights (the sparse methods).
-    pub fn needs_weights(settings: &LinearSettings, n: usize) -> bool {
+    /// Whether the method for a pattern works on `P_π` weights (the sparse methods).
+    pub fn needs_weights(settings: &LinearSettings, pattern: &Pattern) -> bool {
         matches!(
-            Self::choose(settings, n),
+            Self::choose(settings, pattern),
             LinearSolver::SparseLu | LinearSolver::Krylov
         )
     }

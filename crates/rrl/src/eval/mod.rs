@@ -218,7 +218,7 @@ impl Evaluator {
                 });
             }
         }
-        if LinearWorkspace::needs_weights(&self.settings.linear, ns) {
+        if LinearWorkspace::needs_weights(&self.settings.linear, p) {
             PolicyMatrix::fill_weights(p, vals, pi, &mut self.weights, &mut self.weights_t);
         }
         let m = PolicyMatrix {

@@ -354,7 +354,7 @@ impl<'a> RobustMdp<'a> {
         for s in 0..ns {
             lin.rhs[s] = (0..na).map(|a| pi[s * na + a] * c[s * na + a]).sum();
         }
-        if LinearWorkspace::needs_weights(&lin.settings, ns) {
+        if LinearWorkspace::needs_weights(&lin.settings, p) {
             PolicyMatrix::fill_weights(p, xi, pi, &mut lin.weights, &mut lin.weights_t);
         }
         let m = PolicyMatrix {
