@@ -10,7 +10,7 @@ use rrl::ambiguity::{build, Radius, Support};
 use rrl::io::craam;
 use rrl::model::Mdp;
 use rrl::robust::{Nature, RobustMdp};
-use rrl::solve::robust_dp::{solve, DpMethod, DpSettings};
+use rrl::solve::robust_dp::{solve, DpMethod, DpResult, DpSettings};
 
 fn main() {
     divan::main();
@@ -43,7 +43,8 @@ fn sparse() -> &'static Mdp {
     M.get_or_init(|| instance("sparse", ["1000", "10", "10", "2"]))
 }
 
-fn case(mdp: &Mdp, set: &str, method: DpMethod) {
+/// One solve of the benchmark settings.
+fn case(mdp: &Mdp, set: &str, method: DpMethod) -> DpResult {
     let set = build(
         set,
         mdp.kernel(),
@@ -57,33 +58,15 @@ fn case(mdp: &Mdp, set: &str, method: DpMethod) {
         tolerance: 1e-6,
         ..DpSettings::default()
     };
-    let r = solve(
+    solve(
         RobustMdp::new(mdp, set.as_ref(), Nature::Adversarial),
         settings,
     )
-    .unwrap();
-    divan::black_box(&r.values);
+    .unwrap()
 }
 
 fn report(label: &str, mdp: &Mdp, set: &str, method: DpMethod) {
-    let s = build(
-        set,
-        mdp.kernel(),
-        &Radius::Scalar(0.1),
-        Support::Nominal,
-        0.0,
-    )
-    .unwrap();
-    let settings = DpSettings {
-        method,
-        tolerance: 1e-6,
-        ..DpSettings::default()
-    };
-    let r = solve(
-        RobustMdp::new(mdp, s.as_ref(), Nature::Adversarial),
-        settings,
-    )
-    .unwrap();
+    let r = case(mdp, set, method);
     eprintln!(
         "{label} {set} {}: {:?}, {} iterations, {} sweeps, {} linear solves, residual {:.2e}, bound {:.2e}, {:.3} s, ρᵀv = {:.9}",
         method.name(),
@@ -105,46 +88,36 @@ const METHODS: [DpMethod; 4] = [
     DpMethod::GaussSeidel,
 ];
 
+/// Times one case; the first call of each bench prints every method's report first.
+fn timed(once: &std::sync::Once, label: &str, mdp: &Mdp, set: &str, m: DpMethod) {
+    once.call_once(|| {
+        for m in METHODS {
+            report(label, mdp, set, m)
+        }
+    });
+    divan::black_box(case(mdp, set, m).values);
+}
+
 #[divan::bench(args = METHODS, sample_count = 3, sample_size = 1)]
 fn dense_s_rect_l1(m: DpMethod) {
     static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        for m in METHODS {
-            report("dense 100x100", dense(), "s-rect-l1", m)
-        }
-    });
-    case(dense(), "s-rect-l1", m);
+    timed(&ONCE, "dense 100x100", dense(), "s-rect-l1", m);
 }
 
 #[divan::bench(args = METHODS, sample_count = 3, sample_size = 1)]
 fn dense_sa_rect_l1(m: DpMethod) {
     static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        for m in METHODS {
-            report("dense 100x100", dense(), "sa-rect-l1", m)
-        }
-    });
-    case(dense(), "sa-rect-l1", m);
+    timed(&ONCE, "dense 100x100", dense(), "sa-rect-l1", m);
 }
 
 #[divan::bench(args = METHODS, sample_count = 3, sample_size = 1)]
 fn sparse_s_rect_l1(m: DpMethod) {
     static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        for m in METHODS {
-            report("sparse 1000x10x10", sparse(), "s-rect-l1", m)
-        }
-    });
-    case(sparse(), "s-rect-l1", m);
+    timed(&ONCE, "sparse 1000x10x10", sparse(), "s-rect-l1", m);
 }
 
 #[divan::bench(args = METHODS, sample_count = 3, sample_size = 1)]
 fn sparse_sa_rect_l1(m: DpMethod) {
     static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        for m in METHODS {
-            report("sparse 1000x10x10", sparse(), "sa-rect-l1", m)
-        }
-    });
-    case(sparse(), "sa-rect-l1", m);
+    timed(&ONCE, "sparse 1000x10x10", sparse(), "sa-rect-l1", m);
 }

@@ -7,7 +7,7 @@
 mod common;
 
 use common::*;
-use rrl::ambiguity::{build, Objective, OracleScratch, Radius, Support};
+use rrl::ambiguity::{build, Objective, OracleScratch, Radius, Support, SET_NAMES};
 use rrl::io::craam;
 use rrl::model::{Mdp, MdpBuilder, Sense};
 use rrl::robust::{Nature, RobustMdp};
@@ -88,16 +88,7 @@ fn chain() -> Mdp {
 #[test]
 fn craam_chain_every_method() {
     let mdp = chain();
-    for set in [
-        "sa-rect-l1",
-        "s-rect-l1",
-        "sa-rect-linf",
-        "s-rect-linf",
-        "sa-rect-l2",
-        "s-rect-l2",
-        "sa-rect-kl",
-        "none",
-    ] {
+    for set in SET_NAMES {
         for m in METHODS {
             let r = run(&mdp, set, 0.0, Support::Nominal, Nature::Adversarial, m);
             for (got, want) in r.values.iter().zip([8.91, 9.9, 11.0]) {
@@ -218,16 +209,7 @@ fn brute_force(mdp: &Mdp) -> Vec<f64> {
 fn radius_zero_is_the_nominal_optimum() {
     let mdp = random_mdp(7, 5, 3, 0.9);
     let want = brute_force(&mdp);
-    for set in [
-        "sa-rect-l1",
-        "s-rect-l1",
-        "sa-rect-linf",
-        "s-rect-linf",
-        "sa-rect-l2",
-        "s-rect-l2",
-        "sa-rect-kl",
-        "none",
-    ] {
+    for set in SET_NAMES {
         for m in METHODS {
             let r = run(&mdp, set, 0.0, Support::Full, Nature::Adversarial, m);
             assert!(
