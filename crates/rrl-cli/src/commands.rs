@@ -93,36 +93,24 @@ pub fn solve(
     Ok(exit_for(solution.status))
 }
 
-/// `rrl certify`.
-pub fn certify(file: &Path, policy: &Path, out: Option<&Path>, quiet: bool) -> Result<ExitCode> {
+/// `rrl evaluate` (worst case of a policy) and `rrl certify` (the same plus a lower bound).
+pub fn policy_command(
+    file: &Path,
+    policy: &Path,
+    out: Option<&Path>,
+    certify: bool,
+    quiet: bool,
+) -> Result<ExitCode> {
     let lp = problem::load(file)?;
     let text =
         std::fs::read_to_string(policy).with_context(|| format!("reading {}", policy.display()))?;
     let pi = rrl::io::result::read_policy(&text, &lp.mdp, &policy.display().to_string())
         .map_err(anyhow::Error::msg)?;
     let mut solution = dispatch::evaluate(&lp, &pi)?;
-    solution.command = "certify".into();
-    dispatch::add_certificate(&lp, &mut solution)?;
-    if let Some(out) = out {
-        write_result(out, &solution)?;
+    if certify {
+        solution.command = "certify".into();
+        dispatch::add_certificate(&lp, &mut solution)?;
     }
-    if !quiet {
-        print_summary(&solution, &lp);
-        if let Some(out) = out {
-            println!("  wrote {}", out.display());
-        }
-    }
-    Ok(exit_for(solution.status))
-}
-
-/// `rrl evaluate`.
-pub fn evaluate(file: &Path, policy: &Path, out: Option<&Path>, quiet: bool) -> Result<ExitCode> {
-    let lp = problem::load(file)?;
-    let text =
-        std::fs::read_to_string(policy).with_context(|| format!("reading {}", policy.display()))?;
-    let pi = rrl::io::result::read_policy(&text, &lp.mdp, &policy.display().to_string())
-        .map_err(anyhow::Error::msg)?;
-    let solution = dispatch::evaluate(&lp, &pi)?;
     if let Some(out) = out {
         write_result(out, &solution)?;
     }

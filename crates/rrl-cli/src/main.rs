@@ -181,12 +181,14 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             problem,
             policy,
             out,
-        } => pool.install(|| commands::certify(&problem, &policy, out.as_deref(), quiet)),
+        } => pool
+            .install(|| commands::policy_command(&problem, &policy, out.as_deref(), true, quiet)),
         Command::Evaluate {
             problem,
             policy,
             out,
-        } => pool.install(|| commands::evaluate(&problem, &policy, out.as_deref(), quiet)),
+        } => pool
+            .install(|| commands::policy_command(&problem, &policy, out.as_deref(), false, quiet)),
         Command::Convert {
             input,
             output,

@@ -303,26 +303,4 @@ impl RectangularSet for KlBall {
         );
         r.zip(&sc.y).map(|(k, &vk)| xi[k] * vk).sum()
     }
-    fn worst_case(
-        &self,
-        s: usize,
-        w: &[f64],
-        obj: Objective<'_>,
-        xi: &mut [f64],
-        sc: &mut OracleScratch,
-    ) -> f64 {
-        super::sa_worst_case(self, s, w, obj, xi, sc)
-    }
-    fn robust_choice(
-        &self,
-        s: usize,
-        cost: &[f64],
-        gamma: f64,
-        obj: Objective<'_>,
-        pi: &mut [f64],
-        xi: &mut [f64],
-        sc: &mut OracleScratch,
-    ) -> f64 {
-        super::sa_robust_choice(self, s, cost, gamma, obj, pi, xi, sc)
-    }
 }

@@ -144,7 +144,8 @@ pub trait RectangularSet: AmbiguitySet {
     ) -> f64;
 
     /// `max Σ_a w_a ⟨ξ(s,a,·), v⟩` over the state's kernels, for agent weights `w ≥ 0`. Writes
-    /// the rows of state `s` into `xi` and returns the maximum.
+    /// the rows of state `s` into `xi` and returns the maximum. The default is the
+    /// sa-rectangular one (each row on its own); s-rectangular sets override it.
     fn worst_case(
         &self,
         s: usize,
@@ -152,12 +153,15 @@ pub trait RectangularSet: AmbiguitySet {
         obj: Objective<'_>,
         xi: &mut [f64],
         sc: &mut OracleScratch,
-    ) -> f64;
+    ) -> f64 {
+        sa_worst_case(self, s, w, obj, xi, sc)
+    }
 
     /// The robust choice at state `s`: `min_{π∈Δ(A)} max_ξ Σ_a π_a (cost_a + γ ⟨ξ(s,a,·), v⟩)`.
     /// Writes `π` (one weight per action) and a worst kernel for it into `xi`; returns the
     /// value. `(π, ξ)` is a saddle point: no action does better than the value against `ξ`.
-    /// Deterministic for sa-rectangular sets, randomized in general for s-rectangular.
+    /// Deterministic for sa-rectangular sets (the default), randomized in general for
+    /// s-rectangular ones (which override it).
     #[allow(clippy::too_many_arguments)]
     fn robust_choice(
         &self,
@@ -168,7 +172,9 @@ pub trait RectangularSet: AmbiguitySet {
         pi: &mut [f64],
         xi: &mut [f64],
         sc: &mut OracleScratch,
-    ) -> f64;
+    ) -> f64 {
+        sa_robust_choice(self, s, cost, gamma, obj, pi, xi, sc)
+    }
 }
 
 /// The sa-rectangular worst case: each row with positive weight on its own; the others
@@ -307,28 +313,6 @@ impl RectangularSet for NoAmbiguity {
         xi[r.clone()].copy_from_slice(&self.nominal.values()[r.clone()]);
         r.map(|k| self.nominal.values()[k] * obj.v[p.cols()[k] as usize])
             .sum()
-    }
-    fn worst_case(
-        &self,
-        s: usize,
-        w: &[f64],
-        obj: Objective<'_>,
-        xi: &mut [f64],
-        sc: &mut OracleScratch,
-    ) -> f64 {
-        sa_worst_case(self, s, w, obj, xi, sc)
-    }
-    fn robust_choice(
-        &self,
-        s: usize,
-        cost: &[f64],
-        gamma: f64,
-        obj: Objective<'_>,
-        pi: &mut [f64],
-        xi: &mut [f64],
-        sc: &mut OracleScratch,
-    ) -> f64 {
-        sa_robust_choice(self, s, cost, gamma, obj, pi, xi, sc)
     }
 }
 
