@@ -453,13 +453,9 @@ pub fn certify(
             .with_cost(c.to_vec())
             .expect("cost has the model's shape");
         let rm = RobustMdp::new(&m, set, Nature::Adversarial);
-        let mut v = vec![0.0; m.n_states()];
-        let mut xi = set.nominal().values().to_vec();
         let scale = c.iter().fold(1.0f64, |a, x| a.max(x.abs())) / (1.0 - m.gamma());
-        rm.evaluate_policy(
+        let (v, xi, _) = rm.policy_values(
             pi,
-            &mut v,
-            &mut xi,
             1e-13 * scale,
             10_000,
             &mut BellmanWorkspace::default(),

@@ -142,17 +142,8 @@ fn linear_oracle(
 ) -> Result<Vec<f64>, EvalError> {
     let m = mdp.with_cost(r).expect("pseudo-cost has the model's shape");
     let rm = RobustMdp::new(&m, set, Nature::Adversarial);
-    let mut v = vec![0.0; m.n_states()];
-    let mut xi = set.nominal().values().to_vec();
     let scale = m.cost().iter().fold(0.0f64, |a, c| a.max(c.abs())) / (1.0 - m.gamma());
-    rm.evaluate_policy(
-        pi,
-        &mut v,
-        &mut xi,
-        1e-13 * scale.max(1e-300),
-        1000,
-        ws,
-        lin,
-    )?;
-    Ok(xi)
+    Ok(rm
+        .policy_values(pi, 1e-13 * scale.max(1e-300), 1000, ws, lin)?
+        .1)
 }

@@ -370,6 +370,22 @@ impl<'a> RobustMdp<'a> {
         Ok(())
     }
 
+    /// [`Self::evaluate_policy`] from `v = 0` and the nominal kernel: the robust values of `π`,
+    /// nature's worst kernel for it (set pattern) and the last residual.
+    pub fn policy_values(
+        &self,
+        pi: &[f64],
+        residual: f64,
+        max_solves: usize,
+        ws: &mut BellmanWorkspace,
+        lin: &mut LinearEval,
+    ) -> Result<(Vec<f64>, Vec<f64>, f64), EvalError> {
+        let mut v = vec![0.0; self.n_states()];
+        let mut xi = self.set.nominal().values().to_vec();
+        let (_, r) = self.evaluate_policy(pi, &mut v, &mut xi, residual, max_solves, ws, lin)?;
+        Ok((v, xi, r))
+    }
+
     /// Robust evaluation of a fixed policy: the fixed point of `T_π`, by policy iteration for
     /// nature (respond to `v`, solve the linear system under that kernel, repeat), starting
     /// from `v`. Stops when `‖T_π v − v‖∞ ≤ residual`; returns the number of linear solves and
