@@ -520,3 +520,28 @@ fn certify_and_the_global_methods() {
     );
     assert!(lo <= up + 1e-9, "lower {lo} above upper {up}");
 }
+
+#[test]
+fn values_use_the_utilitys_own_cost() {
+    // A reward of 1 everywhere set in [utility]: every policy's value is 1/(1−γ) = 10, whatever
+    // the grid world's own rewards, for the DP and for Algorithm 1.
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("p.toml");
+    let ones = vec![vec![1.0; 4]; 25];
+    let text = format!(
+        "[mdp]\nsource = \"grid-world\"\n[utility]\nkind = \"linear\"\ncost = {}\n[solver]\nmode = \"exact\"\nk = 2\nk2 = 2\n",
+        serde_json::to_string(&ones).unwrap()
+    );
+    std::fs::write(&p, text).unwrap();
+    let out = dir.path().join("r.json");
+    rrl()
+        .args(["solve", "--algorithm", "algorithm1"])
+        .arg(&p)
+        .arg("-o")
+        .arg(&out)
+        .assert()
+        .success();
+    for v in floats(&read_json(&out)["values"]) {
+        assert!((v - 10.0).abs() < 1e-8, "{v}");
+    }
+}

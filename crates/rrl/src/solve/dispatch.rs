@@ -106,11 +106,7 @@ pub fn solve(
         }
         let mut s: DpSettings = settings_of(lp, &name)?;
         s.method = method;
-        let cost = lp.utility.linear_cost().expect("linear").to_vec();
-        let mdp = lp
-            .mdp
-            .with_cost(cost)
-            .expect("the utility's cost has the model's shape");
+        let mdp = linear_mdp(lp);
         let rm = RobustMdp::new(&mdp, lp.set.as_ref(), s.nature);
         let settings_json = serde_json::to_value(&s).expect("settings serialize");
         let r = run(RobustDp::new(rm, s.clone())?, observers, limits)?;
@@ -175,7 +171,7 @@ pub fn solve(
             let (objective, sense) = report(lp, r.objective);
             let values = if lp.is_linear() {
                 let (v, _, _) =
-                    policy_worst_case(lp, &lp.mdp, Nature::Adversarial, &r.policy, 1e-9)?;
+                    policy_worst_case(lp, &linear_mdp(lp), Nature::Adversarial, &r.policy, 1e-9)?;
                 Some(v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect())
             } else {
                 None
@@ -224,11 +220,7 @@ pub fn solve(
             let occ = occupancy(lp, &r.kernel, &r.policy)?;
             let (w, sense) = report(lp, r.worst_case);
             let values = if lp.is_linear() {
-                let cost = lp.utility.linear_cost().expect("linear").to_vec();
-                let mdp = lp
-                    .mdp
-                    .with_cost(cost)
-                    .expect("the utility's cost has the model's shape");
+                let mdp = linear_mdp(lp);
                 let (v, _, _) = policy_worst_case(lp, &mdp, Nature::Adversarial, &r.policy, 1e-9)?;
                 Some(v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect())
             } else {
@@ -271,6 +263,15 @@ pub fn solve(
     }
 }
 
+/// The model with the linear utility's cost (which a problem file may set apart from the
+/// model's own); only for a linear utility.
+fn linear_mdp(lp: &LoadedProblem) -> crate::model::Mdp {
+    let cost = lp.utility.linear_cost().expect("a linear utility").to_vec();
+    lp.mdp
+        .with_cost(cost)
+        .expect("the utility's cost has the model's shape")
+}
+
 /// Robust values and nature's worst kernel for a fixed policy (linear utility), to the given
 /// accuracy of the values.
 fn policy_worst_case(
@@ -281,20 +282,15 @@ fn policy_worst_case(
     tolerance: f64,
 ) -> Result<(Vec<f64>, Vec<f64>, f64), DispatchError> {
     let rm = RobustMdp::new(mdp, lp.set.as_ref(), nature);
-    let mut v = vec![0.0; mdp.n_states()];
-    let mut xi = lp.set.nominal().values().to_vec();
     let g = mdp.gamma();
     let residual = tolerance * (1.0 - g) / g.max(1e-300) * 1e-3;
-    let (_, r) = rm.evaluate_policy(
+    Ok(rm.policy_values(
         pi,
-        &mut v,
-        &mut xi,
         residual,
         10_000,
         &mut BellmanWorkspace::default(),
         &mut LinearEval::new(lp.eval.linear.clone()),
-    )?;
-    Ok((v, xi, r))
+    )?)
 }
 
 fn occupancy(lp: &LoadedProblem, kernel: &Kernel, pi: &[f64]) -> Result<Vec<f64>, DispatchError> {
@@ -316,11 +312,7 @@ pub fn evaluate(lp: &LoadedProblem, pi: &[f64]) -> Result<Solution, DispatchErro
     let clock = std::time::Instant::now();
     let na = lp.mdp.n_actions();
     if lp.is_linear() {
-        let cost = lp.utility.linear_cost().expect("linear").to_vec();
-        let mdp = lp
-            .mdp
-            .with_cost(cost)
-            .expect("the utility's cost has the model's shape");
+        let mdp = linear_mdp(lp);
         let (v, xi, residual) = policy_worst_case(lp, &mdp, Nature::Adversarial, pi, 1e-9)?;
         let kernel = Kernel::new(lp.set.pattern().clone(), xi);
         let occ = occupancy(lp, &kernel, pi)?;
