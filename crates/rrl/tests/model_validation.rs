@@ -140,34 +140,54 @@ fn non_finite_cost() {
 }
 
 #[test]
-fn missing_action_and_absorbing_state() {
-    // State 2 never appears: absorbing with zero cost. State 1 lacks action 1: an error.
+fn partial_action_sets_and_absorbing_state() {
+    // State 2 never appears: absorbing with zero cost. State 1 lacks action 1: unavailable.
     let mut b = MdpBuilder::new(3, 2, Sense::Reward);
     b.add_transition_with_cost(0, 0, 2, 1.0, 4.0)
         .add_transition(0, 1, 1, 1.0);
     b.add_transition(1, 0, 0, 1.0);
-    let e = b.clone().build().unwrap_err();
-    assert_eq!(
-        e.to_string(),
-        "state 1 lists actions but not action 1; a state with actions must have all 2"
-    );
-    b.add_transition(1, 1, 1, 1.0);
-    let m = b.build().unwrap();
+    let m = b.clone().build().unwrap();
+    assert!(m.is_available(1, 0) && !m.is_available(1, 1));
+    assert_eq!(m.kernel().prob(1, 1, 1), 1.0, "a zero-cost self-loop");
+    assert_eq!(m.cost()[3], 0.0);
     for a in 0..2 {
         assert_eq!(m.kernel().prob(2, a, 2), 1.0);
         assert_eq!(m.cost()[2 * 2 + a], 0.0);
+        assert!(
+            m.is_available(2, a),
+            "an absorbing state keeps its (identical) actions"
+        );
     }
     assert_eq!(m.cost()[0], -4.0, "reward 4 becomes internal cost -4");
+    b.add_transition(1, 1, 1, 1.0);
+    let m = b.build().unwrap();
+    assert!(m.available().is_empty(), "every state offers every action");
+
+    // A mask that marks an action with transitions unavailable is an error.
+    let mut b = MdpBuilder::new(1, 2, Sense::Cost);
+    b.add_transition(0, 0, 0, 1.0).add_transition(0, 1, 0, 1.0);
+    b.mark_unavailable(0, 1);
+    let e = b.build().unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "action mask: (s=0, a=1) is marked unavailable but has transitions"
+    );
 }
 
 #[test]
-fn transition_costs_reduce_to_expectation() {
+fn transition_costs_keep_every_row_and_their_expectation() {
     let mut b = MdpBuilder::new(2, 1, Sense::Cost);
     b.add_transition_with_cost(0, 0, 0, 0.25, 4.0)
         .add_transition_with_cost(0, 0, 1, 0.75, 8.0);
     b.add_transition(1, 0, 1, 1.0);
     let m = b.build().unwrap();
     assert_eq!(m.cost()[0], 0.25 * 4.0 + 0.75 * 8.0);
+    let tc = m.transition_cost().expect("costs on transitions are kept");
+    assert_eq!(tc.values(), &[4.0, 8.0, 0.0]);
+    // A model with costs per pair only stores none.
+    let mut b = MdpBuilder::new(1, 1, Sense::Cost);
+    b.add_transition(0, 0, 0, 1.0).set_cost(0, 0, 3.0);
+    assert!(b.build().unwrap().transition_cost().is_none());
 }
 
 #[test]

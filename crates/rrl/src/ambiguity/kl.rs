@@ -294,7 +294,7 @@ impl RectangularSet for KlBall {
         let p = self.nominal.pattern();
         let r = p.row(s, a);
         sc.y.clear();
-        sc.y.extend(p.cols()[r.clone()].iter().map(|&c| obj.v[c as usize]));
+        sc.y.extend(obj.cols(p)[r.clone()].iter().map(|&c| obj.v[c as usize]));
         tilt_worst(
             &self.nominal.values()[r.clone()],
             &sc.y,

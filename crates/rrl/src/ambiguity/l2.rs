@@ -115,6 +115,7 @@ impl L2Ball {
         s: usize,
         a: usize,
         v: &[f64],
+        cols: &[u32],
         t: f64,
         out: &mut [f64],
         sort: &mut Vec<f64>,
@@ -122,7 +123,7 @@ impl L2Ball {
         let p = self.nominal.pattern();
         let r = p.row(s, a);
         let x0 = &self.nominal.values()[r.clone()];
-        let cols = &p.cols()[r.clone()];
+        let cols = &cols[r.clone()];
         for (i, &c) in cols.iter().enumerate() {
             out[i] = x0[i] + t * v[c as usize];
         }
@@ -166,7 +167,7 @@ impl RectangularSet for L2Ball {
             .clone()
             .map(|k| {
                 if row.contains(&k) {
-                    obj.v[p.cols()[k] as usize]
+                    obj.v[obj.cols(&p)[k] as usize]
                 } else {
                     0.0
                 }
@@ -181,7 +182,7 @@ impl RectangularSet for L2Ball {
                 xi[k] = x0[k];
             }
         }
-        row.map(|k| xi[k] * obj.v[p.cols()[k] as usize]).sum()
+        row.map(|k| xi[k] * obj.v[obj.cols(&p)[k] as usize]).sum()
     }
 
     fn worst_case(
@@ -200,7 +201,7 @@ impl RectangularSet for L2Ball {
         let off = p.state_rows(s).start;
         for a in 0..p.n_actions() {
             for k in p.row(s, a) {
-                d[k - off] = w[a] * obj.v[p.cols()[k] as usize];
+                d[k - off] = w[a] * obj.v[obj.cols(&p)[k] as usize];
             }
         }
         let mut bs = BallScratch::default();
@@ -209,7 +210,7 @@ impl RectangularSet for L2Ball {
             .map(|a| {
                 w[a] * p
                     .row(s, a)
-                    .map(|k| xi[k] * obj.v[p.cols()[k] as usize])
+                    .map(|k| xi[k] * obj.v[obj.cols(&p)[k] as usize])
                     .sum::<f64>()
             })
             .sum()
@@ -238,17 +239,18 @@ impl RectangularSet for L2Ball {
         let mut out = vec![0.0; width];
         let mut sort = Vec::new();
         let v = obj.v;
+        let cols = obj.cols(&p);
         // Each row's path end: the t after which it no longer moves.
         let mut t_end = vec![0.0; na];
         let mut g0 = vec![0.0; na];
         let mut gend = vec![0.0; na];
         let vmax = v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
         for a in 0..na {
-            g0[a] = cost[a] + gamma * self.row_path(s, a, v, 0.0, &mut out, &mut sort).0;
+            g0[a] = cost[a] + gamma * self.row_path(s, a, v, cols, 0.0, &mut out, &mut sort).0;
             let mut t = if vmax > 0.0 { 1e-3 / vmax } else { 0.0 };
-            let mut prev = self.row_path(s, a, v, t, &mut out, &mut sort).0;
+            let mut prev = self.row_path(s, a, v, cols, t, &mut out, &mut sort).0;
             while t > 0.0 && t < 1e300 {
-                let cur = self.row_path(s, a, v, 2.0 * t, &mut out, &mut sort).0;
+                let cur = self.row_path(s, a, v, cols, 2.0 * t, &mut out, &mut sort).0;
                 if (cur - prev).abs() <= 1e-15 * cur.abs().max(1e-300) {
                     break;
                 }
@@ -256,7 +258,7 @@ impl RectangularSet for L2Ball {
                 t *= 2.0;
             }
             t_end[a] = t;
-            gend[a] = cost[a] + gamma * self.row_path(s, a, v, t, &mut out, &mut sort).0;
+            gend[a] = cost[a] + gamma * self.row_path(s, a, v, cols, t, &mut out, &mut sort).0;
         }
         // The path parameter where row a reaches level u (0 if it starts above it).
         let mut reach = |a: usize, u: f64| -> (f64, f64) {
@@ -270,13 +272,13 @@ impl RectangularSet for L2Ball {
                 if mid <= lo || mid >= hi {
                     break;
                 }
-                if self.row_path(s, a, v, mid, &mut out, &mut sort).0 >= target {
+                if self.row_path(s, a, v, cols, mid, &mut out, &mut sort).0 >= target {
                     hi = mid;
                 } else {
                     lo = mid;
                 }
             }
-            (hi, self.row_path(s, a, v, hi, &mut out, &mut sort).1)
+            (hi, self.row_path(s, a, v, cols, hi, &mut out, &mut sort).1)
         };
         let spend = |u: f64, reach: &mut dyn FnMut(usize, f64) -> (f64, f64)| -> f64 {
             (0..na).map(|a| reach(a, u).1).sum()
@@ -323,12 +325,12 @@ impl RectangularSet for L2Ball {
         for a in 0..na {
             let r = p.row(s, a);
             if ts[a] > 0.0 {
-                self.row_path(s, a, v, ts[a], &mut out, &mut sort);
+                self.row_path(s, a, v, cols, ts[a], &mut out, &mut sort);
                 xi[r.clone()].copy_from_slice(&out[..r.len()]);
             } else {
                 xi[r.clone()].copy_from_slice(&x0[r.clone()]);
             }
-            let q: f64 = r.map(|k| xi[k] * v[p.cols()[k] as usize]).sum();
+            let q: f64 = r.map(|k| xi[k] * v[cols[k] as usize]).sum();
             value += pi[a] * (cost[a] + gamma * q);
         }
         value

@@ -98,15 +98,37 @@ pub enum Rectangularity {
 
 /// A linear objective for the worst-case oracles: `v` over next states, and optionally every
 /// state sorted by ascending `v` (exactly: dense rows are then read off it in linear time).
+///
+/// With `cols`, `v` is read through `cols` instead of the pattern's next states: an objective
+/// given per entry (`cols` the identity) puts a value of its own on every transition, as costs
+/// on transitions need (`z = c(s,a,s') + γ v(s')`); `order` must then be `None`.
 #[derive(Clone, Copy, Debug)]
 pub struct Objective<'a> {
     pub v: &'a [f64],
     pub order: Option<&'a [u32]>,
+    pub cols: Option<&'a [u32]>,
 }
 
 impl<'a> Objective<'a> {
     pub fn new(v: &'a [f64]) -> Self {
-        Objective { v, order: None }
+        Objective {
+            v,
+            order: None,
+            cols: None,
+        }
+    }
+    /// An objective per pattern entry: entry `k` has value `z[k]`; `identity[k] = k`.
+    pub fn per_entry(z: &'a [f64], identity: &'a [u32]) -> Self {
+        Objective {
+            v: z,
+            order: None,
+            cols: Some(identity),
+        }
+    }
+    /// Where entry `k` reads its value: `v[cols[k]]`.
+    #[inline]
+    pub fn cols<'b>(&'b self, p: &'b Pattern) -> &'b [u32] {
+        self.cols.unwrap_or(p.cols())
     }
 }
 
@@ -311,7 +333,8 @@ impl RectangularSet for NoAmbiguity {
         let p = self.nominal.pattern();
         let r = p.row(s, a);
         xi[r.clone()].copy_from_slice(&self.nominal.values()[r.clone()]);
-        r.map(|k| self.nominal.values()[k] * obj.v[p.cols()[k] as usize])
+        let cols = obj.cols(p);
+        r.map(|k| self.nominal.values()[k] * obj.v[cols[k] as usize])
             .sum()
     }
 }

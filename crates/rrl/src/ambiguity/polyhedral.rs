@@ -154,7 +154,7 @@ impl PolyhedralBall {
         sc: &mut OracleScratch,
     ) -> f64 {
         let p = self.nominal.pattern();
-        let (r, cols, p0) = (p.row(s, a), p.cols(), self.nominal.values());
+        let (r, cols, p0) = (p.row(s, a), obj.cols(p), self.nominal.values());
         match self.norm {
             Norm::L1 => {
                 let mass = 0.5 * eps;
@@ -195,7 +195,7 @@ impl PolyhedralBall {
             self.row_at(s, a, eps, obj, xi, sc)
         } else {
             let p = self.nominal.pattern();
-            nominal_row(p.row(s, a), p.cols(), obj.v, self.nominal.values(), xi);
+            nominal_row(p.row(s, a), obj.cols(p), obj.v, self.nominal.values(), xi);
             sc.f[a]
         }
     }
@@ -204,7 +204,7 @@ impl PolyhedralBall {
     /// the nominal values `⟨ξ⁰(s,a,·), v⟩` into `sc.f`.
     fn curves(&self, s: usize, obj: Objective<'_>, sc: &mut OracleScratch) {
         let p = self.nominal.pattern();
-        let (na, cols, p0) = (p.n_actions(), p.cols(), self.nominal.values());
+        let (na, cols, p0) = (p.n_actions(), obj.cols(p), self.nominal.values());
         let cap = self.radius[s];
         sc.segs.clear();
         sc.seg_ptr.clear();

@@ -3,14 +3,17 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use super::{check_gamma, check_initial, Kernel, Mdp, ModelError, Pattern, Sense};
+use super::{check_gamma, check_initial, Kernel, Mdp, ModelError, Pattern, Sense, TransitionCost};
 
 /// Collects transitions row by row, then validates them into an [`Mdp`].
 ///
 /// Numbers are read in the model's sense (a reward model takes rewards). Repeated
-/// `(s, a, s')` entries add up. Costs on transitions (`add_transition_with_cost`) are reduced to
-/// their expectation `c(s, a) = Σ_{s'} p(s'|s,a) c(s,a,s')`. A state that never appears becomes
-/// absorbing with zero cost; a state that lists some actions must list all of them.
+/// `(s, a, s')` entries add up (their costs are averaged by probability). Costs on transitions
+/// (`add_transition_with_cost`) are kept per transition (SPEC §1: under a kernel `ξ` the cost
+/// of `(s, a)` is `Σ_{s'} ξ(s,a,s') c(s,a,s')`), and [`Mdp::cost`] holds their nominal
+/// expectation; a cost set with `set_cost` applies to every next state. A state that never
+/// appears becomes absorbing with zero cost; a state that lists some actions offers only those
+/// (the others are unavailable: a zero-cost self-loop that no policy may use).
 #[derive(Clone, Debug)]
 pub struct MdpBuilder {
     n_states: usize,
@@ -21,8 +24,13 @@ pub struct MdpBuilder {
     row_tolerance: f64,
     rows: Vec<BTreeMap<usize, f64>>,
     cost: Vec<f64>,
-    transition_cost: Vec<f64>,
+    /// `Σ p · c` per `(s, a, s')` (divided by the probability when built).
+    transition_cost: Vec<BTreeMap<usize, f64>>,
+    /// Whether some transition carries a nonzero cost of its own.
+    has_transition_cost: bool,
     declared: Vec<bool>,
+    /// Actions marked unavailable by the source (a mask), which must then have no transitions.
+    masked: Vec<bool>,
     index_error: Option<ModelError>,
 }
 
@@ -37,8 +45,10 @@ impl MdpBuilder {
             row_tolerance: 1e-9,
             rows: vec![BTreeMap::new(); n_states * n_actions],
             cost: vec![0.0; n_states * n_actions],
-            transition_cost: vec![0.0; n_states * n_actions],
+            transition_cost: vec![BTreeMap::new(); n_states * n_actions],
+            has_transition_cost: false,
             declared: vec![false; n_states * n_actions],
+            masked: vec![false; n_states * n_actions],
             index_error: None,
         }
     }
@@ -103,7 +113,36 @@ impl MdpBuilder {
     ) -> &mut Self {
         if let Some(r) = self.slot(s, a, next) {
             *self.rows[r].entry(next).or_insert(0.0) += p;
-            self.transition_cost[r] += p * c;
+            *self.transition_cost[r].entry(next).or_insert(0.0) += p * c;
+            if c != 0.0 {
+                self.has_transition_cost = true;
+            }
+        }
+        self
+    }
+
+    /// Marks action `a` unavailable in state `s` (an availability mask from the source). The
+    /// action must then have no transitions; a state whose actions are all unavailable is
+    /// absorbing with zero cost.
+    pub fn mark_unavailable(&mut self, s: usize, a: usize) -> &mut Self {
+        if s < self.n_states && a < self.n_actions {
+            self.masked[s * self.n_actions + a] = true;
+        } else {
+            self.index_error.get_or_insert(ModelError::Index {
+                state: s,
+                action: a,
+                next: 0,
+                what: if s >= self.n_states {
+                    "state"
+                } else {
+                    "action"
+                },
+                limit: if s >= self.n_states {
+                    self.n_states
+                } else {
+                    self.n_actions
+                },
+            });
         }
         self
     }
@@ -138,29 +177,50 @@ impl MdpBuilder {
         row_ptr.push(0);
         let mut cols = Vec::new();
         let mut values = Vec::new();
+        let mut entry_cost = Vec::new();
         let mut cost = vec![0.0; ns * na];
+        let mut available = vec![true; ns * na];
+        let mut partial = false;
+        let sign = self.sense.sign();
         for s in 0..ns {
-            let rows = &self.declared[s * na..(s + 1) * na];
-            let absorbing = rows.iter().all(|d| !d);
-            if !absorbing {
-                if let Some(action) = rows.iter().position(|d| !d) {
-                    return Err(ModelError::MissingAction {
+            for a in 0..na {
+                let r = s * na + a;
+                if self.masked[r] && !self.rows[r].is_empty() {
+                    return Err(ModelError::MaskedAction {
                         state: s,
-                        action,
-                        n_actions: na,
+                        action: a,
                     });
                 }
             }
+            let rows: Vec<bool> = (s * na..(s + 1) * na)
+                .map(|r| self.declared[r] && !self.masked[r])
+                .collect();
+            let absorbing = rows.iter().all(|d| !d);
             for a in 0..na {
                 let r = s * na + a;
-                if absorbing {
+                if absorbing || !rows[a] {
+                    // Absorbing state, or an action this state does not offer: a zero-cost
+                    // self-loop (which no policy may use unless the whole state is absorbing).
+                    if !absorbing {
+                        available[r] = false;
+                        partial = true;
+                    }
                     cols.push(s as u32);
                     values.push(1.0);
+                    entry_cost.push(0.0);
                     row_ptr.push(cols.len());
                     continue;
                 }
+                if !self.cost[r].is_finite() {
+                    return Err(ModelError::Cost {
+                        state: s,
+                        action: a,
+                        value: self.cost[r],
+                    });
+                }
                 let start = values.len();
                 let mut sum = 0.0;
+                let mut tsum = 0.0;
                 for (&next, &p) in &self.rows[r] {
                     if !(p.is_finite() && p >= 0.0) {
                         return Err(ModelError::Probability {
@@ -173,6 +233,19 @@ impl MdpBuilder {
                     sum += p;
                     cols.push(next as u32);
                     values.push(p);
+                    let pc = self.transition_cost[r].get(&next).copied().unwrap_or(0.0);
+                    tsum += pc;
+                    let c = if p > 0.0 { pc / p } else { 0.0 };
+                    let c = self.cost[r] + c;
+                    if !c.is_finite() {
+                        return Err(ModelError::TransitionCost {
+                            state: s,
+                            action: a,
+                            next,
+                            value: c,
+                        });
+                    }
+                    entry_cost.push(sign * c);
                 }
                 let within = (sum - 1.0).abs() <= self.row_tolerance; // false for NaN
                 if !within {
@@ -186,7 +259,7 @@ impl MdpBuilder {
                 for v in &mut values[start..] {
                     *v /= sum;
                 }
-                let c = self.cost[r] + self.transition_cost[r] / sum;
+                let c = self.cost[r] + tsum / sum;
                 if !c.is_finite() {
                     return Err(ModelError::Cost {
                         state: s,
@@ -194,16 +267,21 @@ impl MdpBuilder {
                         value: c,
                     });
                 }
-                cost[r] = self.sense.sign() * c;
+                cost[r] = sign * c;
                 row_ptr.push(cols.len());
             }
         }
         let pattern = Arc::new(Pattern::new(ns, na, row_ptr, cols));
+        let transition_cost = self
+            .has_transition_cost
+            .then(|| TransitionCost::new(pattern.clone(), entry_cost));
         Ok(Mdp {
             gamma: self.gamma,
             initial,
             kernel: Kernel::new(pattern, values),
             cost,
+            transition_cost,
+            available: Arc::new(if partial { available } else { Vec::new() }),
             sense: self.sense,
         })
     }

@@ -79,12 +79,15 @@ pub enum ModelError {
         what: &'static str,
         limit: usize,
     },
-    #[error("state {state} lists actions but not action {action}; a state with actions must have all {n_actions}")]
-    MissingAction {
+    #[error("transition (s={state}, a={action}) -> s'={next}: cost {value} is not finite")]
+    TransitionCost {
         state: usize,
         action: usize,
-        n_actions: usize,
+        next: usize,
+        value: f64,
     },
+    #[error("action mask: (s={state}, a={action}) is marked unavailable but has transitions")]
+    MaskedAction { state: usize, action: usize },
 }
 
 /// The sparsity pattern of a kernel: for every row `(s, a)`, its sorted, distinct next states.
@@ -259,14 +262,106 @@ impl Kernel {
     }
 }
 
+/// Costs on transitions `c(s, a, s')` over a pattern, in the internal cost sense (SPEC §1).
+///
+/// Under a kernel `ξ` the cost of `(s, a)` is `c_ξ(s,a) = Σ_{s'} ξ(s,a,s') c(s,a,s')`; a next
+/// state that the pattern does not list costs 0.
+#[derive(Clone, Debug)]
+pub struct TransitionCost {
+    pattern: Arc<Pattern>,
+    values: Arc<Vec<f64>>,
+}
+
+impl TransitionCost {
+    pub fn new(pattern: Arc<Pattern>, values: Vec<f64>) -> Self {
+        assert_eq!(pattern.nnz(), values.len(), "costs must match the pattern");
+        TransitionCost {
+            pattern,
+            values: Arc::new(values),
+        }
+    }
+    pub fn pattern(&self) -> &Arc<Pattern> {
+        &self.pattern
+    }
+    /// `c(s, a, s')` for every entry of the pattern.
+    pub fn values(&self) -> &[f64] {
+        &self.values
+    }
+    /// `w · c`.
+    pub fn scaled(&self, w: f64) -> TransitionCost {
+        TransitionCost {
+            pattern: self.pattern.clone(),
+            values: Arc::new(self.values.iter().map(|c| w * c).collect()),
+        }
+    }
+    /// `self + w · other` (same pattern, or `None`).
+    pub fn add_scaled(&self, w: f64, other: &TransitionCost) -> Option<TransitionCost> {
+        if !Arc::ptr_eq(&self.pattern, &other.pattern) && self.pattern.cols != other.pattern.cols {
+            return None;
+        }
+        let values = self
+            .values
+            .iter()
+            .zip(other.values.iter())
+            .map(|(a, b)| a + w * b)
+            .collect();
+        Some(TransitionCost {
+            pattern: self.pattern.clone(),
+            values: Arc::new(values),
+        })
+    }
+    /// The costs over the entries of another pattern (0 where this one has no entry).
+    pub fn on_pattern(&self, p: &Pattern) -> Vec<f64> {
+        if std::ptr::eq(p, &*self.pattern)
+            || (p.row_ptr == self.pattern.row_ptr && p.cols == self.pattern.cols)
+        {
+            return self.values.to_vec();
+        }
+        let mut out = vec![0.0; p.nnz()];
+        let q = &self.pattern;
+        for s in 0..q.n_states.min(p.n_states) {
+            for a in 0..q.n_actions.min(p.n_actions) {
+                for k in q.row(s, a) {
+                    if let Some(j) = p.find(s, a, q.cols[k] as usize) {
+                        out[j] = self.values[k];
+                    }
+                }
+            }
+        }
+        out
+    }
+    /// `out[s * n_actions + a] = Σ_k ξ_k c_k` over row `(s, a)` of `p`, for costs `c` already
+    /// on `p` (from [`Self::on_pattern`]).
+    pub fn expected(p: &Pattern, costs: &[f64], xi: &[f64], out: &mut [f64]) {
+        let ptr = p.row_ptr();
+        for (r, o) in out.iter_mut().enumerate() {
+            *o = (ptr[r]..ptr[r + 1]).map(|k| xi[k] * costs[k]).sum();
+        }
+    }
+}
+
+/// Dense costs for [`Mdp::from_arrays`], in the model's sense.
+#[derive(Clone, Copy, Debug)]
+pub enum DenseCost<'a> {
+    /// `c[s][a]`, the same for every next state.
+    PerPair(&'a [f64]),
+    /// `c[s][a][s']`.
+    PerTransition(&'a [f64]),
+}
+
 /// A validated tabular MDP (SPEC §1).
 #[derive(Clone, Debug)]
 pub struct Mdp {
     gamma: f64,
     initial: Vec<f64>,
     kernel: Kernel,
-    /// Internal cost (model sense applied), `[s][a]`.
+    /// Internal cost (model sense applied), `[s][a]`: under the nominal kernel when the costs
+    /// sit on the transitions.
     cost: Vec<f64>,
+    /// Internal costs `c(s, a, s')` on the kernel's pattern, where the source has them.
+    transition_cost: Option<TransitionCost>,
+    /// `available[s * n_actions + a]`; empty when every state offers every action.
+    available: Arc<Vec<bool>>,
     sense: Sense,
 }
 
@@ -282,28 +377,83 @@ impl Mdp {
         costs: &[f64],
         sense: Sense,
     ) -> Result<Mdp, ModelError> {
-        if transitions.len() != n_states * n_actions * n_states {
-            return Err(ModelError::Dimension {
-                what: "transitions",
-                expected: n_states * n_actions * n_states,
-                got: transitions.len(),
-            });
+        Mdp::from_arrays(
+            n_states,
+            n_actions,
+            gamma,
+            initial,
+            transitions,
+            DenseCost::PerPair(costs),
+            None,
+            sense,
+        )
+    }
+
+    /// [`Self::from_dense`] with costs per pair `[s][a]` or per transition `[s][a][s']`, and an
+    /// optional availability mask `[s][a]` (an unavailable action must have an all-zero row;
+    /// without a mask a row of zeros is an error).
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_arrays(
+        n_states: usize,
+        n_actions: usize,
+        gamma: f64,
+        initial: Vec<f64>,
+        transitions: &[f64],
+        costs: DenseCost<'_>,
+        available: Option<&[bool]>,
+        sense: Sense,
+    ) -> Result<Mdp, ModelError> {
+        let (ns, na) = (n_states, n_actions);
+        let dim = |what, expected: usize, got: usize| {
+            if expected == got {
+                Ok(())
+            } else {
+                Err(ModelError::Dimension {
+                    what,
+                    expected,
+                    got,
+                })
+            }
+        };
+        dim("transitions", ns * na * ns, transitions.len())?;
+        match costs {
+            DenseCost::PerPair(c) => dim("costs", ns * na, c.len())?,
+            DenseCost::PerTransition(c) => dim("costs", ns * na * ns, c.len())?,
         }
-        if costs.len() != n_states * n_actions {
-            return Err(ModelError::Dimension {
-                what: "costs",
-                expected: n_states * n_actions,
-                got: costs.len(),
-            });
+        if let Some(m) = available {
+            dim("available", ns * na, m.len())?;
         }
-        let mut b = MdpBuilder::new(n_states, n_actions, sense);
-        for s in 0..n_states {
-            for a in 0..n_actions {
-                b.set_cost(s, a, costs[s * n_actions + a]);
-                for t in 0..n_states {
-                    let p = transitions[(s * n_actions + a) * n_states + t];
-                    if p != 0.0 {
-                        b.add_transition(s, a, t, p);
+        let mut b = MdpBuilder::new(ns, na, sense);
+        for s in 0..ns {
+            for a in 0..na {
+                let r = s * na + a;
+                if available.is_some_and(|m| !m[r]) {
+                    b.mark_unavailable(s, a);
+                    for t in 0..ns {
+                        if transitions[r * ns + t] != 0.0 {
+                            b.add_transition(s, a, t, transitions[r * ns + t]);
+                        }
+                    }
+                    continue;
+                }
+                match costs {
+                    DenseCost::PerPair(c) => {
+                        b.set_cost(s, a, c[r]);
+                        for t in 0..ns {
+                            let p = transitions[r * ns + t];
+                            if p != 0.0 {
+                                b.add_transition(s, a, t, p);
+                            }
+                        }
+                    }
+                    DenseCost::PerTransition(c) => {
+                        b.set_cost(s, a, 0.0);
+                        for t in 0..ns {
+                            let p = transitions[r * ns + t];
+                            if p != 0.0 {
+                                b.add_transition_with_cost(s, a, t, p, c[r * ns + t]);
+                            }
+                        }
                     }
                 }
             }
@@ -328,8 +478,25 @@ impl Mdp {
         &self.kernel
     }
     /// Internal cost `c(s, a)` (for a reward model: minus the reward), flattened `[s][a]`.
+    /// Where the costs sit on the transitions this is their expectation under the nominal
+    /// kernel; [`Self::transition_cost`] has the costs themselves.
     pub fn cost(&self) -> &[f64] {
         &self.cost
+    }
+    /// Internal costs `c(s, a, s')` on the kernel's pattern, where the source gave costs on
+    /// transitions (CRAAM rows, `(S, A, S)` arrays, the domains); `None` when `c` depends on
+    /// `(s, a)` only.
+    pub fn transition_cost(&self) -> Option<&TransitionCost> {
+        self.transition_cost.as_ref()
+    }
+    /// Whether state `s` offers action `a` (SPEC §1: a state may offer a subset).
+    #[inline]
+    pub fn is_available(&self, s: usize, a: usize) -> bool {
+        self.available.is_empty() || self.available[s * self.n_actions() + a]
+    }
+    /// The availability mask `[s][a]` (empty: every action everywhere).
+    pub fn available(&self) -> &Arc<Vec<bool>> {
+        &self.available
     }
     pub fn sense(&self) -> Sense {
         self.sense
@@ -346,8 +513,8 @@ impl Mdp {
             ..self.clone()
         })
     }
-    /// A copy with another internal cost `c(s, a)` (cost sense, flattened `[s][a]`), e.g. a
-    /// utility's pseudo-cost for a linear oracle.
+    /// A copy with another internal cost `c(s, a)` (cost sense, flattened `[s][a]`, the same
+    /// for every next state), e.g. a utility's pseudo-cost for a linear oracle.
     pub fn with_cost(&self, cost: Vec<f64>) -> Result<Mdp, ModelError> {
         if cost.len() != self.cost.len() {
             return Err(ModelError::Dimension {
@@ -358,6 +525,7 @@ impl Mdp {
         }
         Ok(Mdp {
             cost,
+            transition_cost: None,
             ..self.clone()
         })
     }

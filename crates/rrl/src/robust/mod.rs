@@ -11,7 +11,7 @@ pub use evaluate::{robust_evaluate, RobustEvalSettings, RobustEvaluation};
 use crate::ambiguity::{Objective, OracleScratch, RectangularSet};
 use crate::eval::linear::{LinearSettings, LinearWorkspace, PolicyMatrix};
 use crate::eval::EvalError;
-use crate::model::{Kernel, Mdp};
+use crate::model::{Kernel, Mdp, TransitionCost};
 
 /// Whether nature works against the agent or for it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -25,12 +25,30 @@ pub enum Nature {
 }
 
 /// A robust MDP: costs and discount of an [`Mdp`] with an ambiguity set around its kernel.
+///
+/// The cost of a transition is `c(s,a) + c(s,a,s')`: a part per pair and, where the costs sit
+/// on the transitions, a part per entry of the set's pattern (SPEC §1: nature moves the cost
+/// with the mass, `z_{s'} = c(s,a,s') + γ v(s')`). Rows whose entries all cost the same fold
+/// into the per-pair part, so only states with rows of unequal costs pay for the entry form.
 pub struct RobustMdp<'a> {
     pub mdp: &'a Mdp,
     pub set: &'a dyn RectangularSet,
     pub nature: Nature,
     /// Whether some row of the set's pattern lists every state.
     dense_rows: bool,
+    /// Cost per pair `c(s, a)` (internal sense).
+    cost: Vec<f64>,
+    /// Per-entry costs of the states in `entry_states`, on the set's pattern.
+    entry: Option<EntryCosts>,
+}
+
+/// The per-entry part of the costs (see [`RobustMdp`]).
+struct EntryCosts {
+    cost: Vec<f64>,
+    /// Whether state `s` has a row with unequal entry costs.
+    states: Vec<bool>,
+    /// `k − (first entry of k's state)`: reads a state's objective from its own buffer.
+    local: Vec<u32>,
 }
 
 /// Buffers for the operators.
@@ -49,6 +67,10 @@ struct Local {
     /// A full-length kernel buffer (parallel sweeps write their states' rows here first).
     xi: Vec<f64>,
     pi: Vec<f64>,
+    /// The per-entry objective of one state.
+    z: Vec<f64>,
+    /// Per-pair costs of one state with unavailable actions priced out.
+    c: Vec<f64>,
 }
 
 thread_local! {
@@ -103,15 +125,110 @@ impl BellmanWorkspace {
 }
 
 impl<'a> RobustMdp<'a> {
+    /// The robust MDP of the model's own costs (on its transitions where it has them).
     pub fn new(mdp: &'a Mdp, set: &'a dyn RectangularSet, nature: Nature) -> Self {
+        match mdp.transition_cost() {
+            Some(tc) => {
+                let zero = vec![0.0; mdp.cost().len()];
+                RobustMdp::with_costs(mdp, set, nature, zero, Some(tc))
+            }
+            None => RobustMdp::with_costs(mdp, set, nature, mdp.cost().to_vec(), None),
+        }
+    }
+
+    /// The robust MDP with cost `cost(s, a) + transition(s, a, s')` (internal sense) on the
+    /// model's discount, initial distribution and action sets.
+    pub fn with_costs(
+        mdp: &'a Mdp,
+        set: &'a dyn RectangularSet,
+        nature: Nature,
+        mut cost: Vec<f64>,
+        transition: Option<&TransitionCost>,
+    ) -> Self {
         let p = set.pattern();
         let ns = p.n_states();
-        let dense_rows = (0..ns * p.n_actions()).any(|r| p.row_ptr()[r + 1] - p.row_ptr()[r] == ns);
+        let na = p.n_actions();
+        let ptr = p.row_ptr();
+        let dense_rows = (0..ns * na).any(|r| ptr[r + 1] - ptr[r] == ns);
+        let entry = transition.and_then(|tc| {
+            let ec = tc.on_pattern(p);
+            let row = |r: usize| &ec[ptr[r]..ptr[r + 1]];
+            let uneven = |r: usize| row(r).iter().any(|&c| c != row(r)[0]);
+            let states: Vec<bool> = (0..ns)
+                .map(|s| (0..na).any(|a| uneven(s * na + a)))
+                .collect();
+            // Rows of states without uneven rows fold into the per-pair costs.
+            for r in 0..ns * na {
+                if !states[r / na] {
+                    cost[r] += row(r).first().copied().unwrap_or(0.0);
+                }
+            }
+            if !states.iter().any(|&b| b) {
+                return None;
+            }
+            let mut local = vec![0u32; p.nnz()];
+            for s in 0..ns {
+                let rows = p.state_rows(s);
+                for k in rows.clone() {
+                    local[k] = (k - rows.start) as u32;
+                }
+            }
+            Some(EntryCosts {
+                cost: ec,
+                states,
+                local,
+            })
+        });
         RobustMdp {
             mdp,
             set,
             nature,
             dense_rows,
+            cost,
+            entry,
+        }
+    }
+
+    /// The per-pair costs of the robust MDP (internal sense).
+    pub fn pair_cost(&self) -> &[f64] {
+        &self.cost
+    }
+
+    /// The per-entry objective of state `s` into `lo.z`: `±(c(s,a,s') + γ v(s'))`, when the
+    /// state has rows with unequal entry costs.
+    fn entry_objective(&self, s: usize, v: &[f64], lo: &mut Local) -> bool {
+        let Some(e) = &self.entry else { return false };
+        if !e.states[s] {
+            return false;
+        }
+        let p = self.set.pattern();
+        let rows = p.state_rows(s);
+        let (g, cols) = (self.gamma(), p.cols());
+        let sign = match self.nature {
+            Nature::Adversarial => 1.0,
+            Nature::Optimistic => -1.0,
+        };
+        lo.z.clear();
+        lo.z.extend(rows.map(|k| sign * (e.cost[k] + g * v[cols[k] as usize])));
+        true
+    }
+
+    /// The state's per-pair costs, with actions the state does not offer priced above
+    /// anything an offered action can cost (so no robust choice takes them), into `lo.c`.
+    fn priced_costs(&self, s: usize, scale: f64, lo: &mut Local) {
+        let na = self.n_actions();
+        let c = &self.cost[s * na..(s + 1) * na];
+        lo.c.clear();
+        lo.c.extend_from_slice(c);
+        if self.mdp.available().is_empty() {
+            return;
+        }
+        let top = c.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        let price = 2.0 * (top + scale) + 1.0;
+        for a in 0..na {
+            if !self.mdp.is_available(s, a) {
+                lo.c[a] = price;
+            }
         }
     }
     pub fn n_states(&self) -> usize {
@@ -142,14 +259,24 @@ impl<'a> RobustMdp<'a> {
         lo: &mut Local,
     ) -> f64 {
         let na = self.n_actions();
-        let c = &self.mdp.cost()[s * na..(s + 1) * na];
+        let c = &self.cost[s * na..(s + 1) * na];
         let base: f64 = (0..na).map(|a| pi_s[a] * c[a]).sum();
         let g = self.gamma();
+        if self.entry_objective(s, v, lo) {
+            let e = self.entry.as_ref().expect("entry costs");
+            let obj = Objective::per_entry(&lo.z, &e.local);
+            let w = self.set.worst_case(s, pi_s, obj, xi, &mut lo.scratch);
+            return match self.nature {
+                Nature::Adversarial => base + w,
+                Nature::Optimistic => base - w,
+            };
+        }
         match self.nature {
             Nature::Adversarial => {
                 let obj = Objective {
                     v,
                     order: (!order.is_empty()).then_some(order),
+                    cols: None,
                 };
                 base + g * self.set.worst_case(s, pi_s, obj, xi, &mut lo.scratch)
             }
@@ -157,6 +284,7 @@ impl<'a> RobustMdp<'a> {
                 let obj = Objective {
                     v: neg,
                     order: (!order.is_empty()).then_some(order),
+                    cols: None,
                 };
                 base - g * self.set.worst_case(s, pi_s, obj, xi, &mut lo.scratch)
             }
@@ -176,23 +304,35 @@ impl<'a> RobustMdp<'a> {
         lo: &mut Local,
     ) -> f64 {
         let na = self.n_actions();
-        let c = &self.mdp.cost()[s * na..(s + 1) * na];
-        let g = self.gamma();
-        match self.nature {
+        let per_entry = self.entry_objective(s, v, lo);
+        let z = std::mem::take(&mut lo.z);
+        // With an objective per entry, γ is inside it.
+        let (obj_v, g) = if per_entry {
+            (&z[..], 1.0)
+        } else {
+            (v, self.gamma())
+        };
+        let scale = if per_entry {
+            z.iter().fold(0.0f64, |m, x| m.max(x.abs()))
+        } else {
+            g * v.iter().fold(0.0f64, |m, x| m.max(x.abs()))
+        };
+        self.priced_costs(s, scale, lo);
+        let c = std::mem::take(&mut lo.c);
+        let entry = match (per_entry, &self.entry) {
+            (true, Some(e)) => Some((&z[..], &e.local[..])),
+            _ => None,
+        };
+        let objective = |v| objective(v, order, entry);
+        let value = match self.nature {
             Nature::Adversarial => {
-                let obj = Objective {
-                    v,
-                    order: (!order.is_empty()).then_some(order),
-                };
+                let obj = objective(obj_v);
                 self.set
-                    .robust_choice(s, c, g, obj, pi_s, xi, &mut lo.scratch)
+                    .robust_choice(s, &c, g, obj, pi_s, xi, &mut lo.scratch)
             }
             Nature::Optimistic => {
                 // min_π min_ξ: deterministic; each action with the whole budget on its row.
-                let obj = Objective {
-                    v: neg,
-                    order: (!order.is_empty()).then_some(order),
-                };
+                let obj = objective(neg);
                 let (mut best, mut arg) = (f64::INFINITY, 0);
                 for a in 0..na {
                     let q = c[a] - g * self.set.row_worst(s, a, obj, xi, &mut lo.scratch);
@@ -209,7 +349,10 @@ impl<'a> RobustMdp<'a> {
                 lo.unit = unit;
                 best
             }
-        }
+        };
+        lo.z = z;
+        lo.c = c;
+        value
     }
 
     /// `out = T_π v` (robust policy evaluation operator), with nature's response in `xi`.
@@ -350,9 +493,19 @@ impl<'a> RobustMdp<'a> {
         let p = self.set.pattern();
         let (ns, na) = (self.n_states(), self.n_actions());
         lin.rhs.resize(ns, 0.0);
-        let c = self.mdp.cost();
+        let c = &self.cost;
+        let ptr = p.row_ptr();
         for s in 0..ns {
-            lin.rhs[s] = (0..na).map(|a| pi[s * na + a] * c[s * na + a]).sum();
+            lin.rhs[s] = (0..na)
+                .map(|a| {
+                    let r = s * na + a;
+                    let mut cr = c[r];
+                    if let Some(e) = self.entry.as_ref().filter(|e| e.states[s]) {
+                        cr += (ptr[r]..ptr[r + 1]).map(|k| xi[k] * e.cost[k]).sum::<f64>();
+                    }
+                    pi[r] * cr
+                })
+                .sum();
         }
         if LinearWorkspace::needs_weights(&lin.settings, p) {
             PolicyMatrix::fill_weights(p, xi, pi, &mut lin.weights, &mut lin.weights_t);
@@ -414,6 +567,22 @@ impl<'a> RobustMdp<'a> {
             self.evaluate_fixed(pi, xi, v, lin)?;
             solves += 1;
         }
+    }
+}
+
+/// The objective over `v` (with the state order when there is one), or per entry.
+fn objective<'o>(
+    v: &'o [f64],
+    order: &'o [u32],
+    entry: Option<(&'o [f64], &'o [u32])>,
+) -> Objective<'o> {
+    match entry {
+        Some((z, local)) => Objective::per_entry(z, local),
+        None => Objective {
+            v,
+            order: (!order.is_empty()).then_some(order),
+            cols: None,
+        },
     }
 }
 

@@ -1,0 +1,148 @@
+//! Costs on transitions and partial action sets (SPEC §1): robust values against CRAAM's
+//! published numbers and hand-derived closed forms, for every robust DP method.
+
+#![allow(clippy::needless_range_loop)]
+
+use rrl::ambiguity::{build, Radius, Support};
+use rrl::io::craam;
+use rrl::model::{Mdp, MdpBuilder, Sense};
+use rrl::robust::{Nature, RobustMdp};
+use rrl::solve::robust_dp::{solve, DpMethod, DpResult, DpSettings};
+use rrl::solve::Status;
+
+const METHODS: [DpMethod; 4] = [
+    DpMethod::ValueIteration,
+    DpMethod::GaussSeidel,
+    DpMethod::ModifiedPolicyIteration,
+    DpMethod::PartialPolicyIteration,
+];
+
+fn run(mdp: &Mdp, set: &str, radius: f64, nature: Nature, m: DpMethod) -> DpResult {
+    let set = build(
+        set,
+        mdp.kernel(),
+        &Radius::Scalar(radius),
+        Support::Nominal,
+        0.0,
+    )
+    .unwrap();
+    let settings = DpSettings {
+        method: m,
+        nature,
+        tolerance: 1e-9,
+        ..DpSettings::default()
+    };
+    let r = solve(RobustMdp::new(mdp, set.as_ref(), nature), settings).unwrap();
+    assert_eq!(r.status, Status::Converged, "{}", r.message);
+    r
+}
+
+/// Two states, one action: from either state to 0 (reward 1) or 1 (reward 2), ½ each.
+fn coin_flip() -> Mdp {
+    let text = "idstatefrom,idaction,idstateto,probability,reward\n\
+                0,0,0,0.5,1\n0,0,1,0.5,2\n1,0,0,0.5,1\n1,0,1,0.5,2\n";
+    craam::parse(text, 0.9).unwrap()
+}
+
+#[test]
+fn coin_flip_reward_moves_with_the_mass() {
+    let mdp = coin_flip();
+    assert!(mdp.transition_cost().is_some());
+    // Nominal: 1.5 / (1 − 0.9) = 15. Nature moving t/2 of mass to the reward-1 transition
+    // (which also leads to the state of the same value) gets (1.5 − t/2)/(0.1), down to 1/0.1.
+    for (t, robust, optimistic) in [
+        (2.0, 10.0, 20.0),
+        (1.0, 10.0, 20.0),
+        (0.5, 12.5, 17.5),
+        (0.0, 15.0, 15.0),
+    ] {
+        for set in ["sa-rect-l1", "s-rect-l1"] {
+            for m in METHODS {
+                let r = run(&mdp, set, t, Nature::Adversarial, m);
+                for s in 0..2 {
+                    assert!(
+                        (r.values[s] - robust).abs() < 1e-7,
+                        "{set} {m:?} t={t} V({s}) = {} vs {robust}",
+                        r.values[s]
+                    );
+                }
+                let r = run(&mdp, set, t, Nature::Optimistic, m);
+                for s in 0..2 {
+                    assert!(
+                        (r.values[s] - optimistic).abs() < 1e-7,
+                        "{set} {m:?} t={t} optimistic V({s}) = {} vs {optimistic}",
+                        r.values[s]
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn craam_l1_oracle_as_a_one_step_model() {
+    // State 0 → 1..4 with p = (0.4, 0.3, 0.1, 0.2), rewards (1, 2, 5, 4) on the transitions;
+    // states 1..4 terminal (absorbing with reward 0): V(0) is the oracle's value.
+    let mut b = MdpBuilder::new(5, 1, Sense::Reward);
+    for (i, (p, r)) in [(0.4, 1.0), (0.3, 2.0), (0.1, 5.0), (0.2, 4.0)]
+        .into_iter()
+        .enumerate()
+    {
+        b.add_transition_with_cost(0, 0, i + 1, p, r);
+    }
+    let mdp = b.gamma(0.9).build().unwrap();
+    for (t, expect) in [(0.0, 2.3), (1.0, 1.1), (2.0, 1.0)] {
+        for m in METHODS {
+            let r = run(&mdp, "sa-rect-l1", t, Nature::Adversarial, m);
+            assert!(
+                (r.values[0] - expect).abs() < 1e-8,
+                "{m:?} t={t}: {} vs {expect}",
+                r.values[0]
+            );
+        }
+    }
+}
+
+/// CRAAM's lottery as a CRAAM file: state 0 has two actions, states 1-4 one each.
+const LOTTERY: &str = "idstatefrom,idaction,idstateto,probability,reward\n\
+    0,0,1,0.5,0\n0,0,2,0.5,0\n0,1,3,0.5,0\n0,1,4,0.5,0\n\
+    1,0,1,1,2\n2,0,2,1,3\n3,0,3,1,1\n4,0,4,1,4\n";
+
+#[test]
+fn lottery_with_partial_action_sets() {
+    let mdp = craam::parse(LOTTERY, 0.9).unwrap();
+    assert!(mdp.is_available(0, 1));
+    for s in 1..5 {
+        assert!(
+            mdp.is_available(s, 0) && !mdp.is_available(s, 1),
+            "state {s}"
+        );
+    }
+    for (t, expect) in [(2.0, 18.0), (1.0, 18.0), (0.5, 20.25), (0.0, 22.5)] {
+        for m in METHODS {
+            let r = run(&mdp, "sa-rect-l1", t, Nature::Adversarial, m);
+            assert!(
+                (r.values[0] - expect).abs() < 1e-7,
+                "{m:?} t={t}: {} vs {expect}",
+                r.values[0]
+            );
+            // Unavailable actions are never chosen.
+            for s in 1..5 {
+                assert_eq!(r.policy[s * 2 + 1], 0.0, "{m:?} state {s}");
+            }
+        }
+    }
+    // s-rect κ = 1: the agent mixes (0.75, 0.25) and gets 19.125 (CRAAM's test).
+    for m in METHODS {
+        let r = run(&mdp, "s-rect-l1", 1.0, Nature::Adversarial, m);
+        assert!(
+            (r.values[0] - 19.125).abs() < 1e-7,
+            "{m:?}: {}",
+            r.values[0]
+        );
+        assert!((r.policy[0] - 0.75).abs() < 1e-7 && (r.policy[1] - 0.25).abs() < 1e-7);
+        for s in 1..5 {
+            assert_eq!(r.policy[s * 2 + 1], 0.0, "{m:?} state {s}");
+        }
+    }
+}
