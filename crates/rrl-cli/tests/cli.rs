@@ -209,7 +209,8 @@ fn convert_between_formats() {
         .success();
     let text = std::fs::read_to_string(d.join("rs.csv")).unwrap();
     assert_eq!(text.lines().count(), 1 + 22);
-    assert!(text.contains("5,1,5,0.3,3000.0"), "{text}");
+    // Each line keeps its own transition's reward (CRAAM's file lists 10000 on 5,1,5).
+    assert!(text.contains("5,1,5,0.3,10000.0"), "{text}");
 }
 
 #[test]

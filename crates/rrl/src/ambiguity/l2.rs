@@ -114,8 +114,7 @@ impl L2Ball {
         &self,
         s: usize,
         a: usize,
-        v: &[f64],
-        cols: &[u32],
+        obj: Objective<'_>,
         t: f64,
         out: &mut [f64],
         sort: &mut Vec<f64>,
@@ -123,7 +122,7 @@ impl L2Ball {
         let p = self.nominal.pattern();
         let r = p.row(s, a);
         let x0 = &self.nominal.values()[r.clone()];
-        let cols = &cols[r.clone()];
+        let (v, cols) = (obj.v, &obj.cols(p)[r.clone()]);
         for (i, &c) in cols.iter().enumerate() {
             out[i] = x0[i] + t * v[c as usize];
         }
@@ -246,11 +245,11 @@ impl RectangularSet for L2Ball {
         let mut gend = vec![0.0; na];
         let vmax = v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
         for a in 0..na {
-            g0[a] = cost[a] + gamma * self.row_path(s, a, v, cols, 0.0, &mut out, &mut sort).0;
+            g0[a] = cost[a] + gamma * self.row_path(s, a, obj, 0.0, &mut out, &mut sort).0;
             let mut t = if vmax > 0.0 { 1e-3 / vmax } else { 0.0 };
-            let mut prev = self.row_path(s, a, v, cols, t, &mut out, &mut sort).0;
+            let mut prev = self.row_path(s, a, obj, t, &mut out, &mut sort).0;
             while t > 0.0 && t < 1e300 {
-                let cur = self.row_path(s, a, v, cols, 2.0 * t, &mut out, &mut sort).0;
+                let cur = self.row_path(s, a, obj, 2.0 * t, &mut out, &mut sort).0;
                 if (cur - prev).abs() <= 1e-15 * cur.abs().max(1e-300) {
                     break;
                 }
@@ -258,7 +257,7 @@ impl RectangularSet for L2Ball {
                 t *= 2.0;
             }
             t_end[a] = t;
-            gend[a] = cost[a] + gamma * self.row_path(s, a, v, cols, t, &mut out, &mut sort).0;
+            gend[a] = cost[a] + gamma * self.row_path(s, a, obj, t, &mut out, &mut sort).0;
         }
         // The path parameter where row a reaches level u (0 if it starts above it).
         let mut reach = |a: usize, u: f64| -> (f64, f64) {
@@ -272,13 +271,13 @@ impl RectangularSet for L2Ball {
                 if mid <= lo || mid >= hi {
                     break;
                 }
-                if self.row_path(s, a, v, cols, mid, &mut out, &mut sort).0 >= target {
+                if self.row_path(s, a, obj, mid, &mut out, &mut sort).0 >= target {
                     hi = mid;
                 } else {
                     lo = mid;
                 }
             }
-            (hi, self.row_path(s, a, v, cols, hi, &mut out, &mut sort).1)
+            (hi, self.row_path(s, a, obj, hi, &mut out, &mut sort).1)
         };
         let spend = |u: f64, reach: &mut dyn FnMut(usize, f64) -> (f64, f64)| -> f64 {
             (0..na).map(|a| reach(a, u).1).sum()
@@ -325,7 +324,7 @@ impl RectangularSet for L2Ball {
         for a in 0..na {
             let r = p.row(s, a);
             if ts[a] > 0.0 {
-                self.row_path(s, a, v, cols, ts[a], &mut out, &mut sort);
+                self.row_path(s, a, obj, ts[a], &mut out, &mut sort);
                 xi[r.clone()].copy_from_slice(&out[..r.len()]);
             } else {
                 xi[r.clone()].copy_from_slice(&x0[r.clone()]);

@@ -15,7 +15,8 @@ use clarabel::solver::{
 
 use crate::ambiguity::RectangularSet;
 use crate::eval::{EvalError, EvalSettings, Evaluator, OccupancyMode};
-use crate::model::{Kernel, Mdp};
+use crate::model::{Kernel, Mdp, TransitionCost};
+use crate::policy::ActionMask;
 use crate::robust::{
     robust_evaluate, BellmanWorkspace, LinearEval, Nature, RobustEvalSettings, RobustMdp,
 };
@@ -225,21 +226,38 @@ fn add_form(pr: &mut Program, form: &ConicForm, weight: f64, shape: Shape) -> Re
     Ok(())
 }
 
-fn policy_from(shape: Shape, lambda: &[f64]) -> Vec<f64> {
-    let na = shape.n_actions;
-    let mut pi = vec![0.0; shape.len()];
-    for s in 0..shape.n_states {
+/// `π = λ/λ(s)` on the offered actions (uniform over them where `λ(s) = 0`).
+fn policy_from(mdp: &Mdp, lambda: &[f64]) -> Vec<f64> {
+    let na = mdp.n_actions();
+    let mask = ActionMask::new(mdp.available().clone());
+    let mut pi = mask.uniform(Shape::new(mdp.n_states(), na));
+    for s in 0..mdp.n_states() {
+        let ok = |a: usize| mdp.is_available(s, a);
         let row = &lambda[s * na..(s + 1) * na];
-        let d: f64 = row.iter().map(|x| x.max(0.0)).sum();
-        for a in 0..na {
-            pi[s * na + a] = if d > 1e-300 {
-                row[a].max(0.0) / d
-            } else {
-                1.0 / na as f64
-            };
+        let d: f64 = (0..na).filter(|&a| ok(a)).map(|a| row[a].max(0.0)).sum();
+        if d > 1e-300 {
+            for a in 0..na {
+                pi[s * na + a] = if ok(a) { row[a].max(0.0) / d } else { 0.0 };
+            }
         }
     }
     pi
+}
+
+/// The conic form of `utility` at `kernel`: its own, plus `⟨c_ξ, λ⟩` for its costs on
+/// transitions (SPEC §1).
+fn form_at(utility: &dyn Utility, kernel: &Kernel) -> Option<ConicForm> {
+    let form = utility.conic_form()?;
+    let Some(tc) = utility.transition_cost() else {
+        return Some(form);
+    };
+    let p = kernel.pattern();
+    let mut c = vec![0.0; p.n_states() * p.n_actions()];
+    TransitionCost::expected(p, &tc.on_pattern(p), kernel.values(), &mut c);
+    Some(ConicForm::Sum(vec![
+        (1.0, form),
+        (1.0, ConicForm::Linear(c)),
+    ]))
 }
 
 /// `min_π f(λ_{π,ξ})` for the kernel `kernel` (on any pattern).
@@ -250,7 +268,7 @@ pub fn lower_bound(
     eval: &EvalSettings,
 ) -> Result<LowerBound, CertifyError> {
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
-    let Some(form) = utility.conic_form() else {
+    let Some(form) = form_at(utility, kernel) else {
         return frank_wolfe(mdp, kernel, utility, eval, 1e-9, 10_000);
     };
     let (ns, na) = (shape.n_states, shape.n_actions);
@@ -283,7 +301,11 @@ pub fn lower_bound(
         pr.zero(terms, mass * mdp.initial()[s]);
     }
     for k in 0..ns * na {
-        pr.le(vec![(k, -1.0)], 0.0);
+        if mdp.is_available(k / na, k % na) {
+            pr.le(vec![(k, -1.0)], 0.0);
+        } else {
+            pr.zero(vec![(k, 1.0)], 0.0);
+        }
     }
     add_form(&mut pr, &form, 1.0, shape).map_err(|status| CertifyError::Conic { status })?;
     let (x, primal_obj, dual_obj, status) = pr.solve()?;
@@ -296,7 +318,7 @@ pub fn lower_bound(
             })
         }
     };
-    let policy = policy_from(shape, &x[..ns * na]);
+    let policy = policy_from(mdp, &x[..ns * na]);
     let mut ev = Evaluator::new(shape, eval.clone());
     let e = ev.evaluate(g, mdp.initial(), kernel, &policy, utility)?;
     Ok(LowerBound {
@@ -320,7 +342,7 @@ pub fn frank_wolfe(
 ) -> Result<LowerBound, CertifyError> {
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let mut ev = Evaluator::new(shape, eval.clone());
-    let mut pi = vec![1.0 / shape.n_actions as f64; shape.len()];
+    let mut pi = ActionMask::new(mdp.available().clone()).uniform(shape);
     let mut lam = ev
         .evaluate(mdp.gamma(), mdp.initial(), kernel, &pi, utility)?
         .occupancy
@@ -333,7 +355,7 @@ pub fn frank_wolfe(
             mdp.gamma(),
             mdp.initial(),
             kernel,
-            &policy_from(shape, &lam),
+            &policy_from(mdp, &lam),
             utility,
         )?;
         f = e.objective;
@@ -360,7 +382,7 @@ pub fn frank_wolfe(
         for (l, v) in lam.iter_mut().zip(&lv) {
             *l += step * (v - *l);
         }
-        pi = policy_from(shape, &lam);
+        pi = policy_from(mdp, &lam);
     }
     let e = ev.evaluate(mdp.gamma(), mdp.initial(), kernel, &pi, utility)?;
     Ok(LowerBound {
@@ -449,11 +471,11 @@ pub fn certify(
     ];
     if let Some(c) = utility.linear_cost() {
         // Saddle kernel at the robust values of π: each state's robust choice against v^π.
-        let m = mdp
-            .with_cost(c.to_vec())
-            .expect("cost has the model's shape");
-        let rm = RobustMdp::new(&m, set, Nature::Adversarial);
-        let scale = c.iter().fold(1.0f64, |a, x| a.max(x.abs())) / (1.0 - m.gamma());
+        let m = mdp;
+        let tc = utility.transition_cost();
+        let rm = RobustMdp::with_costs(m, set, Nature::Adversarial, c.to_vec(), tc);
+        let top = |c: &[f64]| c.iter().fold(1.0f64, |a, x| a.max(x.abs()));
+        let scale = (top(c) + tc.map_or(0.0, |t| top(t.values()))) / (1.0 - m.gamma());
         let (v, xi, _) = rm.policy_values(
             pi,
             1e-13 * scale,

@@ -12,7 +12,7 @@ pub use linear::{LinearError, LinearSettings, LinearSolver, SolveReport};
 
 use crate::ambiguity::AmbiguitySet;
 use crate::kernel::KernelParameterization;
-use crate::model::{Kernel, Mdp, Pattern};
+use crate::model::{Kernel, Mdp, Pattern, TransitionCost};
 use crate::policy::{GradientInputs, PolicyParameterization};
 use crate::utility::{Shape, Utility, UtilityError};
 use linear::{LinearWorkspace, PolicyMatrix};
@@ -80,6 +80,13 @@ pub struct Evaluation {
     pub q: Vec<f64>,
     /// What the linear solves did (method, iterations, residuals).
     pub report: SolveReport,
+    /// `c_ξ(s,a) = Σ_{s'} ξ(s,a,s') c(s,a,s')` of the utility's costs on transitions (part of
+    /// `objective` and `pseudo_cost`); empty when it has none.
+    pub expected_cost: Vec<f64>,
+    /// The utility's costs on transitions over the evaluated pattern; empty when none.
+    pub entry_cost: Vec<f64>,
+    /// Which pattern and costs `entry_cost` belongs to.
+    entry_key: Option<(usize, usize, usize)>,
 }
 
 impl Evaluation {
@@ -99,6 +106,9 @@ impl Evaluation {
                 residual_occupancy: 0.0,
                 residual_value: 0.0,
             },
+            expected_cost: Vec::new(),
+            entry_cost: Vec::new(),
+            entry_key: None,
         }
     }
 
@@ -112,12 +122,14 @@ impl Evaluation {
         }
     }
 
-    /// Entrywise direct kernel gradient `γ λ(s,a) V^r(s')` over `kernel`'s pattern.
+    /// Entrywise direct kernel gradient `γ λ(s,a) V^r(s')` over `kernel`'s pattern, plus
+    /// `λ(s,a) c(s,a,s')` where the utility has costs on transitions (SPEC §1).
     pub fn direct_kernel_gradient(&self, p: &Pattern, out: &mut [f64]) {
         let (ns, ptr, cols) = (self.shape.n_states, p.row_ptr(), p.cols());
         let rows = self.shape.len();
         let pieces = linear::row_pieces(out, ptr, rows, 64);
         let (v, occ, g) = (&self.v, &self.occupancy, self.gamma);
+        let ec = &self.entry_cost[..];
         use rayon::prelude::*;
         pieces.into_par_iter().for_each(|(r0, r1, o)| {
             let base = ptr[r0];
@@ -131,6 +143,11 @@ impl Evaluation {
                 } else {
                     for k in lo..hi {
                         o[k - base] = w * v[cols[k] as usize];
+                    }
+                }
+                if !ec.is_empty() {
+                    for k in lo..hi {
+                        o[k - base] += occ[r] * ec[k];
                     }
                 }
             }
@@ -244,6 +261,31 @@ impl Evaluator {
         }
         e.objective = utility.value(shape, &e.occupancy)?;
         utility.pseudo_cost(shape, &e.occupancy, &mut e.pseudo_cost)?;
+        match utility.transition_cost() {
+            Some(tc) => {
+                // The costs over this pattern, kept while pattern and costs stay the same.
+                let key = (
+                    p as *const Pattern as usize,
+                    p.nnz(),
+                    tc.values().as_ptr() as usize,
+                );
+                if e.entry_key != Some(key) {
+                    e.entry_cost = tc.on_pattern(p);
+                    e.entry_key = Some(key);
+                }
+                e.expected_cost.resize(shape.len(), 0.0);
+                TransitionCost::expected(p, &e.entry_cost, vals, &mut e.expected_cost);
+                for i in 0..shape.len() {
+                    e.objective += e.expected_cost[i] * e.occupancy[i];
+                    e.pseudo_cost[i] += e.expected_cost[i];
+                }
+            }
+            None => {
+                e.expected_cost.clear();
+                e.entry_cost.clear();
+                e.entry_key = None;
+            }
+        }
         for s in 0..ns {
             self.rhs[s] = (0..na)
                 .map(|a| pi[s * na + a] * e.pseudo_cost[s * na + a])

@@ -84,17 +84,24 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
 }
 
 /// Writes a model as CRAAM CSV (every pattern entry, rewards in the reward sense; a cost model
-/// is written with reward = −cost). The expected reward of each row is repeated on its lines.
+/// is written with reward = −cost). Each line carries its own transition's reward where the
+/// model has costs on transitions (else the row's reward); actions a state does not offer are
+/// left out, so reading the file back gives the same model.
 pub fn write(mdp: &Mdp) -> String {
+    use std::fmt::Write;
     let mut out = String::from("idstatefrom,idaction,idstateto,probability,reward\n");
     let p = mdp.kernel().pattern();
     let na = mdp.n_actions();
+    let tc = mdp.transition_cost().map(|t| t.values());
     for s in 0..mdp.n_states() {
         for a in 0..na {
-            let r = -mdp.cost()[s * na + a];
+            if !mdp.is_available(s, a) {
+                continue;
+            }
             for k in p.row(s, a) {
+                let r = -tc.map_or(mdp.cost()[s * na + a], |c| c[k]);
                 let v = mdp.kernel().values()[k];
-                out.push_str(&format!("{s},{a},{},{v:?},{r:?}\n", p.cols()[k]));
+                let _ = writeln!(out, "{s},{a},{},{v:?},{r:?}", p.cols()[k]);
             }
         }
     }

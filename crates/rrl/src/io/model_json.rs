@@ -1,8 +1,18 @@
-//! The JSON model: `{"gamma", "initial", "transitions": P[s][a][s'], "cost" | "reward": [s][a]}`.
+//! The JSON model: `{"gamma", "initial", "transitions": P[s][a][s'], "cost" | "reward": [s][a]
+//! or [s][a][s'], "available": [s][a]}` (costs on transitions in the 3-index form; `available`
+//! marks the actions each state offers, an unavailable one with a row of zeros).
 
 use serde::{Deserialize, Serialize};
 
-use crate::model::{Mdp, Sense};
+use crate::model::{DenseCost, Mdp, Sense};
+
+/// Costs per pair or per transition.
+#[derive(Serialize, Deserialize)]
+#[serde(untagged)]
+enum JsonCost {
+    PerPair(Vec<Vec<f64>>),
+    PerTransition(Vec<Vec<Vec<f64>>>),
+}
 
 /// A model file that could not be used; names the field.
 #[derive(Debug, thiserror::Error)]
@@ -27,9 +37,11 @@ struct JsonModel {
     initial: Option<Vec<f64>>,
     transitions: Vec<Vec<Vec<f64>>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    cost: Option<Vec<Vec<f64>>>,
+    cost: Option<JsonCost>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    reward: Option<Vec<Vec<f64>>>,
+    reward: Option<JsonCost>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    available: Option<Vec<Vec<bool>>>,
 }
 
 /// Parses a JSON model; `gamma` and `initial` in the file are used unless given here.
@@ -81,39 +93,81 @@ pub fn parse(text: &str, gamma: Option<f64>) -> Result<Mdp, JsonModelError> {
             })
         }
     };
-    if values.len() != ns || values.iter().any(|r| r.len() != na) {
-        return Err(JsonModelError::Field {
-            field,
-            message: format!("must be {ns} rows of {na} numbers"),
-        });
-    }
-    let c: Vec<f64> = values.into_iter().flatten().collect();
+    let shape_error = || JsonModelError::Field {
+        field,
+        message: format!(
+            "must be [s][a] ({ns} rows of {na} numbers) or [s][a][s'] ({ns} × {na} rows of {ns})"
+        ),
+    };
+    let (c, per_transition): (Vec<f64>, bool) = match values {
+        JsonCost::PerPair(v) => {
+            if v.len() != ns || v.iter().any(|r| r.len() != na) {
+                return Err(shape_error());
+            }
+            (v.into_iter().flatten().collect(), false)
+        }
+        JsonCost::PerTransition(v) => {
+            if v.len() != ns
+                || v.iter()
+                    .any(|r| r.len() != na || r.iter().any(|x| x.len() != ns))
+            {
+                return Err(shape_error());
+            }
+            (v.into_iter().flatten().flatten().collect(), true)
+        }
+    };
+    let mask: Option<Vec<bool>> = match m.available {
+        None => None,
+        Some(av) => {
+            if av.len() != ns || av.iter().any(|r| r.len() != na) {
+                return Err(JsonModelError::Field {
+                    field: "available",
+                    message: format!("must be {ns} rows of {na} booleans"),
+                });
+            }
+            Some(av.into_iter().flatten().collect())
+        }
+    };
     let gamma = gamma.or(m.gamma).ok_or(JsonModelError::Field {
         field: "gamma",
         message: "missing (give it in the model or the problem file)".into(),
     })?;
     let initial = m.initial.unwrap_or_else(|| vec![1.0 / ns as f64; ns]);
-    Ok(Mdp::from_dense(ns, na, gamma, initial, &p, &c, sense)?)
+    let costs = if per_transition {
+        DenseCost::PerTransition(&c)
+    } else {
+        DenseCost::PerPair(&c)
+    };
+    Ok(Mdp::from_arrays(
+        ns,
+        na,
+        gamma,
+        initial,
+        &p,
+        costs,
+        mask.as_deref(),
+        sense,
+    )?)
 }
 
-/// Writes a model as JSON in its own sense.
+/// Writes a model as JSON in its own sense (costs on transitions as `[s][a][s']`).
 pub fn write(mdp: &Mdp) -> String {
     let (ns, na) = (mdp.n_states(), mdp.n_actions());
-    let dense = mdp.kernel().to_dense();
-    let transitions = (0..ns)
-        .map(|s| {
-            (0..na)
-                .map(|a| dense[(s * na + a) * ns..(s * na + a + 1) * ns].to_vec())
-                .collect()
-        })
+    let (dense, costs, mask) = mdp.to_dense_arrays();
+    let transitions = dense
+        .chunks(ns * na)
+        .map(|st| st.chunks(ns).map(<[f64]>::to_vec).collect())
         .collect();
-    let values: Vec<Vec<f64>> = (0..ns)
-        .map(|s| {
-            (0..na)
-                .map(|a| mdp.to_model_sense(mdp.cost()[s * na + a]))
-                .collect()
-        })
-        .collect();
+    let values = if mdp.transition_cost().is_some() {
+        JsonCost::PerTransition(
+            costs
+                .chunks(ns * na)
+                .map(|st| st.chunks(ns).map(<[f64]>::to_vec).collect())
+                .collect(),
+        )
+    } else {
+        JsonCost::PerPair(costs.chunks(na).map(<[f64]>::to_vec).collect())
+    };
     let (cost, reward) = match mdp.sense() {
         Sense::Cost => (Some(values), None),
         Sense::Reward => (None, Some(values)),
@@ -124,6 +178,7 @@ pub fn write(mdp: &Mdp) -> String {
         transitions,
         cost,
         reward,
+        available: mask.map(|m| m.chunks(na).map(<[bool]>::to_vec).collect()),
     };
     serde_json::to_string_pretty(&m).expect("models serialize")
 }

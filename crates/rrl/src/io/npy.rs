@@ -1,9 +1,10 @@
 //! NumPy `.npy` models: a folder with `P.npy` shaped `(S, A, S)` and `c.npy` (costs) or `r.npy`
-//! (rewards) shaped `(S, A)`. Little-endian `float64`, `float32`, `int64` or `int32`, C order.
+//! (rewards) shaped `(S, A)` or `(S, A, S)` (costs on transitions), and optionally
+//! `available.npy` shaped `(S, A)` (1 where a state offers the action, 0 where not). Little-endian `float64`, `float32`, `int64` or `int32`, C order.
 
 use std::path::Path;
 
-use crate::model::{Mdp, Sense};
+use crate::model::{DenseCost, Mdp, Sense};
 
 /// A `.npy` file that could not be used; names the file.
 #[derive(Debug, thiserror::Error)]
@@ -177,19 +178,51 @@ pub fn read_dir(dir: &Path, gamma: f64) -> Result<Mdp, NpyError> {
         });
     }
     let (ns, na) = (p.shape[0], p.shape[1]);
-    if c.shape != [ns, na] {
+    let costs = if c.shape == [ns, na] {
+        DenseCost::PerPair(&c.data)
+    } else if c.shape == [ns, na, ns] {
+        DenseCost::PerTransition(&c.data)
+    } else {
         return Err(NpyError::File {
             file: dir.join(name).display().to_string(),
-            message: format!("shape {:?}, expected ({ns}, {na})", c.shape),
+            message: format!(
+                "shape {:?}, expected ({ns}, {na}) or ({ns}, {na}, {ns})",
+                c.shape
+            ),
         });
-    }
-    Ok(Mdp::from_dense(
+    };
+    let mask = match load("available.npy")? {
+        None => None,
+        Some(m) => {
+            let file = dir.join("available.npy").display().to_string();
+            if m.shape != [ns, na] {
+                return Err(NpyError::File {
+                    file,
+                    message: format!("shape {:?}, expected ({ns}, {na})", m.shape),
+                });
+            }
+            if let Some(i) = m.data.iter().position(|&x| x != 0.0 && x != 1.0) {
+                return Err(NpyError::File {
+                    file,
+                    message: format!(
+                        "entry (s={}, a={}) is {}, not 0 or 1",
+                        i / na,
+                        i % na,
+                        m.data[i]
+                    ),
+                });
+            }
+            Some(m.data.iter().map(|&x| x == 1.0).collect::<Vec<bool>>())
+        }
+    };
+    Ok(Mdp::from_arrays(
         ns,
         na,
         gamma,
         vec![1.0 / ns as f64; ns],
         &p.data,
-        &c.data,
+        costs,
+        mask.as_deref(),
         sense,
     )?)
 }
@@ -197,16 +230,23 @@ pub fn read_dir(dir: &Path, gamma: f64) -> Result<Mdp, NpyError> {
 /// The files of [`read_dir`] for a model: `(name, bytes)`.
 pub fn write_dir(mdp: &Mdp) -> Vec<(&'static str, Vec<u8>)> {
     let (ns, na) = (mdp.n_states(), mdp.n_actions());
-    let c: Vec<f64> = mdp.cost().iter().map(|&x| mdp.to_model_sense(x)).collect();
+    let (p, c, mask) = mdp.to_dense_arrays();
     let name = match mdp.sense() {
         Sense::Cost => "c.npy",
         Sense::Reward => "r.npy",
     };
-    vec![
-        (
-            "P.npy",
-            write_array(&[ns, na, ns], &mdp.kernel().to_dense()),
-        ),
-        (name, write_array(&[ns, na], &c)),
-    ]
+    let c_shape: &[usize] = if mdp.transition_cost().is_some() {
+        &[ns, na, ns]
+    } else {
+        &[ns, na]
+    };
+    let mut files = vec![
+        ("P.npy", write_array(&[ns, na, ns], &p)),
+        (name, write_array(c_shape, &c)),
+    ];
+    if let Some(m) = mask {
+        let m: Vec<f64> = m.iter().map(|&b| f64::from(u8::from(b))).collect();
+        files.push(("available.npy", write_array(&[ns, na], &m)));
+    }
+    files
 }

@@ -10,10 +10,10 @@ use serde::Deserialize;
 use crate::ambiguity::{self, Radius, RectangularSet, Support};
 use crate::eval::{EvalSettings, Evaluator, OccupancyMode};
 use crate::model::{domains, generators, Mdp, Sense};
-use crate::policy::{Direct, LogLinear, PolicyParameterization, Softmax};
+use crate::policy::{ActionMask, Direct, LogLinear, PolicyParameterization, Softmax};
 use crate::utility::{
-    Constrained, ConstraintForm, Distance, EntropyRegularized, KlImitation, Linear, Shape,
-    StateActionEntropy, StateEntropy, Sum, Utility,
+    Constrained, ConstraintForm, Distance, EntropyRegularized, KlImitation, Linear, OnTransitions,
+    Shape, StateActionEntropy, StateEntropy, Sum, Utility,
 };
 
 /// A problem file that could not be used: the file, the field, and why.
@@ -262,6 +262,7 @@ pub fn load(path: &Path) -> Result<LoadedProblem, ProblemError> {
     let utility: Arc<dyn Utility> =
         Arc::from(build_utility(&util, &mdp, &eval, &err, "[utility]")?);
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
+    let mask = ActionMask::new(mdp.available().clone());
     let policy: Arc<dyn PolicyParameterization> = match pol.parameterization.as_str() {
         "direct" => {
             if !(pol.floor >= 0.0 && pol.floor * mdp.n_actions() as f64 <= 1.0) {
@@ -270,7 +271,7 @@ pub fn load(path: &Path) -> Result<LoadedProblem, ProblemError> {
                     format!("{} must lie in [0, 1/actions]", pol.floor),
                 ));
             }
-            Arc::new(Direct::new(shape, pol.floor))
+            Arc::new(Direct::new(shape, pol.floor).masked(mask))
         }
         "softmax" => {
             if !(pol.bound.is_finite() && pol.bound > 0.0) {
@@ -279,7 +280,7 @@ pub fn load(path: &Path) -> Result<LoadedProblem, ProblemError> {
                     format!("{} must be positive", pol.bound),
                 ));
             }
-            Arc::new(Softmax::new(shape, pol.bound))
+            Arc::new(Softmax::new(shape, pol.bound).masked(mask))
         }
         "log-linear" => {
             let f = pol.features.as_ref().ok_or_else(|| {
@@ -291,7 +292,7 @@ pub fn load(path: &Path) -> Result<LoadedProblem, ProblemError> {
             let dim = f.first().and_then(|r| r.first()).map_or(0, |x| x.len());
             let flat = flatten3(f, mdp.n_states(), mdp.n_actions(), dim)
                 .map_err(|m| err("[policy] features", m))?;
-            Arc::new(LogLinear::new(shape, dim, flat, pol.bound))
+            Arc::new(LogLinear::new(shape, dim, flat, pol.bound).masked(mask))
         }
         other => {
             return Err(err(
@@ -557,12 +558,26 @@ fn build_utility(
     let err = &err;
     let (ns, na) = (mdp.n_states(), mdp.n_actions());
     let sign = mdp.sense().sign();
+    // The model's own cost, where it sits on the transitions, joins the utility as a term
+    // that moves with the kernel (SPEC §1); the utility's per-pair part is then 0.
+    let on_transitions = match (&u.cost, mdp.transition_cost()) {
+        (None, Some(tc))
+            if matches!(
+                u.kind.as_str(),
+                "linear" | "entropy-regularized" | "constrained"
+            ) =>
+        {
+            Some(tc.clone())
+        }
+        _ => None,
+    };
     let cost = || -> Result<Vec<f64>, ProblemError> {
         match &u.cost {
             Some(c) => Ok(flatten2(c, ns, na, "[utility] cost", err)?
                 .into_iter()
                 .map(|x| sign * x)
                 .collect()),
+            None if on_transitions.is_some() => Ok(vec![0.0; ns * na]),
             None => Ok(mdp.cost().to_vec()),
         }
     };
@@ -598,7 +613,7 @@ fn build_utility(
         }
         Ok(m)
     };
-    Ok(match u.kind.as_str() {
+    let utility: Box<dyn Utility> = match u.kind.as_str() {
         "linear" => Box::new(Linear::new(cost()?)),
         "state-entropy" => Box::new(StateEntropy),
         "state-action-entropy" => Box::new(StateActionEntropy),
@@ -638,5 +653,9 @@ fn build_utility(
                 format!("{other:?} is not one of linear, state-entropy, state-action-entropy, kl-imitation, distance, constrained, entropy-regularized, sum"),
             ))
         }
+    };
+    Ok(match on_transitions {
+        Some(tc) => Box::new(OnTransitions::new(utility, tc)),
+        None => utility,
     })
 }

@@ -489,6 +489,35 @@ impl Mdp {
     pub fn transition_cost(&self) -> Option<&TransitionCost> {
         self.transition_cost.as_ref()
     }
+    /// Dense arrays for writers, in the model's sense: `P[s][a][s']` (rows of actions a state
+    /// does not offer are zero), the costs (`[s][a][s']` where they sit on the transitions,
+    /// else `[s][a]`), and the mask `[s][a]` when some state offers a subset.
+    pub fn to_dense_arrays(&self) -> (Vec<f64>, Vec<f64>, Option<Vec<bool>>) {
+        let (ns, na) = (self.n_states(), self.n_actions());
+        let mut p = self.kernel.to_dense();
+        let costs = match &self.transition_cost {
+            Some(tc) => {
+                let mut c = vec![0.0; ns * na * ns];
+                let pat = &self.kernel.pattern;
+                for r in 0..ns * na {
+                    for k in pat.row_ptr[r]..pat.row_ptr[r + 1] {
+                        c[r * ns + pat.cols[k] as usize] = self.to_model_sense(tc.values()[k]);
+                    }
+                }
+                c
+            }
+            None => self.cost.iter().map(|&x| self.to_model_sense(x)).collect(),
+        };
+        let mask = (!self.available.is_empty()).then(|| self.available.to_vec());
+        if let Some(m) = &mask {
+            for r in 0..ns * na {
+                if !m[r] {
+                    p[r * ns..(r + 1) * ns].fill(0.0);
+                }
+            }
+        }
+        (p, costs, mask)
+    }
     /// Whether state `s` offers action `a` (SPEC §1: a state may offer a subset).
     #[inline]
     pub fn is_available(&self, s: usize, a: usize) -> bool {

@@ -1,6 +1,46 @@
 //! Policy parameterizations (SPEC §2): `direct`, `softmax`, `log-linear`.
+//!
+//! Each takes an optional availability mask (SPEC §1: a state may offer a subset of the
+//! actions): unavailable actions get probability 0 in every policy of the class.
+
+use std::sync::Arc;
 
 use crate::utility::Shape;
+
+/// `available[s * n_actions + a]`; empty: every action everywhere.
+#[derive(Clone, Debug, Default)]
+pub struct ActionMask(Arc<Vec<bool>>);
+
+impl ActionMask {
+    pub fn new(available: Arc<Vec<bool>>) -> Self {
+        ActionMask(available)
+    }
+    #[inline]
+    pub fn allows(&self, i: usize) -> bool {
+        self.0.is_empty() || self.0[i]
+    }
+    pub fn is_full(&self) -> bool {
+        self.0.is_empty()
+    }
+    /// Offered actions of state `s`.
+    pub fn count(&self, s: usize, na: usize) -> usize {
+        (0..na).filter(|&a| self.allows(s * na + a)).count()
+    }
+    /// The uniform policy over the offered actions.
+    pub fn uniform(&self, shape: Shape) -> Vec<f64> {
+        let na = shape.n_actions;
+        let mut pi = vec![0.0; shape.len()];
+        for s in 0..shape.n_states {
+            let n = self.count(s, na).max(1) as f64;
+            for a in 0..na {
+                if self.allows(s * na + a) {
+                    pi[s * na + a] = 1.0 / n;
+                }
+            }
+        }
+        pi
+    }
+}
 
 /// A differentiable policy `π_θ(a|s)` over a parameter set `Θ` with a Euclidean projection.
 pub trait PolicyParameterization: Send + Sync {
@@ -34,6 +74,7 @@ pub struct GradientInputs<'a> {
 pub struct Direct {
     shape: Shape,
     floor: f64,
+    mask: ActionMask,
 }
 
 impl Direct {
@@ -43,7 +84,16 @@ impl Direct {
             "the policy floor {floor} times {} actions exceeds 1",
             shape.n_actions
         );
-        Direct { shape, floor }
+        Direct {
+            shape,
+            floor,
+            mask: ActionMask::default(),
+        }
+    }
+    /// The same class on the offered actions only (the floor applies to those).
+    pub fn masked(mut self, mask: ActionMask) -> Self {
+        self.mask = mask;
+        self
     }
 }
 
@@ -59,20 +109,54 @@ impl PolicyParameterization for Direct {
     }
     fn policy(&self, theta: &[f64], pi: &mut [f64]) {
         pi.copy_from_slice(theta);
+        if !self.mask.is_full() {
+            for (i, p) in pi.iter_mut().enumerate() {
+                if !self.mask.allows(i) {
+                    *p = 0.0;
+                }
+            }
+        }
     }
     fn project(&self, theta: &mut [f64]) {
-        let mut scratch = Vec::with_capacity(self.shape.n_actions);
-        for row in theta.chunks_mut(self.shape.n_actions) {
-            crate::ambiguity::simplex::project_floor(row, self.floor, 1.0, &mut scratch);
+        let na = self.shape.n_actions;
+        let mut scratch = Vec::with_capacity(na);
+        if self.mask.is_full() {
+            for row in theta.chunks_mut(na) {
+                crate::ambiguity::simplex::project_floor(row, self.floor, 1.0, &mut scratch);
+            }
+            return;
+        }
+        let mut sub = Vec::with_capacity(na);
+        for (s, row) in theta.chunks_mut(na).enumerate() {
+            sub.clear();
+            sub.extend(
+                (0..na)
+                    .filter(|&a| self.mask.allows(s * na + a))
+                    .map(|a| row[a]),
+            );
+            let floor = self.floor.min(1.0 / sub.len().max(1) as f64);
+            crate::ambiguity::simplex::project_floor(&mut sub, floor, 1.0, &mut scratch);
+            let mut it = sub.iter();
+            for (a, x) in row.iter_mut().enumerate() {
+                *x = if self.mask.allows(s * na + a) {
+                    *it.next().expect("one value per offered action")
+                } else {
+                    0.0
+                };
+            }
         }
     }
     fn uniform(&self) -> Vec<f64> {
-        vec![1.0 / self.shape.n_actions as f64; self.shape.len()]
+        self.mask.uniform(self.shape)
     }
     fn gradient(&self, _theta: &[f64], _pi: &[f64], g: GradientInputs<'_>, out: &mut [f64]) {
         let na = self.shape.n_actions;
         for (i, o) in out.iter_mut().enumerate() {
-            *o = g.state_occupancy[i / na] * g.q[i];
+            *o = if self.mask.allows(i) {
+                g.state_occupancy[i / na] * g.q[i]
+            } else {
+                0.0
+            };
         }
     }
     fn add_score(&self, theta: &[f64], _pi: &[f64], s: usize, a: usize, w: f64, out: &mut [f64]) {
@@ -86,21 +170,36 @@ impl PolicyParameterization for Direct {
 pub struct Softmax {
     shape: Shape,
     bound: f64,
+    mask: ActionMask,
 }
 
 impl Softmax {
     pub fn new(shape: Shape, bound: f64) -> Self {
         assert!(bound > 0.0, "the softmax bound must be positive");
-        Softmax { shape, bound }
+        Softmax {
+            shape,
+            bound,
+            mask: ActionMask::default(),
+        }
+    }
+    /// The same class on the offered actions only (a masked softmax).
+    pub fn masked(mut self, mask: ActionMask) -> Self {
+        self.mask = mask;
+        self
     }
 }
 
-fn softmax_rows(logits: &[f64], pi: &mut [f64], na: usize) {
-    for (l, p) in logits.chunks(na).zip(pi.chunks_mut(na)) {
-        let m = l.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+/// Row-wise softmax over the offered actions (the others get 0).
+fn softmax_rows(logits: &[f64], pi: &mut [f64], na: usize, mask: &ActionMask) {
+    for (s, (l, p)) in logits.chunks(na).zip(pi.chunks_mut(na)).enumerate() {
+        let ok = |a: usize| mask.allows(s * na + a);
+        let m = (0..na)
+            .filter(|&a| ok(a))
+            .map(|a| l[a])
+            .fold(f64::NEG_INFINITY, f64::max);
         let mut z = 0.0;
-        for (pi, li) in p.iter_mut().zip(l) {
-            *pi = (li - m).exp();
+        for (a, (pi, li)) in p.iter_mut().zip(l).enumerate() {
+            *pi = if ok(a) { (li - m).exp() } else { 0.0 };
             z += *pi;
         }
         p.iter_mut().for_each(|x| *x /= z);
@@ -118,7 +217,7 @@ impl PolicyParameterization for Softmax {
         self.shape.len()
     }
     fn policy(&self, theta: &[f64], pi: &mut [f64]) {
-        softmax_rows(theta, pi, self.shape.n_actions);
+        softmax_rows(theta, pi, self.shape.n_actions, &self.mask);
     }
     fn project(&self, theta: &mut [f64]) {
         theta
@@ -151,6 +250,7 @@ pub struct LogLinear {
     /// `features[(s * n_actions + a) * dim + j]`.
     features: Vec<f64>,
     bound: f64,
+    mask: ActionMask,
 }
 
 impl LogLinear {
@@ -166,7 +266,13 @@ impl LogLinear {
             dim,
             features,
             bound,
+            mask: ActionMask::default(),
         }
+    }
+    /// The same class on the offered actions only (a masked softmax).
+    pub fn masked(mut self, mask: ActionMask) -> Self {
+        self.mask = mask;
+        self
     }
     fn phi(&self, i: usize) -> &[f64] {
         &self.features[i * self.dim..(i + 1) * self.dim]
@@ -187,7 +293,7 @@ impl PolicyParameterization for LogLinear {
         let logits: Vec<f64> = (0..self.shape.len())
             .map(|i| self.phi(i).iter().zip(theta).map(|(f, t)| f * t).sum())
             .collect();
-        softmax_rows(&logits, pi, self.shape.n_actions);
+        softmax_rows(&logits, pi, self.shape.n_actions, &self.mask);
     }
     fn project(&self, theta: &mut [f64]) {
         theta

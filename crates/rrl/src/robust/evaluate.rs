@@ -11,7 +11,7 @@ use rand::{Rng, SeedableRng};
 use super::{BellmanWorkspace, LinearEval, Nature, RobustMdp};
 use crate::ambiguity::RectangularSet;
 use crate::eval::{EvalError, EvalSettings, Evaluator};
-use crate::model::{Kernel, Mdp};
+use crate::model::{Kernel, Mdp, TransitionCost};
 use crate::utility::{Shape, Utility};
 
 /// Settings of [`robust_evaluate`].
@@ -80,7 +80,7 @@ pub fn robust_evaluate(
         let dir: Vec<f64> = (0..shape.len())
             .map(|_| (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64 - 0.5)
             .collect();
-        starts.push(linear_oracle(mdp, set, pi, dir, &mut ws, &mut lin)?);
+        starts.push(linear_oracle(mdp, set, pi, dir, None, &mut ws, &mut lin)?);
     }
     let mut best: Option<RobustEvaluation> = None;
     let mut iterations = 0;
@@ -93,8 +93,13 @@ pub fn robust_evaluate(
         let mut stopped = false;
         for _ in 0..settings.max_iterations {
             iterations += 1;
-            let r = e.pseudo_cost.clone();
-            let next = linear_oracle(mdp, set, pi, r, &mut ws, &mut lin)?;
+            // Linearize f; a cost on transitions is linear in (λ, ξ) jointly and stays as is.
+            let mut r = e.pseudo_cost.clone();
+            for (ri, c) in r.iter_mut().zip(&e.expected_cost) {
+                *ri -= c;
+            }
+            let tc = utility.transition_cost();
+            let next = linear_oracle(mdp, set, pi, r, tc, &mut ws, &mut lin)?;
             let cand = Kernel::new(nominal.pattern().clone(), next);
             let en = ev.evaluate(mdp.gamma(), mdp.initial(), &cand, pi, utility)?;
             let fn_ = en.objective;
@@ -131,18 +136,20 @@ pub fn robust_evaluate(
     Ok(best)
 }
 
-/// `argmax_ξ ⟨r, λ_{π,ξ}⟩` over the set: robust policy evaluation of `π` with cost `r`.
+/// `argmax_ξ ⟨r + c_ξ, λ_{π,ξ}⟩` over the set: robust policy evaluation of `π` with cost `r`
+/// per pair plus the costs `tc` on transitions.
 fn linear_oracle(
     mdp: &Mdp,
     set: &dyn RectangularSet,
     pi: &[f64],
     r: Vec<f64>,
+    tc: Option<&TransitionCost>,
     ws: &mut BellmanWorkspace,
     lin: &mut LinearEval,
 ) -> Result<Vec<f64>, EvalError> {
-    let m = mdp.with_cost(r).expect("pseudo-cost has the model's shape");
-    let rm = RobustMdp::new(&m, set, Nature::Adversarial);
-    let scale = m.cost().iter().fold(0.0f64, |a, c| a.max(c.abs())) / (1.0 - m.gamma());
+    let top = |c: &[f64]| c.iter().fold(0.0f64, |a, c| a.max(c.abs()));
+    let scale = (top(&r) + tc.map_or(0.0, |t| top(t.values()))) / (1.0 - mdp.gamma());
+    let rm = RobustMdp::with_costs(mdp, set, Nature::Adversarial, r, tc);
     Ok(rm
         .policy_values(pi, 1e-13 * scale.max(1e-300), 1000, ws, lin)?
         .1)

@@ -115,6 +115,8 @@ pub struct Sampler<'a> {
     policy: AliasTables,
     kernel: AliasTables,
     n_actions: usize,
+    /// Costs on transitions over the pattern (each sampled step pays its own), if any.
+    entry_cost: Option<&'a [f64]>,
 }
 
 impl<'a> Sampler<'a> {
@@ -130,7 +132,20 @@ impl<'a> Sampler<'a> {
                 (0..ns * na).map(|r| pattern.row_ptr()[r]..pattern.row_ptr()[r + 1]),
             ),
             n_actions: na,
+            entry_cost: None,
         }
+    }
+
+    /// Makes every sampled step pay the cost `costs[k]` of the transition `k` it takes, besides
+    /// `r̂(s, a)` (SPEC §1, §6): costs over the sampler's pattern, internal sense.
+    pub fn with_transition_cost(mut self, costs: &'a [f64]) -> Self {
+        assert_eq!(
+            costs.len(),
+            self.pattern.nnz(),
+            "costs must match the pattern"
+        );
+        self.entry_cost = Some(costs);
+        self
     }
 
     /// Writes `len` steps `s_0, a_0, s_0→s_1, ...` into `out` (the last step's transition is
@@ -299,14 +314,26 @@ pub fn pseudo_cost_estimate(
     utility.pseudo_cost(shape, &floored, out)
 }
 
-/// Discounted reward-to-go `G_j = Σ_{h ≥ j} w_h r̂(s_h, a_h)` along a trajectory, in `out`.
-fn returns_to_go(steps: &[Step], r: &[f64], na: usize, s: &EstimatorSettings, out: &mut Vec<f64>) {
+/// Discounted reward-to-go `G_j = Σ_{h ≥ j} w_h (r̂(s_h, a_h) + c(s_h, a_h, s_{h+1}))` along a
+/// trajectory, in `out` (`c` the costs on transitions, where there are any).
+fn returns_to_go(
+    steps: &[Step],
+    r: &[f64],
+    entry_cost: Option<&[f64]>,
+    na: usize,
+    s: &EstimatorSettings,
+    out: &mut Vec<f64>,
+) {
     out.clear();
+    let step_cost = |st: &Step| {
+        r[st.state as usize * na + st.action as usize]
+            + entry_cost.map_or(0.0, |c| c[st.entry as usize])
+    };
     out.extend(
         steps
             .iter()
             .zip(weights(s, steps.len()))
-            .map(|(st, w)| w * r[st.state as usize * na + st.action as usize]),
+            .map(|(st, w)| w * step_cost(st)),
     );
     for j in (0..out.len().saturating_sub(1)).rev() {
         out[j] += out[j + 1];
@@ -331,7 +358,7 @@ where
     F: Fn(&[Step], &[f64], &mut [f64]) + Sync,
 {
     batch(sampler, seed, call, b, s, dim, |steps, ret, acc| {
-        returns_to_go(steps, r_hat, na, s, ret);
+        returns_to_go(steps, r_hat, sampler.entry_cost, na, s, ret);
         add(steps, ret, acc);
     })
 }
@@ -368,7 +395,8 @@ pub fn policy_gradient_estimate(
 }
 
 /// `ĝ_ξ = (1/m) Σ_i Σ_j ∇log p(s_{j+1}|s_j,a_j) Σ_{h≥j+1} w_h r̂(s_h,a_h)`, scaled to the
-/// convention.
+/// convention. With costs on transitions the transition `j` also pays its own cost, so its
+/// score weighs `w_j c(s_j,a_j,s_{j+1})` too.
 #[allow(clippy::too_many_arguments)]
 pub fn kernel_gradient_estimate(
     sampler: &Sampler<'_>,
@@ -390,9 +418,18 @@ pub fn kernel_gradient_estimate(
         kernel.n_params(),
         r_hat,
         na,
-        |steps, ret, acc| {
-            for j in 0..steps.len().saturating_sub(1) {
-                kernel.add_score(xi, steps[j].entry as usize, ret[j + 1], acc);
+        |steps, ret, acc| match sampler.entry_cost {
+            None => {
+                for j in 0..steps.len().saturating_sub(1) {
+                    kernel.add_score(xi, steps[j].entry as usize, ret[j + 1], acc);
+                }
+            }
+            Some(c) => {
+                for (j, w) in weights(s, steps.len()).enumerate() {
+                    let k = steps[j].entry as usize;
+                    let later = ret.get(j + 1).copied().unwrap_or(0.0);
+                    kernel.add_score(xi, k, later + w * c[k], acc);
+                }
             }
         },
     )

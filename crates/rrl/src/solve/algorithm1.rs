@@ -220,6 +220,8 @@ pub struct Algorithm1<'a> {
     last: Option<IterRecord>,
     g_theta: Vec<f64>,
     g_xi: Vec<f64>,
+    /// The utility's costs on transitions over the kernel's pattern (sampled steps pay them).
+    entry_cost: Option<Vec<f64>>,
 }
 
 impl<'a> Algorithm1<'a> {
@@ -275,6 +277,10 @@ impl<'a> Algorithm1<'a> {
             g_theta: vec![0.0; np],
             g_xi: vec![0.0; nk],
             s: settings,
+            entry_cost: problem
+                .utility
+                .transition_cost()
+                .map(|tc| tc.on_pattern(problem.kernel.pattern())),
         })
     }
 
@@ -336,7 +342,10 @@ impl<'a> Algorithm1<'a> {
         let shape = p.shape();
         let pi = p.policy_of(&self.theta);
         let kernel = p.kernel.kernel(&self.xi);
-        let sampler = Sampler::new(kernel.pattern(), kernel.values(), &pi, &p.initial);
+        let mut sampler = Sampler::new(kernel.pattern(), kernel.values(), &pi, &p.initial);
+        if let Some(c) = &self.entry_cost {
+            sampler = sampler.with_transition_cost(c);
+        }
         let seed = self.s.seed;
         let call = self.call;
         self.call += 2;

@@ -106,12 +106,11 @@ pub fn solve(
         }
         let mut s: DpSettings = settings_of(lp, &name)?;
         s.method = method;
-        let mdp = linear_mdp(lp);
-        let rm = RobustMdp::new(&mdp, lp.set.as_ref(), s.nature);
+        let rm = linear_rmdp(lp, s.nature);
         let settings_json = serde_json::to_value(&s).expect("settings serialize");
         let r = run(RobustDp::new(rm, s.clone())?, observers, limits)?;
         // The worst case of the returned policy, by robust policy evaluation.
-        let (v, xi, _) = policy_worst_case(lp, &mdp, s.nature, &r.policy, s.tolerance)?;
+        let (v, xi, _) = policy_worst_case(lp, s.nature, &r.policy, s.tolerance)?;
         let kernel = Kernel::new(lp.set.pattern().clone(), xi);
         let occ = occupancy(lp, &kernel, &r.policy)?;
         let rho = lp.mdp.initial();
@@ -170,8 +169,7 @@ pub fn solve(
             )?;
             let (objective, sense) = report(lp, r.objective);
             let values = if lp.is_linear() {
-                let (v, _, _) =
-                    policy_worst_case(lp, &linear_mdp(lp), Nature::Adversarial, &r.policy, 1e-9)?;
+                let (v, _, _) = policy_worst_case(lp, Nature::Adversarial, &r.policy, 1e-9)?;
                 Some(v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect())
             } else {
                 None
@@ -220,8 +218,7 @@ pub fn solve(
             let occ = occupancy(lp, &r.kernel, &r.policy)?;
             let (w, sense) = report(lp, r.worst_case);
             let values = if lp.is_linear() {
-                let mdp = linear_mdp(lp);
-                let (v, _, _) = policy_worst_case(lp, &mdp, Nature::Adversarial, &r.policy, 1e-9)?;
+                let (v, _, _) = policy_worst_case(lp, Nature::Adversarial, &r.policy, 1e-9)?;
                 Some(v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect())
             } else {
                 None
@@ -263,26 +260,24 @@ pub fn solve(
     }
 }
 
-/// The model with the linear utility's cost (which a problem file may set apart from the
-/// model's own); only for a linear utility.
-fn linear_mdp(lp: &LoadedProblem) -> crate::model::Mdp {
+/// The robust MDP of the linear utility's cost (which a problem file may set apart from the
+/// model's own), with its costs on transitions; only for a linear utility.
+fn linear_rmdp(lp: &LoadedProblem, nature: Nature) -> RobustMdp<'_> {
     let cost = lp.utility.linear_cost().expect("a linear utility").to_vec();
-    lp.mdp
-        .with_cost(cost)
-        .expect("the utility's cost has the model's shape")
+    let tc = lp.utility.transition_cost();
+    RobustMdp::with_costs(&lp.mdp, lp.set.as_ref(), nature, cost, tc)
 }
 
 /// Robust values and nature's worst kernel for a fixed policy (linear utility), to the given
 /// accuracy of the values.
 fn policy_worst_case(
     lp: &LoadedProblem,
-    mdp: &crate::model::Mdp,
     nature: Nature,
     pi: &[f64],
     tolerance: f64,
 ) -> Result<(Vec<f64>, Vec<f64>, f64), DispatchError> {
-    let rm = RobustMdp::new(mdp, lp.set.as_ref(), nature);
-    let g = mdp.gamma();
+    let rm = linear_rmdp(lp, nature);
+    let g = lp.mdp.gamma();
     let residual = tolerance * (1.0 - g) / g.max(1e-300) * 1e-3;
     Ok(rm.policy_values(
         pi,
@@ -312,8 +307,7 @@ pub fn evaluate(lp: &LoadedProblem, pi: &[f64]) -> Result<Solution, DispatchErro
     let clock = std::time::Instant::now();
     let na = lp.mdp.n_actions();
     if lp.is_linear() {
-        let mdp = linear_mdp(lp);
-        let (v, xi, residual) = policy_worst_case(lp, &mdp, Nature::Adversarial, pi, 1e-9)?;
+        let (v, xi, residual) = policy_worst_case(lp, Nature::Adversarial, pi, 1e-9)?;
         let kernel = Kernel::new(lp.set.pattern().clone(), xi);
         let occ = occupancy(lp, &kernel, pi)?;
         let worst: f64 = lp.mdp.initial().iter().zip(&v).map(|(a, b)| a * b).sum();

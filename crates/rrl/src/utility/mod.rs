@@ -11,6 +11,7 @@ mod entropy_regularized;
 mod kl;
 mod linear;
 mod sum;
+mod transition;
 
 pub use constrained::{Constrained, ConstraintForm};
 pub use distance::Distance;
@@ -19,6 +20,9 @@ pub use entropy_regularized::EntropyRegularized;
 pub use kl::KlImitation;
 pub use linear::Linear;
 pub use sum::Sum;
+pub use transition::OnTransitions;
+
+use crate::model::TransitionCost;
 
 /// A utility written for a conic solver: LP, exponential cones, second-order cone / quadratic.
 #[derive(Clone, Debug, PartialEq)]
@@ -116,6 +120,13 @@ pub trait Utility: Send + Sync {
     fn is_convex(&self) -> bool;
     /// The cost vector when `f` is linear, `f(λ) = ⟨c, λ⟩` (enables exact robust DP).
     fn linear_cost(&self) -> Option<&[f64]> {
+        None
+    }
+    /// Costs on the model's transitions that this utility adds as `⟨c_ξ, λ⟩`, where
+    /// `c_ξ(s,a) = Σ_{s'} ξ(s,a,s') c(s,a,s')` moves with the kernel (SPEC §1); `None` for a
+    /// utility of `λ` alone. [`Self::value`], [`Self::pseudo_cost`], [`Self::linear_cost`] and
+    /// [`Self::conic_form`] leave this term out: evaluators that know the kernel add it.
+    fn transition_cost(&self) -> Option<&TransitionCost> {
         None
     }
     /// The utility as a conic program (for the lower bounds of SPEC §9); `None` for a utility

@@ -1,8 +1,11 @@
 use super::{ConicForm, Shape, Utility, UtilityError};
+use crate::model::TransitionCost;
 
 /// `f(λ) = Σ_j w_j f_j(λ)` with `w_j ≥ 0`.
 pub struct Sum {
     terms: Vec<(f64, Box<dyn Utility>)>,
+    /// `Σ_j w_j c_j` over the terms' costs on transitions.
+    transition: Option<TransitionCost>,
 }
 
 impl Sum {
@@ -15,7 +18,19 @@ impl Sum {
                 });
             }
         }
-        Ok(Sum { terms })
+        let mut transition: Option<TransitionCost> = None;
+        for (w, u) in &terms {
+            if let Some(c) = u.transition_cost() {
+                transition = Some(match transition {
+                    None => c.scaled(*w),
+                    Some(t) => t.add_scaled(*w, c).ok_or_else(|| UtilityError::Invalid {
+                        utility: "sum",
+                        message: "terms carry costs on different transition patterns".into(),
+                    })?,
+                });
+            }
+        }
+        Ok(Sum { terms, transition })
     }
 }
 
@@ -48,6 +63,9 @@ impl Utility for Sum {
     }
     fn is_convex(&self) -> bool {
         self.terms.iter().all(|(_, u)| u.is_convex())
+    }
+    fn transition_cost(&self) -> Option<&TransitionCost> {
+        self.transition.as_ref()
     }
     fn conic_form(&self) -> Option<ConicForm> {
         let mut terms = Vec::new();
