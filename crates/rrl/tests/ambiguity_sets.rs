@@ -541,3 +541,121 @@ fn membership_has_a_tolerance() {
         );
     }
 }
+
+/// A sparse model with a random cost on every listed transition; returns the model and the
+/// costs by `(s, a, s')` (for the independent check).
+fn transition_cost_mdp(
+    seed: u64,
+    ns: usize,
+    na: usize,
+) -> (Mdp, std::collections::HashMap<(usize, usize, usize), f64>) {
+    let mut r = rng(seed);
+    let mut b = MdpBuilder::new(ns, na, Sense::Cost);
+    let mut costs = std::collections::HashMap::new();
+    for s in 0..ns {
+        for a in 0..na {
+            let k = 2 + (r.next_u64() as usize) % (ns - 1);
+            let mut next: Vec<usize> = (0..ns).collect();
+            for i in 0..ns {
+                let j = i + (r.next_u64() as usize) % (ns - i);
+                next.swap(i, j);
+            }
+            let p = distribution(&mut r, k);
+            for (i, &t) in next[..k].iter().enumerate() {
+                let c = 2.0 * unif(&mut r) - 0.5;
+                b.add_transition_with_cost(s, a, t, p[i], c);
+                costs.insert((s, a, t), c);
+            }
+        }
+    }
+    (b.gamma(0.9).build().unwrap(), costs)
+}
+
+#[test]
+fn robust_values_with_transition_costs_solve_the_bellman_equation_by_clarabel() {
+    use rrl::robust::{Nature, RobustMdp};
+    use rrl::solve::robust_dp::{solve, DpMethod, DpSettings};
+    let (mdp, costs) = transition_cost_mdp(77, 5, 2);
+    let (ns, na) = (mdp.n_states(), mdp.n_actions());
+    let mut checked = 0;
+    for name in ["sa-rect-l1", "s-rect-l1", "sa-rect-linf", "sa-rect-kl"] {
+        for support in [Support::Nominal, Support::Full] {
+            let by_state = name.starts_with("s-");
+            let blocks = if by_state { ns } else { ns * na };
+            let t = if name.ends_with("kl") { 0.2 } else { 0.3 };
+            let radius = vec![t; blocks];
+            let set = build(name, mdp.kernel(), &Radius::Scalar(t), support, 0.0).unwrap();
+            let c = Case {
+                set,
+                name,
+                radius,
+                floor: 0.0,
+            };
+            let mut values = Vec::new();
+            for method in [
+                DpMethod::ValueIteration,
+                DpMethod::ModifiedPolicyIteration,
+                DpMethod::PartialPolicyIteration,
+            ] {
+                let settings = DpSettings {
+                    method,
+                    tolerance: 1e-10,
+                    ..DpSettings::default()
+                };
+                let r = solve(
+                    RobustMdp::new(&mdp, c.set.as_ref(), Nature::Adversarial),
+                    settings,
+                )
+                .unwrap();
+                values.push(r.values);
+            }
+            for v in &values[1..] {
+                assert!(
+                    rel_err(v, &values[0]) < 1e-9,
+                    "{name} {support:?}: methods differ"
+                );
+            }
+            let v = &values[0];
+            // T v by clarabel: per state, max over nature of min over actions (minimax) of
+            // Σ_{s'} ξ(s,a,s') (c(s,a,s') + γ v(s')), an unlisted next state costing 0.
+            let p = c.set.pattern().clone();
+            for s in 0..ns {
+                let base = p.state_rows(s).start;
+                let z = |k: usize, a: usize| {
+                    let t = p.cols()[k] as usize;
+                    costs.get(&(s, a, t)).copied().unwrap_or(0.0) + 0.9 * v[t]
+                };
+                let tv = if by_state {
+                    let mut cp = Conic::new(p.state_rows(s).len());
+                    let level = cp.var();
+                    cp.q[level] = -1.0;
+                    for a in 0..na {
+                        let mut terms: Terms = vec![(level, 1.0)];
+                        terms.extend(p.row(s, a).map(|k| (k - base, -z(k, a))));
+                        cp.le(terms, 0.0);
+                    }
+                    add_set(&mut cp, &c, s);
+                    -cp.solve().1
+                } else {
+                    (0..na)
+                        .map(|a| {
+                            let mut cp = Conic::new(p.state_rows(s).len());
+                            for k in p.row(s, a) {
+                                cp.q[k - base] = -z(k, a);
+                            }
+                            add_set(&mut cp, &c, s);
+                            -cp.solve().1
+                        })
+                        .fold(f64::INFINITY, f64::min)
+                };
+                assert!(
+                    (tv - v[s]).abs() < 2e-6,
+                    "{name} {support:?} s={s}: rrl V = {} but clarabel T V = {tv}",
+                    v[s]
+                );
+                checked += 1;
+            }
+        }
+    }
+    assert_eq!(checked, 4 * 2 * 5);
+}

@@ -1,5 +1,5 @@
 //! Theorem-1 gradients against central finite differences, for every utility × policy
-//! parameterization × kernel parameterization (SPEC §5).
+//! parameterization × kernel parameterization (SPEC §5), costs on transitions included.
 
 mod common;
 
@@ -8,7 +8,7 @@ use std::sync::Arc;
 use common::*;
 use rrl::eval::{EvalSettings, Evaluator, OccupancyMode, Problem};
 use rrl::kernel::{DirectKernel, KernelParameterization, Mixture};
-use rrl::model::Kernel;
+use rrl::model::{Kernel, TransitionCost as TransitionCostModel};
 use rrl::policy::{Direct, LogLinear, PolicyParameterization, Softmax};
 use rrl::utility::*;
 
@@ -56,7 +56,24 @@ fn utilities(mdp: &rrl::model::Mdp, mode: OccupancyMode) -> Vec<Arc<dyn Utility>
         0.7,
         ConstraintForm::QuadraticPenalty,
     );
+    // Costs on the transitions of the model's pattern (SPEC §1).
+    let tc = TransitionCostModel::new(
+        mdp.kernel().pattern().clone(),
+        (0..mdp.kernel().pattern().nnz())
+            .map(|_| 2.0 * unif(&mut r) - 1.0)
+            .collect(),
+    );
+    let on = |u: Box<dyn Utility>| OnTransitions::new(u, tc.clone());
     vec![
+        Arc::new(on(Box::new(Linear::new(c.clone())))),
+        Arc::new(on(Box::new(EntropyRegularized::new(c.clone(), 0.4)))),
+        Arc::new(
+            Sum::new(vec![
+                (0.5, Box::new(StateEntropy) as Box<dyn Utility>),
+                (1.5, Box::new(on(Box::new(Linear::new(c1.clone()))))),
+            ])
+            .unwrap(),
+        ),
         Arc::new(Linear::new(c.clone())),
         Arc::new(StateEntropy),
         Arc::new(StateActionEntropy),
@@ -160,7 +177,7 @@ fn check_all(mode: OccupancyMode) {
             }
         }
     }
-    assert_eq!(checked, 9 * 3 * 2);
+    assert_eq!(checked, 12 * 3 * 2);
 }
 
 #[test]

@@ -4,9 +4,13 @@
 use std::sync::Arc;
 
 use rrl::eval::{EvalSettings, Problem};
+use rrl::kernel::DirectKernel;
+use rrl::model::{MdpBuilder, Sense};
+use rrl::policy::Direct;
 use rrl::policy::{PolicyParameterization, Softmax};
 use rrl::preset::PaperAppendixA;
 use rrl::sample::{self, Batch, EstimatorSettings, HorizonMode, Sampler};
+use rrl::utility::{Linear, OnTransitions, StateEntropy, Sum, Utility};
 
 struct Stats {
     sum: Vec<f64>,
@@ -61,7 +65,16 @@ fn check(problem: &Problem, theta: &[f64], xi: &[f64], mode: HorizonMode, tag: &
     let e = ws.evaluator.last().clone();
     let pi = problem.policy_of(theta);
     let kernel = problem.kernel.kernel(xi);
-    let sampler = Sampler::new(kernel.pattern(), kernel.values(), &pi, &problem.initial);
+    let mut sampler = Sampler::new(kernel.pattern(), kernel.values(), &pi, &problem.initial);
+    // Costs on transitions: each sampled step pays its own, so the estimators get ∇f without
+    // the expected part c_ξ.
+    let mut r = e.pseudo_cost.clone();
+    if !e.entry_cost.is_empty() {
+        sampler = sampler.with_transition_cost(&e.entry_cost);
+        for (ri, c) in r.iter_mut().zip(&e.expected_cost) {
+            *ri -= c;
+        }
+    }
     let est = EstimatorSettings {
         gamma: problem.gamma,
         horizon_mode: mode,
@@ -93,7 +106,7 @@ fn check(problem: &Problem, theta: &[f64], xi: &[f64], mode: HorizonMode, tag: &
                 problem.policy.as_ref(),
                 theta,
                 &pi,
-                &e.pseudo_cost,
+                &r,
             )
             .0,
         );
@@ -106,7 +119,7 @@ fn check(problem: &Problem, theta: &[f64], xi: &[f64], mode: HorizonMode, tag: &
                 &est,
                 problem.kernel.as_ref(),
                 xi,
-                &e.pseudo_cost,
+                &r,
                 shape.n_actions,
             )
             .0,
@@ -169,6 +182,52 @@ fn softmax_estimators_are_unbiased() {
             &p.xi0,
             mode,
             &format!("softmax/direct {mode:?}"),
+        );
+    }
+}
+
+#[test]
+fn transition_cost_estimators_are_unbiased() {
+    // Four states, two actions, rows of two or three next states with their own costs.
+    let mut b = MdpBuilder::new(4, 2, Sense::Cost);
+    for s in 0..4 {
+        for a in 0..2 {
+            let k = 2 + (s + a) % 2;
+            for j in 0..k {
+                let t = (s + a + 2 * j) % 4;
+                b.add_transition_with_cost(s, a, t, 1.0 / k as f64, (j as f64) - 0.3 * a as f64);
+            }
+        }
+    }
+    let mdp = b.gamma(0.8).build().unwrap();
+    let tc = mdp.transition_cost().unwrap().clone();
+    let shape = rrl::utility::Shape::new(4, 2);
+    let utility: Arc<dyn Utility> = Arc::new(
+        Sum::new(vec![
+            (0.5, Box::new(StateEntropy) as Box<dyn Utility>),
+            (
+                1.0,
+                Box::new(OnTransitions::new(Box::new(Linear::new(vec![0.1; 8])), tc)),
+            ),
+        ])
+        .unwrap(),
+    );
+    let problem = Problem::new(
+        &mdp,
+        utility,
+        Arc::new(Direct::new(shape, 0.0)),
+        Arc::new(DirectKernel::new(mdp.kernel().pattern().clone())),
+        EvalSettings::default(),
+    );
+    let theta = vec![0.3, 0.7, 0.6, 0.4, 0.5, 0.5, 0.2, 0.8];
+    let xi = mdp.kernel().values().to_vec();
+    for mode in [HorizonMode::Truncated, HorizonMode::Random] {
+        check(
+            &problem,
+            &theta,
+            &xi,
+            mode,
+            &format!("transition costs {mode:?}"),
         );
     }
 }

@@ -146,3 +146,62 @@ fn lottery_with_partial_action_sets() {
         }
     }
 }
+
+#[test]
+fn round_trips_keep_every_rows_reward_and_the_action_sets() {
+    // The lottery with a reward on one transition of action 1 and the coin flip's rewards.
+    let text = "idstatefrom,idaction,idstateto,probability,reward\n\
+        0,0,1,0.5,0.0\n0,0,2,0.5,0.0\n0,1,3,0.5,0.25\n0,1,4,0.5,-1.5\n\
+        1,0,1,1.0,2.0\n2,0,2,1.0,3.0\n3,0,3,1.0,1.0\n4,0,4,1.0,4.0\n";
+    let mdp = craam::parse(text, 0.9).unwrap();
+    let written = craam::write(&mdp);
+    assert_eq!(written, text, "CRAAM → CRAAM keeps every line");
+    let via_json = rrl::io::model_json::parse(&rrl::io::model_json::write(&mdp), None).unwrap();
+    assert_eq!(craam::write(&via_json), text, "CRAAM → JSON → CRAAM");
+    let dir = std::env::temp_dir().join(format!("rrl-npy-roundtrip-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for (name, bytes) in rrl::io::npy::write_dir(&mdp) {
+        std::fs::write(dir.join(name), bytes).unwrap();
+    }
+    let via_npy = rrl::io::npy::read_dir(&dir, 0.9).unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+    assert_eq!(craam::write(&via_npy), text, "CRAAM → NumPy → CRAAM");
+    // The robust value survives the trip (s-rect κ = 1 as above, plus the new rewards).
+    let a = run(
+        &mdp,
+        "s-rect-l1",
+        1.0,
+        Nature::Adversarial,
+        DpMethod::PartialPolicyIteration,
+    );
+    let b = run(
+        &via_npy,
+        "s-rect-l1",
+        1.0,
+        Nature::Adversarial,
+        DpMethod::PartialPolicyIteration,
+    );
+    assert_eq!(a.values, b.values);
+}
+
+#[test]
+fn a_row_of_zeros_needs_a_mask() {
+    // Dense arrays: state 1 offers action 0 only.
+    let p = [1.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0];
+    let c = [1.0, 2.0, 3.0, 4.0];
+    let e = Mdp::from_dense(2, 2, 0.9, vec![0.5, 0.5], &p, &c, Sense::Cost).unwrap_err();
+    assert_eq!(e.to_string(), "row (s=1, a=1) sums to 0, not 1");
+    let mask = [true, true, true, false];
+    let m = Mdp::from_arrays(
+        2,
+        2,
+        0.9,
+        vec![0.5, 0.5],
+        &p,
+        rrl::model::DenseCost::PerPair(&c),
+        Some(&mask),
+        Sense::Cost,
+    )
+    .unwrap();
+    assert!(!m.is_available(1, 1) && m.is_available(1, 0));
+}
