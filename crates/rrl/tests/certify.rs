@@ -39,7 +39,7 @@ fn utilities(mdp: &Mdp) -> Vec<(&'static str, Arc<dyn Utility>)> {
     vec![
         ("linear", Arc::new(Linear::new(c.clone()))),
         ("state-entropy", Arc::new(StateEntropy)),
-        ("state-action-entropy", Arc::new(StateActionEntropy)),
+        ("state-action-entropy", Arc::new(StateActionEntropy::new())),
         ("kl-imitation", Arc::new(KlImitation::new(expert.clone()))),
         ("distance", Arc::new(Distance::new(expert))),
         (

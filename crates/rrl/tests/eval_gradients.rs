@@ -76,7 +76,7 @@ fn utilities(mdp: &rrl::model::Mdp, mode: OccupancyMode) -> Vec<Arc<dyn Utility>
         ),
         Arc::new(Linear::new(c.clone())),
         Arc::new(StateEntropy),
-        Arc::new(StateActionEntropy),
+        Arc::new(StateActionEntropy::new()),
         Arc::new(KlImitation::new(lam_e.clone())),
         Arc::new(Distance::new(lam_e.clone())),
         Arc::new(barrier),

@@ -219,7 +219,7 @@ fn utility_domain_errors_name_the_place() {
     let shape = Shape::new(2, 2);
     let lam = [0.5, 0.0, 1.0, 0.5];
     let mut r = [0.0; 4];
-    let e = StateActionEntropy
+    let e = StateActionEntropy::new()
         .pseudo_cost(shape, &lam, &mut r)
         .unwrap_err();
     assert!(

@@ -598,6 +598,15 @@ fn build_utility(
                     format!("state {s}: {row:?} is not a distribution"),
                 ));
             }
+            if let Some(a) = (0..na).find(|&a| row[a] > 0.0 && !mdp.is_available(s, a)) {
+                return Err(err(
+                    "[utility] expert_policy",
+                    format!(
+                        "state {s}, action {a}: probability {} on an action the state does not offer",
+                        row[a]
+                    ),
+                ));
+            }
         }
         let mut ev = Evaluator::new(Shape::new(ns, na), eval.clone());
         let lin = Linear::new(vec![0.0; ns * na]);
@@ -616,10 +625,12 @@ fn build_utility(
     let utility: Box<dyn Utility> = match u.kind.as_str() {
         "linear" => Box::new(Linear::new(cost()?)),
         "state-entropy" => Box::new(StateEntropy),
-        "state-action-entropy" => Box::new(StateActionEntropy),
-        "kl-imitation" => Box::new(KlImitation::new(expert()?)),
+        "state-action-entropy" => Box::new(StateActionEntropy::masked(mdp.action_mask())),
+        "kl-imitation" => Box::new(KlImitation::new(expert()?).masked(mdp.action_mask())),
         "distance" => Box::new(Distance::new(expert()?)),
-        "entropy-regularized" => Box::new(EntropyRegularized::new(cost()?, mu(0.1)?)),
+        "entropy-regularized" => Box::new(
+            EntropyRegularized::new(cost()?, mu(0.1)?).masked(mdp.action_mask()),
+        ),
         "constrained" => {
             if u.constraints.is_empty() {
                 return Err(err(

@@ -262,6 +262,41 @@ impl Kernel {
     }
 }
 
+/// `available[s * n_actions + a]`; empty: every action everywhere.
+#[derive(Clone, Debug, Default)]
+pub struct ActionMask(Arc<Vec<bool>>);
+
+impl ActionMask {
+    pub fn new(available: Arc<Vec<bool>>) -> Self {
+        ActionMask(available)
+    }
+    #[inline]
+    pub fn allows(&self, i: usize) -> bool {
+        self.0.is_empty() || self.0[i]
+    }
+    pub fn is_full(&self) -> bool {
+        self.0.is_empty()
+    }
+    /// Offered actions of state `s`.
+    pub fn count(&self, s: usize, na: usize) -> usize {
+        (0..na).filter(|&a| self.allows(s * na + a)).count()
+    }
+    /// The uniform policy over the offered actions.
+    pub fn uniform(&self, shape: crate::utility::Shape) -> Vec<f64> {
+        let na = shape.n_actions;
+        let mut pi = vec![0.0; shape.len()];
+        for s in 0..shape.n_states {
+            let n = self.count(s, na).max(1) as f64;
+            for a in 0..na {
+                if self.allows(s * na + a) {
+                    pi[s * na + a] = 1.0 / n;
+                }
+            }
+        }
+        pi
+    }
+}
+
 /// Costs on transitions `c(s, a, s')` over a pattern, in the internal cost sense (SPEC §1).
 ///
 /// Under a kernel `ξ` the cost of `(s, a)` is `c_ξ(s,a) = Σ_{s'} ξ(s,a,s') c(s,a,s')`; a next
@@ -526,6 +561,10 @@ impl Mdp {
     /// The availability mask `[s][a]` (empty: every action everywhere).
     pub fn available(&self) -> &Arc<Vec<bool>> {
         &self.available
+    }
+    /// The availability mask as an [`ActionMask`].
+    pub fn action_mask(&self) -> ActionMask {
+        ActionMask::new(self.available.clone())
     }
     pub fn sense(&self) -> Sense {
         self.sense

@@ -3,44 +3,8 @@
 //! Each takes an optional availability mask (SPEC §1: a state may offer a subset of the
 //! actions): unavailable actions get probability 0 in every policy of the class.
 
-use std::sync::Arc;
-
+pub use crate::model::ActionMask;
 use crate::utility::Shape;
-
-/// `available[s * n_actions + a]`; empty: every action everywhere.
-#[derive(Clone, Debug, Default)]
-pub struct ActionMask(Arc<Vec<bool>>);
-
-impl ActionMask {
-    pub fn new(available: Arc<Vec<bool>>) -> Self {
-        ActionMask(available)
-    }
-    #[inline]
-    pub fn allows(&self, i: usize) -> bool {
-        self.0.is_empty() || self.0[i]
-    }
-    pub fn is_full(&self) -> bool {
-        self.0.is_empty()
-    }
-    /// Offered actions of state `s`.
-    pub fn count(&self, s: usize, na: usize) -> usize {
-        (0..na).filter(|&a| self.allows(s * na + a)).count()
-    }
-    /// The uniform policy over the offered actions.
-    pub fn uniform(&self, shape: Shape) -> Vec<f64> {
-        let na = shape.n_actions;
-        let mut pi = vec![0.0; shape.len()];
-        for s in 0..shape.n_states {
-            let n = self.count(s, na).max(1) as f64;
-            for a in 0..na {
-                if self.allows(s * na + a) {
-                    pi[s * na + a] = 1.0 / n;
-                }
-            }
-        }
-        pi
-    }
-}
 
 /// A differentiable policy `π_θ(a|s)` over a parameter set `Θ` with a Euclidean projection.
 pub trait PolicyParameterization: Send + Sync {
@@ -58,6 +22,18 @@ pub trait PolicyParameterization: Send + Sync {
     fn gradient(&self, theta: &[f64], pi: &[f64], grad: GradientInputs<'_>, out: &mut [f64]);
     /// `out += w ∇_θ log π_θ(a|s)`.
     fn add_score(&self, theta: &[f64], pi: &[f64], s: usize, a: usize, w: f64, out: &mut [f64]);
+    /// The actions each state offers.
+    fn mask(&self) -> &ActionMask;
+    /// The floor on `π` that `Θ` imposes (direct policies), 0 otherwise.
+    fn floor(&self) -> f64 {
+        0.0
+    }
+    /// Moves `θ` strictly inside `Θ` where some offered action's probability is below
+    /// `floor` (by mixing that state's row with the uniform policy, just enough); returns
+    /// whether it moved. Only direct policies can reach the boundary; the others never do.
+    fn keep_interior(&self, _theta: &mut [f64], _floor: f64) -> bool {
+        false
+    }
 }
 
 /// The pieces of an exact evaluation that policy gradients need.
@@ -163,6 +139,37 @@ impl PolicyParameterization for Direct {
         let i = s * self.shape.n_actions + a;
         out[i] += w / theta[i];
     }
+    fn mask(&self) -> &ActionMask {
+        &self.mask
+    }
+    fn floor(&self) -> f64 {
+        self.floor
+    }
+    fn keep_interior(&self, theta: &mut [f64], floor: f64) -> bool {
+        let na = self.shape.n_actions;
+        let mut moved = false;
+        for (s, row) in theta.chunks_mut(na).enumerate() {
+            let ok = |a: usize| self.mask.allows(s * na + a);
+            let n = self.mask.count(s, na);
+            let low = (0..na)
+                .filter(|&a| ok(a))
+                .map(|a| row[a])
+                .fold(f64::INFINITY, f64::min);
+            let u = 1.0 / n.max(1) as f64;
+            if n < 2 || low >= floor || floor >= u {
+                continue;
+            }
+            // (1 − t) low + t u = floor.
+            let t = (floor - low) / (u - low);
+            for (a, x) in row.iter_mut().enumerate() {
+                if ok(a) {
+                    *x = (1.0 - t) * *x + t * u;
+                }
+            }
+            moved = true;
+        }
+        moved
+    }
 }
 
 /// `π(a|s) ∝ exp(θ_{s,a})`, `Θ = [−R, R]^{S×A}`.
@@ -239,6 +246,9 @@ impl PolicyParameterization for Softmax {
             out[s * na + b] -= w * pi[s * na + b];
         }
         out[s * na + a] += w;
+    }
+    fn mask(&self) -> &ActionMask {
+        &self.mask
     }
 }
 
@@ -324,5 +334,8 @@ impl PolicyParameterization for LogLinear {
                 *o -= wb * f;
             }
         }
+    }
+    fn mask(&self) -> &ActionMask {
+        &self.mask
     }
 }

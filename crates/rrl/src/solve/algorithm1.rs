@@ -199,6 +199,10 @@ pub struct Algorithm1Result {
     pub returned_iteration: usize,
     pub samples: u64,
     pub seconds: f64,
+    /// Why the run failed (status `failed`).
+    pub failure: Option<String>,
+    /// Policy steps that [`INTERIOR_FLOOR`] shortened.
+    pub interior_steps: usize,
 }
 
 /// Algorithm 1 as a [`Solver`] for the driver loop.
@@ -222,7 +226,14 @@ pub struct Algorithm1<'a> {
     g_xi: Vec<f64>,
     /// The utility's costs on transitions over the kernel's pattern (sampled steps pay them).
     entry_cost: Option<Vec<f64>>,
+    failure: Option<String>,
+    interior_steps: usize,
 }
+
+/// The smallest policy entry a direct-policy iterate keeps (SPEC §4: iterates stay where a
+/// utility with logarithms is defined). Far below any accuracy the method reaches; a step that
+/// would go below it mixes that state's row with the uniform policy just enough.
+pub const INTERIOR_FLOOR: f64 = 1e-12;
 
 impl<'a> Algorithm1<'a> {
     /// Starts from `θ_0 = theta0` and `ξ_0 = xi0` (projected onto Θ and Ξ).
@@ -258,6 +269,7 @@ impl<'a> Algorithm1<'a> {
         let mut theta = theta0;
         let mut xi = xi0;
         problem.policy.project(&mut theta);
+        problem.policy.keep_interior(&mut theta, INTERIOR_FLOOR);
         set.project(&mut xi);
         Ok(Algorithm1 {
             problem,
@@ -281,6 +293,8 @@ impl<'a> Algorithm1<'a> {
                 .utility
                 .transition_cost()
                 .map(|tc| tc.on_pattern(problem.kernel.pattern())),
+            failure: None,
+            interior_steps: 0,
         })
     }
 
@@ -401,6 +415,13 @@ impl<'a> Algorithm1<'a> {
             *t -= step * gi;
         }
         self.problem.policy.project(&mut self.theta);
+        if self
+            .problem
+            .policy
+            .keep_interior(&mut self.theta, INTERIOR_FLOOR)
+        {
+            self.interior_steps += 1;
+        }
         Ok(())
     }
 
@@ -498,6 +519,12 @@ impl Solver for Algorithm1<'_> {
             returned_iteration,
             samples: self.samples,
             seconds,
+            failure: self.failure,
+            interior_steps: self.interior_steps,
         }
+    }
+
+    fn fail(&mut self, error: &SolveError) {
+        self.failure = Some(error.to_string());
     }
 }

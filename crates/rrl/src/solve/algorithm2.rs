@@ -80,6 +80,10 @@ pub struct DoubleLoopSettings {
     /// Converged when the projected gradient step of the first size moves `θ` by at most this
     /// (sup norm), default 1e-13.
     pub tolerance: f64,
+    /// Also converged when the gradient mapping `‖G_θ‖` at the worst kernel falls to this
+    /// fraction of its value at the start (default 1e-8): where `Φ` is smooth its error then
+    /// is of the order of the square, far below what its evaluation resolves.
+    pub stationarity: f64,
     pub evaluation: RobustEvalSettings,
 }
 
@@ -89,6 +93,7 @@ impl Default for DoubleLoopSettings {
             k: 5000,
             step: 1.0,
             tolerance: 1e-13,
+            stationarity: 1e-8,
             evaluation: RobustEvalSettings::default(),
         }
     }
@@ -108,6 +113,11 @@ pub struct GlobalResult {
     pub candidates: Vec<Vec<f64>>,
     pub iterations: usize,
     pub seconds: f64,
+    /// Steps shortened to keep the iterate where the utility is defined (strictly inside the
+    /// simplex where it takes logarithms).
+    pub interior_steps: usize,
+    /// Why the run failed (status `failed`).
+    pub failure: Option<String>,
 }
 
 /// State shared by both methods.
@@ -126,6 +136,8 @@ struct Core<'a> {
     candidates: Vec<Vec<f64>>,
     k: usize,
     moved: f64,
+    interior_steps: usize,
+    failure: Option<String>,
 }
 
 impl<'a> Core<'a> {
@@ -162,7 +174,37 @@ impl<'a> Core<'a> {
             candidates: Vec::new(),
             k: 0,
             moved: f64::INFINITY,
+            interior_steps: 0,
+            failure: None,
         }
+    }
+
+    /// Robust evaluation of a step from the current iterate towards `theta`: where the
+    /// utility is undefined at `theta` (e.g. a logarithm at a policy entry of 0), the step is
+    /// halved until it is defined, which keeps the iterates strictly inside the simplex (the
+    /// current iterate is). Returns the point taken with its `Φ` and worst kernel.
+    fn evaluate_step(
+        &mut self,
+        mut theta: Vec<f64>,
+    ) -> Result<(Vec<f64>, f64, Kernel), SolveError> {
+        let mut shortened = false;
+        for _ in 0..60 {
+            match self.evaluate(&theta) {
+                Ok((phi, kernel)) => {
+                    self.interior_steps += usize::from(shortened);
+                    return Ok((theta, phi, kernel));
+                }
+                Err(e) if is_domain(&e) => {
+                    shortened = true;
+                    for (t, c) in theta.iter_mut().zip(&self.theta) {
+                        *t = 0.5 * (*t + c);
+                    }
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        self.evaluate(&theta)
+            .map(|(phi, kernel)| (theta, phi, kernel))
     }
 
     /// Robust evaluation of `θ`: `Φ`, and its worst kernel joins the candidates.
@@ -230,8 +272,23 @@ impl<'a> Core<'a> {
             candidates: self.candidates,
             iterations: self.k,
             seconds,
+            interior_steps: self.interior_steps,
+            failure: self.failure,
         }
     }
+}
+
+/// Whether an error says the utility is undefined at a point (outside its domain).
+pub(crate) fn is_domain(e: &SolveError) -> bool {
+    use crate::eval::EvalError;
+    use crate::utility::UtilityError;
+    matches!(
+        e,
+        SolveError::Eval(EvalError::Utility(UtilityError::Domain { .. }))
+            | SolveError::Utility(UtilityError::Domain { .. })
+            | SolveError::Eval(EvalError::Utility(UtilityError::Infeasible { .. }))
+            | SolveError::Utility(UtilityError::Infeasible { .. })
+    )
 }
 
 /// Algorithm 2 as a [`Solver`].
@@ -239,6 +296,8 @@ pub struct Algorithm2<'a> {
     core: Core<'a>,
     s: Algorithm2Settings,
     sigma: f64,
+    /// The entries of `θ` of offered actions, and each state's range among them.
+    offered: Vec<usize>,
     rows: Vec<std::ops::Range<usize>>,
 }
 
@@ -272,7 +331,14 @@ impl<'a> Algorithm2<'a> {
             }
         }
         let na = mdp.n_actions();
-        let rows = (0..mdp.n_states()).map(|s| s * na..(s + 1) * na).collect();
+        let mask = policy.mask().clone();
+        let mut offered = Vec::with_capacity(na * mdp.n_states());
+        let mut rows = Vec::with_capacity(mdp.n_states());
+        for s in 0..mdp.n_states() {
+            let start = offered.len();
+            offered.extend((s * na..(s + 1) * na).filter(|&i| mask.allows(i)));
+            rows.push(start..offered.len());
+        }
         let core = Core::new(
             mdp,
             set,
@@ -285,16 +351,28 @@ impl<'a> Algorithm2<'a> {
             core,
             s: settings,
             sigma: 1.0,
+            offered,
             rows,
         })
     }
 
-    /// `argmin` over `Θ ∩ ball(θ_k, β_k)` of `⟨G q, θ − θ_k⟩ + (σ_k/2)‖θ − θ_k‖²`.
+    /// `argmin` over `Θ ∩ ball(θ_k, β_k)` of `⟨G q, θ − θ_k⟩ + (σ_k/2)‖θ − θ_k‖²`, over the
+    /// offered actions (the others stay 0) and above the policy's floor.
     fn step_for(&self, gq: &[f64], beta_k: f64, sigma_k: f64) -> Vec<f64> {
         let th = &self.core.theta;
-        let mut y: Vec<f64> = th.iter().zip(gq).map(|(t, g)| t - g / sigma_k).collect();
-        project_simplices_ball(&mut y, th, &self.rows, beta_k, 0.0);
-        y
+        let center: Vec<f64> = self.offered.iter().map(|&i| th[i]).collect();
+        let mut y: Vec<f64> = self
+            .offered
+            .iter()
+            .map(|&i| th[i] - gq[i] / sigma_k)
+            .collect();
+        let floor = self.core.policy.floor();
+        project_simplices_ball(&mut y, &center, &self.rows, beta_k, floor);
+        let mut out = vec![0.0; th.len()];
+        for (&i, v) in self.offered.iter().zip(&y) {
+            out[i] = *v;
+        }
+        out
     }
 }
 
@@ -382,7 +460,7 @@ impl Solver for Algorithm2<'_> {
             j += 1;
             keep[j - 1]
         });
-        let (phi, kernel) = self.core.evaluate(&theta)?;
+        let (theta, phi, kernel) = self.core.evaluate_step(theta)?;
         self.core.accept(theta, phi, kernel);
         self.core.record(clock)
     }
@@ -405,12 +483,19 @@ impl Solver for Algorithm2<'_> {
     fn finish(self, status: Status, seconds: f64) -> GlobalResult {
         self.core.finish(status, seconds)
     }
+
+    fn fail(&mut self, error: &SolveError) {
+        self.core.failure = Some(error.to_string());
+    }
 }
 
 /// The double-loop robust policy gradient as a [`Solver`].
 pub struct DoubleLoop<'a> {
     core: Core<'a>,
     s: DoubleLoopSettings,
+    /// `‖G_θ‖` of the first record, and of the last.
+    g0: f64,
+    g_last: f64,
     eta: f64,
     eta0: f64,
     stalled: bool,
@@ -433,6 +518,13 @@ impl<'a> DoubleLoop<'a> {
                 reason: "must be positive",
             });
         }
+        if !(settings.stationarity.is_finite() && settings.stationarity >= 0.0) {
+            return Err(SolveError::Setting {
+                field: "stationarity",
+                value: settings.stationarity.to_string(),
+                reason: "must be non-negative",
+            });
+        }
         let core = Core::new(
             mdp,
             set,
@@ -444,6 +536,8 @@ impl<'a> DoubleLoop<'a> {
         Ok(DoubleLoop {
             core,
             s: settings,
+            g0: f64::INFINITY,
+            g_last: f64::INFINITY,
             eta: 0.0,
             eta0: 0.0,
             stalled: false,
@@ -466,7 +560,10 @@ impl Solver for DoubleLoop<'_> {
         self.eta = self.s.step / gmax.max(1e-300);
         self.eta0 = self.eta;
         self.core.moved = f64::INFINITY;
-        self.core.record(clock)
+        let rec = self.core.record(clock)?;
+        self.g0 = rec.grad_map_theta;
+        self.g_last = rec.grad_map_theta;
+        Ok(rec)
     }
 
     fn next_iter(&mut self, clock: &Instant) -> Result<IterRecord, SolveError> {
@@ -503,11 +600,21 @@ impl Solver for DoubleLoop<'_> {
                 .map(|(t, gi)| t - self.eta * gi)
                 .collect();
             self.core.policy.project(&mut theta);
-            let (phi, kernel) = self.core.evaluate(&theta)?;
+            let (phi, kernel) = match self.core.evaluate(&theta) {
+                Ok(r) => r,
+                // Outside the utility's domain (a policy entry at 0 under a logarithm): a
+                // shorter step stays inside, as the current iterate is.
+                Err(e) if is_domain(&e) => {
+                    self.core.interior_steps += 1;
+                    self.eta *= 0.5;
+                    continue;
+                }
+                Err(e) => return Err(e),
+            };
             if phi <= self.core.phi + 1e-14 * self.core.phi.abs() {
                 // Progress is judged on Φ: less than a 1e-12 relative decrease over
                 // STALL_AFTER steps is a stall.
-                if phi < self.window - 1e-12 * self.window.abs() {
+                if !self.window.is_finite() || phi < self.window - 1e-12 * self.window.abs() {
                     self.flat = 0;
                     self.window = phi;
                 } else {
@@ -516,7 +623,9 @@ impl Solver for DoubleLoop<'_> {
                 }
                 self.core.accept(theta, phi, kernel);
                 self.core.moved = f64::INFINITY; // convergence is judged by the gradient mapping
-                return self.core.record(clock);
+                let rec = self.core.record(clock)?;
+                self.g_last = rec.grad_map_theta;
+                return Ok(rec);
             }
             self.eta *= 0.5;
         }
@@ -526,7 +635,7 @@ impl Solver for DoubleLoop<'_> {
     }
 
     fn terminate(&self) -> Option<Status> {
-        if self.core.moved <= self.s.tolerance {
+        if self.core.moved <= self.s.tolerance || self.g_last <= self.s.stationarity * self.g0 {
             Some(Status::Converged)
         } else if self.stalled {
             Some(Status::Stalled)
@@ -543,5 +652,9 @@ impl Solver for DoubleLoop<'_> {
 
     fn finish(self, status: Status, seconds: f64) -> GlobalResult {
         self.core.finish(status, seconds)
+    }
+
+    fn fail(&mut self, error: &SolveError) {
+        self.core.failure = Some(error.to_string());
     }
 }

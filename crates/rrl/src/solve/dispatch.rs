@@ -62,13 +62,61 @@ fn settings_of<T: for<'de> serde::Deserialize<'de>>(
         })
 }
 
-/// Reported objective: model sense for a linear utility, `f` otherwise.
+/// Whether the utility is a per-step cost (linear or entropy-regularized), whose objective
+/// and values are reported in the model's sense.
+fn per_step(lp: &LoadedProblem) -> bool {
+    lp.is_linear() || lp.utility.name() == "entropy-regularized"
+}
+
+/// Reported objective: model sense for a per-step cost, `f` otherwise.
 fn report(lp: &LoadedProblem, f: f64) -> (f64, &'static str) {
-    if lp.is_linear() && lp.mdp.sense() == Sense::Reward {
+    if per_step(lp) && lp.mdp.sense() == Sense::Reward {
         (-f, "reward")
     } else {
         (f, "cost")
     }
+}
+
+/// The values a result reports for a policy under a kernel: robust values for a linear
+/// utility (computed by the caller), `V^r` of the pseudo-cost for the entropy-regularized one
+/// (its regularized cost-to-go), in the model's sense; none for other utilities.
+fn regularized_values(
+    lp: &LoadedProblem,
+    kernel: &Kernel,
+    pi: &[f64],
+) -> Result<Option<Vec<f64>>, DispatchError> {
+    if lp.utility.name() != "entropy-regularized" {
+        return Ok(None);
+    }
+    let shape = Shape::new(lp.mdp.n_states(), lp.mdp.n_actions());
+    let mut ev = Evaluator::new(shape, lp.eval.clone());
+    let e = ev.evaluate(
+        lp.mdp.gamma(),
+        lp.mdp.initial(),
+        kernel,
+        pi,
+        lp.utility.as_ref(),
+    )?;
+    Ok(Some(
+        e.v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect(),
+    ))
+}
+
+/// What a general-utility solver adds to its message: why it failed, and how often it kept
+/// its iterate inside the simplex.
+fn notes(failure: &Option<String>, interior: usize) -> String {
+    let mut out = String::new();
+    if let Some(f) = failure {
+        out.push_str(&format!(
+            "; failed: {f} (the result is the last good iterate)"
+        ));
+    }
+    if interior > 0 {
+        out.push_str(&format!(
+            "; {interior} steps kept strictly inside the simplex (the utility takes logarithms)"
+        ));
+    }
+    out
 }
 
 /// Runs `algorithm` (or the problem's, or the default) on a loaded problem.
@@ -172,13 +220,19 @@ pub fn solve(
                 let (v, _, _) = policy_worst_case(lp, Nature::Adversarial, &r.policy, 1e-9)?;
                 Some(v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect())
             } else {
-                None
+                regularized_values(lp, &ev.kernel, &r.policy)?
+            };
+            let floor = if r.interior_steps > 0 {
+                format!(" (floor {:e})", super::algorithm1::INTERIOR_FLOOR)
+            } else {
+                String::new()
             };
             Ok(Solution {
                 status: r.status,
                 message: format!(
-                    "algorithm1 finished ({:?}): F = {:.6e} at the returned iterate, gradient mappings ‖G_θ‖ = {:.3e}, ‖G_ξ‖ = {:.3e}; worst case of the policy {:.6e}",
-                    r.status, r.objective, r.grad_map_theta, r.grad_map_xi, ev.value
+                    "algorithm1 finished ({:?}): F = {:.6e} at the returned iterate, gradient mappings ‖G_θ‖ = {:.3e}, ‖G_ξ‖ = {:.3e}; worst case of the policy {:.6e}{}{floor}",
+                    r.status, r.objective, r.grad_map_theta, r.grad_map_xi, ev.value,
+                    notes(&r.failure, r.interior_steps)
                 ),
                 command: "solve".into(),
                 algorithm: name,
@@ -221,16 +275,17 @@ pub fn solve(
                 let (v, _, _) = policy_worst_case(lp, Nature::Adversarial, &r.policy, 1e-9)?;
                 Some(v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect())
             } else {
-                None
+                regularized_values(lp, &r.kernel, &r.policy)?
             };
             Ok(Solution {
                 status: r.status,
                 message: format!(
-                    "{name} ended ({:?}) after {} iterations: worst case of the best policy {:.9e}, {} candidate kernels",
+                    "{name} ended ({:?}) after {} iterations: worst case of the best policy {:.9e}, {} candidate kernels{}",
                     r.status,
                     r.iterations,
                     r.worst_case,
-                    r.candidates.len()
+                    r.candidates.len(),
+                    notes(&r.failure, r.interior_steps)
                 ),
                 command: "solve".into(),
                 algorithm: name,
@@ -361,14 +416,14 @@ pub fn evaluate(lp: &LoadedProblem, pi: &[f64]) -> Result<Solution, DispatchErro
         ),
         command: "evaluate".into(),
         algorithm: "successive-linearization".into(),
-        objective: ev.value,
-        objective_sense: "cost".into(),
-        worst_case: ev.value,
+        objective: report(lp, ev.value).0,
+        objective_sense: report(lp, ev.value).1.into(),
+        worst_case: report(lp, ev.value).0,
         lower_bound: None,
         gap: None,
         policy: rows(pi, na),
         kernel: dense_kernel(&ev.kernel),
-        values: None,
+        values: regularized_values(lp, &ev.kernel, pi)?,
         occupancy: rows(&ev.occupancy, na),
         iterations: ev.iterations,
         samples: 0,

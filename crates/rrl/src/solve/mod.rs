@@ -25,7 +25,14 @@ pub enum Status {
     /// A local method could make no further progress before meeting its criterion.
     Stalled,
     TimeLimit,
+    /// An iterate's record was not finite (NaN or ±∞).
     NumericalError,
+    /// A step failed numerically (a linear solve, a conic solve, a utility outside its domain
+    /// where the solver could not step around it); the result is the last good iterate and
+    /// the message says what happened.
+    Failed,
+    /// The problem has no (strictly) feasible point; the message gives the best value found.
+    Infeasible,
 }
 
 /// One record per outer iteration: what observers see.
@@ -86,6 +93,9 @@ pub trait Solver {
     fn planned_records(&self) -> usize;
     /// Builds the output once the loop ends.
     fn finish(self, status: Status, seconds: f64) -> Self::Output;
+    /// Told why an iteration failed (the loop then ends with [`Status::Failed`] and the last
+    /// good iterate); solvers keep the message for their output.
+    fn fail(&mut self, _error: &SolveError) {}
 }
 
 /// Limits the driver enforces.
@@ -94,7 +104,9 @@ pub struct Limits {
     pub max_seconds: Option<f64>,
 }
 
-/// The one driver loop for every iterative solver.
+/// The one driver loop for every iterative solver. An error while preparing the first iterate
+/// is returned; one in a later iteration ends the loop with [`Status::Failed`] (the solver is
+/// told why, through [`Solver::fail`]).
 pub fn run<S: Solver>(
     mut solver: S,
     observers: &mut [&mut dyn Observer],
@@ -118,7 +130,13 @@ pub fn run<S: Solver>(
         {
             break Status::TimeLimit;
         }
-        let rec = solver.next_iter(&clock)?;
+        let rec = match solver.next_iter(&clock) {
+            Ok(rec) => rec,
+            Err(e) => {
+                solver.fail(&e);
+                break Status::Failed;
+            }
+        };
         let bad = !(rec.objective.is_finite()
             && rec.grad_map_theta.is_finite()
             && rec.grad_map_xi.is_finite()

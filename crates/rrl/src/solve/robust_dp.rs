@@ -122,6 +122,7 @@ pub struct RobustDp<'a> {
     iterations: usize,
     sweeps: usize,
     solves: usize,
+    failure: Option<String>,
 }
 
 impl<'a> RobustDp<'a> {
@@ -165,6 +166,7 @@ impl<'a> RobustDp<'a> {
             iterations: 0,
             sweeps: 0,
             solves: 0,
+            failure: None,
         })
     }
 
@@ -297,12 +299,22 @@ impl Solver for RobustDp<'_> {
         self.settings.max_iterations + 1
     }
 
+    fn fail(&mut self, error: &SolveError) {
+        self.failure = Some(error.to_string());
+    }
+
     fn finish(self, status: Status, seconds: f64) -> DpResult {
         let mdp = self.rmdp.mdp;
         let bound = self.bound();
         let values: Vec<f64> = self.tv.iter().map(|&x| mdp.to_model_sense(x)).collect();
         let objective = mdp.initial().iter().zip(&values).map(|(a, b)| a * b).sum();
         let message = match status {
+            Status::Failed => format!(
+                "{} failed after {} iterations: {}",
+                self.settings.method.name(),
+                self.iterations,
+                self.failure.as_deref().unwrap_or("unknown error")
+            ),
             Status::Converged => format!(
                 "{} converged: residual {:.3e}, values within {:.3e} of the robust optimum after {} iterations",
                 self.settings.method.name(),

@@ -1,12 +1,25 @@
 use super::{check_nonnegative, state_occupancy, ConicForm, Shape, Utility, UtilityError};
+use crate::model::ActionMask;
 
 /// Pure exploration: `f(λ) = Σ_s λ(s) log λ(s)` (negative state entropy, minimized).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct StateEntropy;
 
 /// `f(λ) = Σ_{s,a} λ(s,a) log λ(s,a)`.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct StateActionEntropy;
+#[derive(Clone, Debug, Default)]
+pub struct StateActionEntropy {
+    mask: ActionMask,
+}
+
+impl StateActionEntropy {
+    pub fn new() -> Self {
+        StateActionEntropy::default()
+    }
+    /// Over the offered actions only (the others have `λ = 0` and pseudo-cost 0).
+    pub fn masked(mask: ActionMask) -> Self {
+        StateActionEntropy { mask }
+    }
+}
 
 fn xlogx(x: f64) -> f64 {
     if x > 0.0 {
@@ -71,6 +84,10 @@ impl Utility for StateActionEntropy {
     ) -> Result<(), UtilityError> {
         check_nonnegative(self.name(), shape, lambda)?;
         for (i, (&l, o)) in lambda.iter().zip(out.iter_mut()).enumerate() {
+            if !self.mask.allows(i) {
+                *o = 0.0;
+                continue;
+            }
             if l <= 0.0 {
                 return Err(UtilityError::Domain {
                     utility: self.name(),

@@ -1,4 +1,5 @@
 use super::{check_len, check_nonnegative, ConicForm, Shape, Utility, UtilityError};
+use crate::model::ActionMask;
 
 /// Entropy-regularized cost: `f(λ) = Σ λ(s,a)[c(s,a) + μ log(λ(s,a)/λ(s))]`, whose pseudo-cost is
 /// `c(s,a) + μ log π(a|s)`.
@@ -6,11 +7,21 @@ use super::{check_len, check_nonnegative, ConicForm, Shape, Utility, UtilityErro
 pub struct EntropyRegularized {
     cost: Vec<f64>,
     mu: f64,
+    mask: ActionMask,
 }
 
 impl EntropyRegularized {
     pub fn new(cost: Vec<f64>, mu: f64) -> Self {
-        EntropyRegularized { cost, mu }
+        EntropyRegularized {
+            cost,
+            mu,
+            mask: ActionMask::default(),
+        }
+    }
+    /// Over the offered actions only (the others have `λ = 0` and pseudo-cost 0).
+    pub fn masked(mut self, mask: ActionMask) -> Self {
+        self.mask = mask;
+        self
     }
     fn check(&self, shape: Shape, lambda: &[f64], need_positive: bool) -> Result<(), UtilityError> {
         check_len(
@@ -31,6 +42,9 @@ impl EntropyRegularized {
             let ls: f64 = lambda[s * shape.n_actions..(s + 1) * shape.n_actions]
                 .iter()
                 .sum();
+            if !self.mask.allows(i) {
+                continue;
+            }
             if (need_positive && l <= 0.0 && self.mu > 0.0) || ls <= 0.0 {
                 return Err(UtilityError::Domain {
                     utility: "entropy-regularized",
@@ -74,6 +88,10 @@ impl Utility for EntropyRegularized {
             let ls: f64 = row.iter().sum();
             for (a, &l) in row.iter().enumerate() {
                 let i = s * shape.n_actions + a;
+                if !self.mask.allows(i) {
+                    out[i] = 0.0;
+                    continue;
+                }
                 let ent = if self.mu > 0.0 {
                     self.mu * (l / ls).ln()
                 } else {

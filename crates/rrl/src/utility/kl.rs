@@ -1,15 +1,25 @@
 use super::{check_len, check_nonnegative, ConicForm, Shape, Utility, UtilityError};
+use crate::model::ActionMask;
 
 /// Imitation: `f(λ) = Σ λ log(λ / λ_E)` with `λ_E` an expert occupancy.
 #[derive(Clone, Debug)]
 pub struct KlImitation {
     expert: Vec<f64>,
+    mask: ActionMask,
 }
 
 impl KlImitation {
     /// `expert[s * n_actions + a]`: the expert's occupancy, in the same convention as `λ`.
     pub fn new(expert: Vec<f64>) -> Self {
-        KlImitation { expert }
+        KlImitation {
+            expert,
+            mask: ActionMask::default(),
+        }
+    }
+    /// Over the offered actions only (the others have `λ = 0` and pseudo-cost 0).
+    pub fn masked(mut self, mask: ActionMask) -> Self {
+        self.mask = mask;
+        self
     }
     pub fn expert(&self) -> &[f64] {
         &self.expert
@@ -24,6 +34,9 @@ impl KlImitation {
         check_nonnegative("kl-imitation", shape, lambda)?;
         for (i, (&l, &e)) in lambda.iter().zip(&self.expert).enumerate() {
             let (state, action) = (i / shape.n_actions, Some(i % shape.n_actions));
+            if !self.mask.allows(i) {
+                continue;
+            }
             if l > 0.0 && e <= 0.0 {
                 return Err(UtilityError::Domain {
                     utility: "kl-imitation",
@@ -66,8 +79,12 @@ impl Utility for KlImitation {
         out: &mut [f64],
     ) -> Result<(), UtilityError> {
         self.check(shape, lambda, true)?;
-        for ((o, &l), &e) in out.iter_mut().zip(lambda).zip(&self.expert) {
-            *o = 1.0 + (l / e).ln();
+        for (i, ((o, &l), &e)) in out.iter_mut().zip(lambda).zip(&self.expert).enumerate() {
+            *o = if self.mask.allows(i) {
+                1.0 + (l / e).ln()
+            } else {
+                0.0
+            };
         }
         Ok(())
     }
