@@ -138,6 +138,9 @@ pub struct PolicySpec {
     pub floor: f64,
     /// Features `φ[s][a][d]` for `log-linear`.
     pub features: Option<Vec<Vec<Vec<f64>>>>,
+    /// A JSON file whose `policy` field is where general-utility solvers start (a result file
+    /// will do), relative to the problem file.
+    pub start: Option<String>,
 }
 
 impl Default for PolicySpec {
@@ -147,6 +150,7 @@ impl Default for PolicySpec {
             bound: 10.0,
             floor: 0.0,
             features: None,
+            start: None,
         }
     }
 }
@@ -168,6 +172,8 @@ pub struct LoadedProblem {
     pub utility: Arc<dyn Utility>,
     pub utility_spec: UtilitySpec,
     pub policy: Arc<dyn PolicyParameterization>,
+    /// `[policy] start`: the policy general-utility solvers start from.
+    pub start: Option<Vec<f64>>,
     pub eval: EvalSettings,
     pub solver: SolverSpec,
     pub spec: toml::Table,
@@ -301,6 +307,26 @@ pub fn load(path: &Path) -> Result<LoadedProblem, ProblemError> {
             ))
         }
     };
+    let start = match &pol.start {
+        None => None,
+        Some(f) => {
+            let file = base.join(f);
+            let text = std::fs::read_to_string(&file)
+                .map_err(|e| err("[policy] start", format!("{}: {e}", file.display())))?;
+            let pi = super::result::read_policy(&text, &mdp, &file.display().to_string())
+                .map_err(|m| err("[policy] start", m))?;
+            if policy.theta_of(&pi).is_none() {
+                return Err(err(
+                    "[policy] start",
+                    format!(
+                        "a start policy needs the direct or softmax parameterization, not {}",
+                        policy.name()
+                    ),
+                ));
+            }
+            Some(pi)
+        }
+    };
     Ok(LoadedProblem {
         file: path.to_path_buf(),
         mdp,
@@ -308,6 +334,7 @@ pub fn load(path: &Path) -> Result<LoadedProblem, ProblemError> {
         utility,
         utility_spec: util,
         policy,
+        start,
         eval,
         solver,
         spec: table,

@@ -93,6 +93,12 @@ pub fn read_policy(text: &str, mdp: &Mdp, file: &str) -> Result<Vec<f64>, String
                 r[a]
             ));
         }
+        if let Some(a) = (0..na).find(|&a| r[a] > 0.0 && !mdp.is_available(s, a)) {
+            return Err(format!(
+                "{file}: field policy: (s={s}, a={a}) = {}: state {s} does not offer action {a}",
+                r[a]
+            ));
+        }
         let sum: f64 = r.iter().sum();
         if (sum - 1.0).abs() > 1e-6 {
             return Err(format!(

@@ -34,6 +34,17 @@ pub trait PolicyParameterization: Send + Sync {
     fn keep_interior(&self, _theta: &mut [f64], _floor: f64) -> bool {
         false
     }
+    /// `π_θ` as a new vector.
+    fn policy_of_theta(&self, theta: &[f64]) -> Vec<f64> {
+        let mut pi = vec![0.0; self.shape().len()];
+        self.policy(theta, &mut pi);
+        pi
+    }
+    /// A parameter `θ` whose policy is `π` (or the closest the class has); `None` for a class
+    /// that cannot take a policy as its start (log-linear).
+    fn theta_of(&self, _pi: &[f64]) -> Option<Vec<f64>> {
+        None
+    }
 }
 
 /// The pieces of an exact evaluation that policy gradients need.
@@ -145,6 +156,11 @@ impl PolicyParameterization for Direct {
     fn floor(&self) -> f64 {
         self.floor
     }
+    fn theta_of(&self, pi: &[f64]) -> Option<Vec<f64>> {
+        let mut theta = pi.to_vec();
+        self.project(&mut theta);
+        Some(theta)
+    }
     fn keep_interior(&self, theta: &mut [f64], floor: f64) -> bool {
         let na = self.shape.n_actions;
         let mut moved = false;
@@ -246,6 +262,20 @@ impl PolicyParameterization for Softmax {
             out[s * na + b] -= w * pi[s * na + b];
         }
         out[s * na + a] += w;
+    }
+    fn theta_of(&self, pi: &[f64]) -> Option<Vec<f64>> {
+        // Logits within the box: entries below e^{−2R} of the largest are clamped.
+        let na = self.shape.n_actions;
+        let mut theta = vec![-self.bound; pi.len()];
+        for (s, row) in pi.chunks(na).enumerate() {
+            let top = row.iter().copied().fold(0.0f64, f64::max);
+            for (a, &p) in row.iter().enumerate() {
+                if p > 0.0 && top > 0.0 {
+                    theta[s * na + a] = (self.bound + (p / top).ln()).max(-self.bound);
+                }
+            }
+        }
+        Some(theta)
     }
     fn mask(&self) -> &ActionMask {
         &self.mask

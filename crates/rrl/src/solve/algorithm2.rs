@@ -179,6 +179,12 @@ impl<'a> Core<'a> {
         }
     }
 
+    /// Starts from `θ` instead of the uniform policy.
+    fn start_at(&mut self, theta: Vec<f64>) {
+        self.best.1 = theta.clone();
+        self.theta = theta;
+    }
+
     /// Robust evaluation of a step from the current iterate towards `theta`: where the
     /// utility is undefined at `theta` (e.g. a logarithm at a policy entry of 0), the step is
     /// halved until it is defined, which keeps the iterates strictly inside the simplex (the
@@ -354,6 +360,13 @@ impl<'a> Algorithm2<'a> {
             offered,
             rows,
         })
+    }
+
+    /// Starts from `θ` (projected onto `Θ`) instead of the uniform policy.
+    pub fn with_start(mut self, mut theta: Vec<f64>) -> Self {
+        self.core.policy.project(&mut theta);
+        self.core.start_at(theta);
+        self
     }
 
     /// `argmin` over `Θ ∩ ball(θ_k, β_k)` of `⟨G q, θ − θ_k⟩ + (σ_k/2)‖θ − θ_k‖²`, over the
@@ -544,6 +557,13 @@ impl<'a> DoubleLoop<'a> {
             flat: 0,
             window: f64::INFINITY,
         })
+    }
+
+    /// Starts from `θ` (projected onto `Θ`) instead of the uniform policy.
+    pub fn with_start(mut self, mut theta: Vec<f64>) -> Self {
+        self.core.policy.project(&mut theta);
+        self.core.start_at(theta);
+        self
     }
 }
 

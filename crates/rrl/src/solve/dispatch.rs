@@ -199,7 +199,10 @@ pub fn solve(
                 Arc::new(DirectKernel::new(lp.set.pattern().clone())),
                 lp.eval.clone(),
             );
-            let theta0 = lp.policy.uniform();
+            let (theta0, start_note) = match general_start(lp, &name)? {
+                Ok(s) => s,
+                Err(sol) => return Ok(*sol),
+            };
             let xi0 = lp.set.nominal().values().to_vec();
             let settings_json = serde_json::to_value(&s).expect("settings serialize");
             let alg = Algorithm1::new(&problem, lp.set.as_ref(), s.clone(), theta0, xi0)?;
@@ -230,9 +233,10 @@ pub fn solve(
             Ok(Solution {
                 status: r.status,
                 message: format!(
-                    "algorithm1 finished ({:?}): F = {:.6e} at the returned iterate, gradient mappings ‖G_θ‖ = {:.3e}, ‖G_ξ‖ = {:.3e}; worst case of the policy {:.6e}{}{floor}",
+                    "algorithm1 finished ({:?}): F = {:.6e} at the returned iterate, gradient mappings ‖G_θ‖ = {:.3e}, ‖G_ξ‖ = {:.3e}; worst case of the policy {:.6e}{}{floor}{}",
                     r.status, r.objective, r.grad_map_theta, r.grad_map_xi, ev.value,
-                    notes(&r.failure, r.interior_steps)
+                    notes(&r.failure, r.interior_steps),
+                    start_note.map(|n| format!("; {n}")).unwrap_or_default()
                 ),
                 command: "solve".into(),
                 algorithm: name,
@@ -254,19 +258,25 @@ pub fn solve(
             })
         }
         "algorithm2" | "double-loop" => {
+            let (theta0, start_note) = match general_start(lp, &name)? {
+                Ok(s) => s,
+                Err(sol) => return Ok(*sol),
+            };
             let (r, settings_json) = if name == "algorithm2" {
                 let mut s: Algorithm2Settings = settings_of(lp, &name)?;
                 s.evaluation.eval = lp.eval.clone();
                 let json = serde_json::to_value(&s).expect("settings serialize");
                 let alg =
-                    Algorithm2::new(&lp.mdp, lp.set.as_ref(), &lp.utility, lp.policy.clone(), s)?;
+                    Algorithm2::new(&lp.mdp, lp.set.as_ref(), &lp.utility, lp.policy.clone(), s)?
+                        .with_start(theta0);
                 (run(alg, observers, limits)?, json)
             } else {
                 let mut s: DoubleLoopSettings = settings_of(lp, &name)?;
                 s.evaluation.eval = lp.eval.clone();
                 let json = serde_json::to_value(&s).expect("settings serialize");
                 let alg =
-                    DoubleLoop::new(&lp.mdp, lp.set.as_ref(), &lp.utility, lp.policy.clone(), s)?;
+                    DoubleLoop::new(&lp.mdp, lp.set.as_ref(), &lp.utility, lp.policy.clone(), s)?
+                        .with_start(theta0);
                 (run(alg, observers, limits)?, json)
             };
             let occ = occupancy(lp, &r.kernel, &r.policy)?;
@@ -280,12 +290,13 @@ pub fn solve(
             Ok(Solution {
                 status: r.status,
                 message: format!(
-                    "{name} ended ({:?}) after {} iterations: worst case of the best policy {:.9e}, {} candidate kernels{}",
+                    "{name} ended ({:?}) after {} iterations: worst case of the best policy {:.9e}, {} candidate kernels{}{}",
                     r.status,
                     r.iterations,
                     r.worst_case,
                     r.candidates.len(),
-                    notes(&r.failure, r.interior_steps)
+                    notes(&r.failure, r.interior_steps),
+                    start_note.map(|n| format!("; {n}")).unwrap_or_default()
                 ),
                 command: "solve".into(),
                 algorithm: name,
@@ -346,14 +357,110 @@ fn policy_worst_case(
 fn occupancy(lp: &LoadedProblem, kernel: &Kernel, pi: &[f64]) -> Result<Vec<f64>, DispatchError> {
     let shape = Shape::new(lp.mdp.n_states(), lp.mdp.n_actions());
     let mut ev = Evaluator::new(shape, lp.eval.clone());
-    let e = ev.evaluate(
-        lp.mdp.gamma(),
-        lp.mdp.initial(),
-        kernel,
-        pi,
-        lp.utility.as_ref(),
-    )?;
+    // The occupancy does not depend on the utility (which may be undefined at `pi`).
+    let zero = crate::utility::Linear::new(vec![0.0; shape.len()]);
+    let e = ev.evaluate(lp.mdp.gamma(), lp.mdp.initial(), kernel, pi, &zero)?;
     Ok(e.occupancy.clone())
+}
+
+/// A start `θ` with a note on how it was found, or the solution to report when there is none.
+type StartOrEnd = Result<(Vec<f64>, Option<String>), Box<Solution>>;
+
+/// Where a general-utility solver starts: `[policy] start` or the uniform policy, moved to a
+/// strictly feasible one for a log barrier (SPEC §4). `Err` carries the solution to report
+/// when there is none (status `infeasible` or `failed`).
+fn general_start(lp: &LoadedProblem, name: &str) -> Result<StartOrEnd, DispatchError> {
+    let uniform = lp.policy.uniform();
+    let start_pi = match &lp.start {
+        Some(pi) => pi.clone(),
+        None => lp.policy.policy_of_theta(&uniform),
+    };
+    let theta_of = |pi: &[f64]| lp.policy.theta_of(pi).expect("checked when loaded");
+    let given = |note: Option<String>| match &lp.start {
+        Some(pi) => Ok(Ok((theta_of(pi), note))),
+        None => Ok(Ok((uniform.clone(), note))),
+    };
+    match super::feasible::barrier_start(
+        &lp.mdp,
+        lp.set.as_ref(),
+        lp.utility.as_ref(),
+        &lp.eval,
+        &start_pi,
+    )? {
+        super::feasible::Start::AsGiven => given(None),
+        super::feasible::Start::Found { policy, note } => {
+            let theta = lp.policy.theta_of(&policy);
+            match theta {
+                Some(t) => Ok(Ok((t, Some(note)))),
+                None => given(Some(format!(
+                    "{note}, but the {} parameterization cannot start there",
+                    lp.policy.name()
+                ))),
+            }
+        }
+        super::feasible::Start::Infeasible {
+            index,
+            value,
+            threshold,
+            policy,
+        } => {
+            let sign = lp.mdp.sense().sign();
+            let message = format!(
+                "infeasible: no policy keeps constraint {index} strictly below its threshold under every kernel of the set; its smallest robust value is {:.9e} (threshold {:.9e}), attained by the reported policy (robust DP on the constraint cost)",
+                sign * value,
+                sign * threshold
+            );
+            Ok(Err(Box::new(early_solution(
+                lp,
+                name,
+                Status::Infeasible,
+                message,
+                &policy,
+                sign * value,
+            )?)))
+        }
+        super::feasible::Start::NotFound { note } => Ok(Err(Box::new(early_solution(
+            lp,
+            name,
+            Status::Failed,
+            note,
+            &start_pi,
+            f64::NAN,
+        )?))),
+    }
+}
+
+/// A solution that ends before any solver runs (no feasible start).
+fn early_solution(
+    lp: &LoadedProblem,
+    name: &str,
+    status: Status,
+    message: String,
+    pi: &[f64],
+    objective: f64,
+) -> Result<Solution, DispatchError> {
+    let kernel = lp.set.nominal().clone();
+    Ok(Solution {
+        status,
+        message,
+        command: "solve".into(),
+        algorithm: name.into(),
+        objective,
+        objective_sense: "constraint".into(),
+        worst_case: objective,
+        lower_bound: None,
+        gap: None,
+        policy: rows(pi, lp.mdp.n_actions()),
+        occupancy: rows(&occupancy(lp, &kernel, pi)?, lp.mdp.n_actions()),
+        kernel: dense_kernel(&kernel),
+        values: None,
+        iterations: 0,
+        samples: 0,
+        seconds: 0.0,
+        seed: None,
+        settings: serde_json::json!({ "problem": lp.spec }),
+        rrl_version: crate::VERSION.into(),
+    })
 }
 
 /// Robust evaluation of a given policy: exact for a linear utility, successive linearization

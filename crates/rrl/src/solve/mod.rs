@@ -6,6 +6,7 @@
 pub mod algorithm1;
 pub mod algorithm2;
 pub mod dispatch;
+pub mod feasible;
 pub mod robust_dp;
 
 use std::time::Instant;
