@@ -659,3 +659,145 @@ fn robust_values_with_transition_costs_solve_the_bellman_equation_by_clarabel() 
     }
     assert_eq!(checked, 4 * 2 * 5);
 }
+
+#[test]
+fn every_set_stays_exact_with_floors() {
+    // Floors 0, non-binding, binding and at the limit, on three models and both supports;
+    // the case (uniform rows, s-rect-l2 0.2, floor 0.3) among them.
+    let uniform = {
+        let u = 1.0 / 3.0;
+        let c = [1.0, 0.5, 0.2, 0.0, 0.3, 0.9];
+        Mdp::from_dense(3, 2, 0.9, vec![1.0, 0.0, 0.0], &[u; 18], &c, Sense::Cost).unwrap()
+    };
+    let models = [
+        (uniform, Support::Full),
+        (random_mdp(21, 4, 2, 0.9), Support::Full),
+        (sparse_mdp(22, 5, 2), Support::Nominal),
+    ];
+    let mut checked = 0;
+    for (mi, (mdp, support)) in models.iter().enumerate() {
+        let nominal = rrl::ambiguity::nominal_on_support(mdp.kernel(), *support);
+        let p = nominal.pattern().clone();
+        let (ns, na) = (p.n_states(), p.n_actions());
+        // The largest floor every row admits: 1/len and the smallest nominal entry.
+        let fmax = (0..ns * na)
+            .map(|r| {
+                let row = p.row_ptr()[r]..p.row_ptr()[r + 1];
+                let low = nominal.values()[row.clone()]
+                    .iter()
+                    .copied()
+                    .fold(1.0, f64::min);
+                low.min(1.0 / row.len() as f64)
+            })
+            .fold(1.0, f64::min);
+        let floors = if mi == 0 {
+            vec![0.0, 0.1, 0.3, 1.0 / 3.0]
+        } else {
+            vec![0.0, 0.25 * fmax, 0.9 * fmax, fmax]
+        };
+        for name in SETS {
+            for &floor in &floors {
+                let by_state = name.starts_with("s-");
+                let radius = if name.ends_with("kl") { 0.2 } else { 0.2 };
+                let built = build(name, mdp.kernel(), &Radius::Scalar(radius), *support, floor);
+                let set = match built {
+                    Ok(s) => s,
+                    Err(AmbiguityError::Unsupported { .. }) if name.ends_with("kl") => continue,
+                    Err(e) => panic!("{name} floor {floor}: {e}"),
+                };
+                let blocks = if by_state { ns } else { ns * na };
+                let c = Case {
+                    set,
+                    name,
+                    radius: vec![radius; blocks],
+                    floor,
+                };
+                let mut r = rng(3000 + mi as u64);
+                let x0 = c.set.nominal().values().to_vec();
+                for s in 0..ns {
+                    let (v, w) = if mi == 0 && s == 1 {
+                        // The case: the policy (0.05, 0.95) at the robust values.
+                        (vec![2.547074, 1.838583, 2.347074], vec![0.05, 0.95])
+                    } else {
+                        let v: Vec<f64> = (0..ns).map(|_| 3.0 * unif(&mut r)).collect();
+                        (v, distribution(&mut r, na))
+                    };
+                    let mut xi = x0.clone();
+                    let got = c.set.worst_case(
+                        s,
+                        &w,
+                        Objective::new(&v),
+                        &mut xi,
+                        &mut OracleScratch::default(),
+                    );
+                    let tag = format!("{name} model {mi} {support:?} floor {floor} s={s}");
+                    for a in 0..na {
+                        let row = p.row(s, a);
+                        let sum: f64 = xi[row.clone()].iter().sum();
+                        assert!((sum - 1.0).abs() < 1e-9, "{tag}: row {a} sums to {sum}");
+                        assert!(
+                            xi[row].iter().all(|&x| x >= floor - 1e-12),
+                            "{tag}: row {a} below the floor"
+                        );
+                    }
+                    assert!(
+                        c.set.contains(&xi, 1e-9),
+                        "{tag}: oracle point outside the set"
+                    );
+                    let dot = |x: &[f64]| -> f64 {
+                        (0..na)
+                            .map(|a| {
+                                w[a] * p
+                                    .row(s, a)
+                                    .map(|k| x[k] * v[p.cols()[k] as usize])
+                                    .sum::<f64>()
+                            })
+                            .sum()
+                    };
+                    assert!(got >= dot(&x0) - 1e-12, "{tag}: worst case below nominal");
+                    let base = p.state_rows(s).start;
+                    let mut cp = Conic::new(p.state_rows(s).len());
+                    for a in 0..na {
+                        for k in p.row(s, a) {
+                            cp.q[k - base] = -w[a] * v[p.cols()[k] as usize];
+                        }
+                    }
+                    add_set(&mut cp, &c, s);
+                    let (_, obj) = cp.solve();
+                    assert!(
+                        (got + obj).abs() < 1e-7,
+                        "{tag}: oracle {got} vs clarabel {}",
+                        -obj
+                    );
+                    // The projection of a perturbed point, against clarabel's QP.
+                    let y: Vec<f64> = x0.iter().map(|&x| x + 0.6 * (unif(&mut r) - 0.5)).collect();
+                    let mut x = y.clone();
+                    c.set.project(&mut x);
+                    assert!(
+                        c.set.contains(&x, 1e-9),
+                        "{tag}: projection outside the set"
+                    );
+                    let rows = p.state_rows(s);
+                    let mut cp = Conic::new(rows.len());
+                    for k in rows.clone() {
+                        cp.p_diag[k - rows.start] = 1.0;
+                        cp.q[k - rows.start] = -y[k];
+                    }
+                    add_set(&mut cp, &c, s);
+                    let (sol, _) = cp.solve();
+                    let ours: f64 = rows.clone().map(|k| (x[k] - y[k]).powi(2)).sum();
+                    let theirs: f64 = rows
+                        .clone()
+                        .map(|k| (sol[k - rows.start] - y[k]).powi(2))
+                        .sum();
+                    assert!(
+                        ours <= theirs + 1e-9,
+                        "{tag}: projection {ours} vs clarabel {theirs}"
+                    );
+                    checked += 1;
+                }
+            }
+        }
+    }
+    assert!(checked > 150, "{checked} cases");
+}

@@ -123,8 +123,14 @@ impl L2Ball {
         let r = p.row(s, a);
         let x0 = &self.nominal.values()[r.clone()];
         let (v, cols) = (obj.v, &obj.cols(p)[r.clone()]);
+        // Shifted by −t·max v (the projection ignores a constant shift) so that a large t
+        // does not cancel the row's mass above the floor away.
+        let top = cols
+            .iter()
+            .map(|&c| v[c as usize])
+            .fold(f64::NEG_INFINITY, f64::max);
         for (i, &c) in cols.iter().enumerate() {
-            out[i] = x0[i] + t * v[c as usize];
+            out[i] = x0[i] + t * (v[c as usize] - top);
         }
         simplex::project_floor(&mut out[..r.len()], self.floor, 1.0, sort);
         let q = cols
@@ -438,8 +444,21 @@ fn solve_path(
 ) -> f64 {
     let eval = |t: f64, x: &mut Vec<f64>, sort: &mut Vec<f64>| -> (f64, f64, f64, f64) {
         // Returns ‖x(t) − x0‖² and the coefficients (A, B, C) of that quadratic on t's piece.
+        // Each row is shifted by −t·max(d_row) before the projection (which a constant shift
+        // does not change): for large t, x0 + t d − τ would cancel catastrophically and lose
+        // the row's mass above the floor.
         x.clear();
-        x.extend(x0.iter().zip(d).map(|(a, b)| a + t * b));
+        x.extend_from_slice(x0);
+        for r in rows {
+            let r = r.start - offset..r.end - offset;
+            let top = d[r.clone()]
+                .iter()
+                .copied()
+                .fold(f64::NEG_INFINITY, f64::max);
+            for k in r {
+                x[k] += t * (d[k] - top);
+            }
+        }
         let (mut qa, mut qb, mut qc) = (0.0, 0.0, 0.0);
         for r in rows {
             let r = r.start - offset..r.end - offset;

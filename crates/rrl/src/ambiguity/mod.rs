@@ -356,6 +356,47 @@ impl AmbiguitySet for NoAmbiguity {
     }
 }
 
+/// What is wrong with kernel values `xi` as a member of `set`, within `tol`: a row off the
+/// simplex (naming it), or outside the set's radius or floor; `None` when it is a member.
+/// Solvers run this on every kernel they report, so a defect becomes a failed status rather
+/// than a wrong answer.
+pub fn kernel_trouble(set: &dyn AmbiguitySet, xi: &[f64], tol: f64) -> Option<String> {
+    let p = set.pattern();
+    if xi.len() != p.nnz() {
+        return Some(format!(
+            "the kernel has {} entries, the set's pattern {}",
+            xi.len(),
+            p.nnz()
+        ));
+    }
+    for s in 0..p.n_states() {
+        for a in 0..p.n_actions() {
+            let row = &xi[p.row(s, a)];
+            let sum: f64 = row.iter().sum();
+            let within = (sum - 1.0).abs() <= tol; // false for NaN
+            if !within {
+                return Some(format!(
+                    "{}: kernel row (s={s}, a={a}) sums to {sum}, not 1",
+                    set.name()
+                ));
+            }
+            if let Some(v) = row.iter().find(|&&v| v < -tol || v.is_nan()) {
+                return Some(format!(
+                    "{}: kernel row (s={s}, a={a}) has the entry {v}",
+                    set.name()
+                ));
+            }
+        }
+    }
+    if !set.contains(xi, tol) {
+        return Some(format!(
+            "{}: the kernel lies outside the set (its radius or floor) by more than {tol:e}",
+            set.name()
+        ));
+    }
+    None
+}
+
 /// Checks a floor against every row of the pattern and the nominal kernel.
 pub(crate) fn check_floor(
     set: &'static str,

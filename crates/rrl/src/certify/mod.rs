@@ -441,7 +441,15 @@ pub struct Certificate {
     pub bound_policy: Vec<f64>,
     /// How each kernel's bound was computed, with its value.
     pub bounds: Vec<(String, f64)>,
+    /// What makes the certificate unusable, if anything: a kernel outside the set or a gap
+    /// negative beyond the solvers' tolerance (`GAP_TOLERANCE` relative). Callers report such a
+    /// certificate as a failure, never as an answer.
+    pub trouble: Option<String>,
 }
+
+/// How negative a gap may be (relative to `max(1, |upper|)`) before it signals an error
+/// rather than the conic solver's accuracy.
+pub const GAP_TOLERANCE: f64 = 1e-7;
 
 /// Certifies `pi`: the worst case by robust evaluation, and lower bounds at the nominal kernel,
 /// the worst kernel of `pi`, the saddle kernel of one robust Bellman step at the policy's
@@ -510,13 +518,25 @@ pub fn certify(
         }
     }
     let (lower, bound_kernel, bound_policy) = best.expect("at least the nominal kernel");
+    let gap = ev.value - lower;
+    let trouble = crate::ambiguity::kernel_trouble(set, ev.kernel.values(), 1e-9)
+        .map(|t| format!("the worst kernel found is invalid: {t}"))
+        .or_else(|| {
+            (gap < -GAP_TOLERANCE * ev.value.abs().max(1.0) || gap.is_nan()).then(|| {
+                format!(
+                    "the gap {gap:e} is negative beyond the solvers' tolerance (worst case {:e}, bound {lower:e}): the worst case is under-estimated or a bound is wrong",
+                    ev.value
+                )
+            })
+        });
     Ok(Certificate {
         upper: ev.value,
         lower,
-        gap: ev.value - lower,
+        gap,
         worst_kernel: ev.kernel,
         bound_kernel,
         bound_policy,
         bounds,
+        trouble,
     })
 }

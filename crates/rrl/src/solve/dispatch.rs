@@ -119,8 +119,22 @@ fn notes(failure: &Option<String>, interior: usize) -> String {
     out
 }
 
-/// Runs `algorithm` (or the problem's, or the default) on a loaded problem.
+/// Runs `algorithm` (or the problem's, or the default) on a loaded problem. A reported
+/// kernel outside the set makes the status `failed`.
 pub fn solve(
+    lp: &LoadedProblem,
+    algorithm: Option<&str>,
+    seed: Option<u64>,
+    observers: &mut [&mut dyn Observer],
+    limits: Limits,
+) -> Result<Solution, DispatchError> {
+    Ok(guard_kernel(
+        lp,
+        solve_unguarded(lp, algorithm, seed, observers, limits)?,
+    ))
+}
+
+fn solve_unguarded(
     lp: &LoadedProblem,
     algorithm: Option<&str>,
     seed: Option<u64>,
@@ -464,8 +478,12 @@ fn early_solution(
 }
 
 /// Robust evaluation of a given policy: exact for a linear utility, successive linearization
-/// otherwise (SPEC §9).
+/// otherwise (SPEC §9). A worst kernel outside the set makes the status `failed`.
 pub fn evaluate(lp: &LoadedProblem, pi: &[f64]) -> Result<Solution, DispatchError> {
+    Ok(guard_kernel(lp, evaluate_unguarded(lp, pi)?))
+}
+
+fn evaluate_unguarded(lp: &LoadedProblem, pi: &[f64]) -> Result<Solution, DispatchError> {
     let clock = std::time::Instant::now();
     let na = lp.mdp.n_actions();
     if lp.is_linear() {
@@ -545,18 +563,7 @@ pub fn evaluate(lp: &LoadedProblem, pi: &[f64]) -> Result<Solution, DispatchErro
 /// solution's policy and kernel; bounds are reported in the solution's sense.
 pub fn add_certificate(lp: &LoadedProblem, sol: &mut Solution) -> Result<(), DispatchError> {
     let pi: Vec<f64> = sol.policy.iter().flatten().copied().collect();
-    let extra: Vec<f64> = sol.kernel.iter().flatten().flatten().copied().collect();
-    // The solution's kernel, on the set's pattern.
-    let p = lp.set.pattern();
-    let (ns, na) = (p.n_states(), p.n_actions());
-    let mut on_pattern = vec![0.0; p.nnz()];
-    for s in 0..ns {
-        for a in 0..na {
-            for k in p.row(s, a) {
-                on_pattern[k] = extra[(s * na + a) * ns + p.cols()[k] as usize];
-            }
-        }
-    }
+    let on_pattern = kernel_on_set(lp, sol);
     let c = crate::certify::certify(
         &lp.mdp,
         lp.set.as_ref(),
@@ -575,5 +582,39 @@ pub fn add_certificate(lp: &LoadedProblem, sol: &mut Solution) -> Result<(), Dis
         "{}; certificate: worst case {upper:.9}, bound {lower:.9}, gap {:.3e}",
         sol.message, c.gap
     );
+    if let Some(t) = c.trouble {
+        sol.status = Status::Failed;
+        sol.message = format!("{}; certificate failed: {t}", sol.message);
+    }
     Ok(())
+}
+
+/// The solution's kernel (dense `[s][a][s']`) on the set's pattern.
+fn kernel_on_set(lp: &LoadedProblem, sol: &Solution) -> Vec<f64> {
+    let dense: Vec<f64> = sol.kernel.iter().flatten().flatten().copied().collect();
+    let p = lp.set.pattern();
+    let (ns, na) = (p.n_states(), p.n_actions());
+    let mut on_pattern = vec![0.0; p.nnz()];
+    for s in 0..ns {
+        for a in 0..na {
+            for k in p.row(s, a) {
+                on_pattern[k] = dense[(s * na + a) * ns + p.cols()[k] as usize];
+            }
+        }
+    }
+    on_pattern
+}
+
+/// Marks a solution failed when its kernel is not a member of the set (SPEC §3: every set
+/// stays exact; a defect is a failure, never an answer).
+fn guard_kernel(lp: &LoadedProblem, mut sol: Solution) -> Solution {
+    let xi = kernel_on_set(lp, &sol);
+    if let Some(t) = crate::ambiguity::kernel_trouble(lp.set.as_ref(), &xi, 1e-9) {
+        sol.status = Status::Failed;
+        sol.message = format!(
+            "{}; failed: the reported kernel is invalid: {t}",
+            sol.message
+        );
+    }
+    sol
 }
