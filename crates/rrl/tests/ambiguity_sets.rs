@@ -698,7 +698,7 @@ fn every_set_stays_exact_with_floors() {
         for name in SETS {
             for &floor in &floors {
                 let by_state = name.starts_with("s-");
-                let radius = if name.ends_with("kl") { 0.2 } else { 0.2 };
+                let radius = 0.2;
                 let built = build(name, mdp.kernel(), &Radius::Scalar(radius), *support, floor);
                 let set = match built {
                     Ok(s) => s,
