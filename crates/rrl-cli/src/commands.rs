@@ -102,8 +102,7 @@ pub fn policy_command(
     quiet: bool,
 ) -> Result<ExitCode> {
     let lp = problem::load(file)?;
-    let text =
-        std::fs::read_to_string(policy).with_context(|| format!("reading {}", policy.display()))?;
+    let text = output::read_input(policy)?;
     let pi = rrl::io::result::read_policy(&text, &lp.mdp, &policy.display().to_string())
         .map_err(anyhow::Error::msg)?;
     let mut solution = dispatch::evaluate(&lp, &pi)?;
@@ -161,14 +160,12 @@ pub fn convert(
         };
         match format_of(input) {
             Some(Format::Craam) => {
-                let text = std::fs::read_to_string(input)
-                    .with_context(|| format!("reading {}", input.display()))?;
+                let text = output::read_input(input)?;
                 rrl::io::craam::parse(&text, need_gamma()?)
                     .with_context(|| input.display().to_string())?
             }
             Some(Format::Json) => {
-                let text = std::fs::read_to_string(input)
-                    .with_context(|| format!("reading {}", input.display()))?;
+                let text = output::read_input(input)?;
                 rrl::io::model_json::parse(&text, gamma)
                     .with_context(|| input.display().to_string())?
             }

@@ -138,9 +138,30 @@ fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
-            ExitCode::from(2)
+            ExitCode::from(error_code(&e))
         }
     }
+}
+
+/// SPEC §1: 2 for bad input; 3 for an I/O or internal error (a file that cannot be written, a
+/// linear solve that failed outside any solver's iterations).
+fn error_code(e: &anyhow::Error) -> u8 {
+    use rrl::eval::EvalError;
+    use rrl::solve::dispatch::DispatchError;
+    use rrl::solve::SolveError;
+    for cause in e.chain() {
+        if cause.downcast_ref::<std::io::Error>().is_some() {
+            return 3;
+        }
+        if let Some(
+            DispatchError::Eval(EvalError::Linear(_))
+            | DispatchError::Solve(SolveError::Eval(EvalError::Linear(_))),
+        ) = cause.downcast_ref::<DispatchError>()
+        {
+            return 3;
+        }
+    }
+    2
 }
 
 fn real_main(cli: Cli) -> Result<ExitCode> {

@@ -78,3 +78,9 @@ pub fn write_dir(dest: &Path, files: &[(&str, Vec<u8>)]) -> Result<()> {
     }
     Ok(())
 }
+
+/// Reads an input file; a file that cannot be read is bad input (exit 2), so the I/O error
+/// becomes a message rather than a cause (which would mean exit 3, an output failure).
+pub fn read_input(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))
+}

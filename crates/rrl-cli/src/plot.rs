@@ -160,8 +160,7 @@ where
 
 /// Reads a JSONL log of records.
 pub fn read_log(path: &Path) -> Result<Vec<IterRecord>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = crate::output::read_input(path)?;
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())

@@ -546,3 +546,24 @@ fn values_use_the_utilitys_own_cost() {
         assert!((v - 10.0).abs() < 1e-8, "{v}");
     }
 }
+
+#[test]
+fn an_output_that_cannot_be_written_is_exit_three() {
+    // SPEC §1: 3 is an I/O or internal error; bad input stays 2.
+    let dir = tempfile::tempdir().unwrap();
+    let blocked = dir.path().join("file");
+    std::fs::write(&blocked, "not a folder").unwrap();
+    let a = rrl()
+        .arg("solve")
+        .arg(examples().join("two-state.toml"))
+        .arg("--out")
+        .arg(blocked.join("result.json"))
+        .assert()
+        .code(3);
+    assert!(String::from_utf8_lossy(&a.get_output().stderr).contains("result.json"));
+    rrl()
+        .arg("solve")
+        .arg(dir.path().join("missing.toml"))
+        .assert()
+        .code(2);
+}

@@ -31,7 +31,10 @@ fn run(dir: &Path, problem: &str, files: &[(&str, &str)], extra: &[&str], code: 
     let out = dir.join("out.json");
     let _ = std::fs::remove_file(&out);
     let mut cmd = rrl();
-    cmd.arg(extra[0]).arg(dir.join("problem.toml")).arg("--out").arg(&out);
+    cmd.arg(extra[0])
+        .arg(dir.join("problem.toml"))
+        .arg("--out")
+        .arg(&out);
     cmd.args(&extra[1..]);
     cmd.assert().code(code);
     serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap()
@@ -52,7 +55,10 @@ fn coin_flip_and_lottery_match_craam() {
             );
             let r = run(d.path(), &p, &[("coin.csv", COIN)], &["solve"], 0);
             for v in floats(&r["values"]) {
-                assert!((v - expect).abs() < 1e-7, "t={radius} {nature}: {v} vs {expect}");
+                assert!(
+                    (v - expect).abs() < 1e-7,
+                    "t={radius} {nature}: {v} vs {expect}"
+                );
             }
         }
     }
@@ -62,8 +68,18 @@ fn coin_flip_and_lottery_match_craam() {
     let p = "[mdp]\nsource = \"craam\"\npath = \"lottery.csv\"\ngamma = 0.9\n\
              [ambiguity]\nset = \"s-rect-l1\"\nradius = 1.0\nsupport = \"nominal\"\n\
              [solver]\nalgorithm = \"ppi\"\ntolerance = 1e-10\n";
-    let r = run(d.path(), p, &[("lottery.csv", lottery)], &["solve", "--certify"], 0);
-    assert!((floats(&r["values"])[0] - 19.125).abs() < 1e-7, "{}", r["values"]);
+    let r = run(
+        d.path(),
+        p,
+        &[("lottery.csv", lottery)],
+        &["solve", "--certify"],
+        0,
+    );
+    assert!(
+        (floats(&r["values"])[0] - 19.125).abs() < 1e-7,
+        "{}",
+        r["values"]
+    );
     let pol: Vec<Vec<f64>> = r["policy"].as_array().unwrap().iter().map(floats).collect();
     assert!((pol[0][0] - 0.75).abs() < 1e-7 && (pol[0][1] - 0.25).abs() < 1e-7);
     for row in &pol[1..] {
@@ -91,10 +107,19 @@ fn entropy_regularized_chain_from_every_general_utility_solver() {
     let pi_star = [0.701372, 0.685656, 0.736149];
     let d = tempfile::tempdir().unwrap();
     for alg in ["algorithm2", "double-loop"] {
-        let r = run(d.path(), &regularized_chain(1.0, alg), &[("chain.csv", CHAIN)], &["solve"], 0);
+        let r = run(
+            d.path(),
+            &regularized_chain(1.0, alg),
+            &[("chain.csv", CHAIN)],
+            &["solve"],
+            0,
+        );
         let v = floats(&r["values"]);
         for s in 0..3 {
-            assert!((v[s] - v_star[s]).abs() < 1e-5 * v_star[s], "{alg}: V = {v:?}");
+            assert!(
+                (v[s] - v_star[s]).abs() < 1e-5 * v_star[s],
+                "{alg}: V = {v:?}"
+            );
             let p1 = floats(&r["policy"][s])[1];
             assert!((p1 - pi_star[s]).abs() < 1e-5, "{alg}: π(1|{s}) = {p1}");
         }
@@ -109,7 +134,10 @@ fn entropy_regularized_chain_from_every_general_utility_solver() {
         0,
     );
     let v = floats(&r["values"]);
-    assert!((v[0] - v_star[0]).abs() < 0.02 * v_star[0], "algorithm1: {v:?}");
+    assert!(
+        (v[0] - v_star[0]).abs() < 0.02 * v_star[0],
+        "algorithm1: {v:?}"
+    );
     // Optima near the boundary: Algorithm 2 certifies them; every solver finishes with a
     // written result and never reports bad input.
     for mu in [0.1, 0.01] {
@@ -163,8 +191,15 @@ fn constrained_problems_find_a_feasible_start_or_say_infeasible() {
     let f = r["objective"].as_f64().unwrap();
     assert!((f - 0.762857).abs() < 1e-4, "algorithm2: {f}");
     assert!(r["gap"].as_f64().unwrap().abs() < 1e-4);
-    assert!((floats(&r["policy"][0])[1] - 0.1346).abs() < 1e-3, "{}", r["policy"]);
-    assert!(r["message"].as_str().unwrap().contains("strictly feasible start"));
+    assert!(
+        (floats(&r["policy"][0])[1] - 0.1346).abs() < 1e-3,
+        "{}",
+        r["policy"]
+    );
+    assert!(r["message"]
+        .as_str()
+        .unwrap()
+        .contains("strictly feasible start"));
     let p = d.path().join("problem.toml");
     std::fs::write(&p, constrained("double-loop", 0.1)).unwrap();
     let out = d.path().join("dl.json");
@@ -182,7 +217,10 @@ fn constrained_problems_find_a_feasible_start_or_say_infeasible() {
         1,
     );
     assert_eq!(r["status"], "infeasible");
-    assert!(r["objective"].as_f64().unwrap().abs() < 1e-9, "smallest value 0");
+    assert!(
+        r["objective"].as_f64().unwrap().abs() < 1e-9,
+        "smallest value 0"
+    );
 }
 
 #[test]
@@ -201,14 +239,34 @@ fn s_rect_l2_with_a_binding_floor_stays_in_the_simplex() {
     std::fs::write(d.path().join("pol.json"), policy).unwrap();
     let pol = d.path().join("pol.json");
     let pol = pol.to_str().unwrap();
-    let r = run(d.path(), p, &[("m.json", &model)], &["evaluate", "--policy", pol], 0);
-    assert!((r["worst_case"].as_f64().unwrap() - 3.137).abs() < 1e-9, "{}", r["worst_case"]);
+    let r = run(
+        d.path(),
+        p,
+        &[("m.json", &model)],
+        &["evaluate", "--policy", pol],
+        0,
+    );
+    assert!(
+        (r["worst_case"].as_f64().unwrap() - 3.137).abs() < 1e-9,
+        "{}",
+        r["worst_case"]
+    );
     for s in r["kernel"].as_array().unwrap() {
         for row in s.as_array().unwrap() {
             let sum: f64 = floats(row).iter().sum();
             assert!((sum - 1.0).abs() < 1e-12, "row sums to {sum}");
         }
     }
-    let r = run(d.path(), p, &[("m.json", &model)], &["certify", "--policy", pol], 0);
-    assert!(r["gap"].as_f64().unwrap() >= -1e-9, "negative gap {}", r["gap"]);
+    let r = run(
+        d.path(),
+        p,
+        &[("m.json", &model)],
+        &["certify", "--policy", pol],
+        0,
+    );
+    assert!(
+        r["gap"].as_f64().unwrap() >= -1e-9,
+        "negative gap {}",
+        r["gap"]
+    );
 }
