@@ -113,7 +113,7 @@ fn notes(failure: &Option<String>, interior: usize) -> String {
     }
     if interior > 0 {
         out.push_str(&format!(
-            "; {interior} steps kept strictly inside the simplex (the utility takes logarithms)"
+            "; {interior} steps shortened to stay where the utility is defined (strictly inside the simplex or the constraints)"
         ));
     }
     out
