@@ -53,7 +53,19 @@ fn coin_flip_and_lottery_match_craam() {
                  [ambiguity]\nset = \"sa-rect-l1\"\nradius = {radius}\nsupport = \"nominal\"\n\
                  [solver]\nalgorithm = \"ppi\"\nnature = \"{nature}\"\ntolerance = 1e-10\n"
             );
-            let r = run(d.path(), &p, &[("coin.csv", COIN)], &["solve"], 0);
+            let extra: &[&str] = if nature == "adversarial" {
+                &["solve", "--certify"]
+            } else {
+                &["solve"]
+            };
+            let r = run(d.path(), &p, &[("coin.csv", COIN)], extra, 0);
+            if nature == "adversarial" {
+                assert!(
+                    r["gap"].as_f64().unwrap().abs() < 1e-6,
+                    "t={radius}: gap {}",
+                    r["gap"]
+                );
+            }
             for v in floats(&r["values"]) {
                 assert!(
                     (v - expect).abs() < 1e-7,

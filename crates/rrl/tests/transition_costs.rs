@@ -205,3 +205,41 @@ fn a_row_of_zeros_needs_a_mask() {
     .unwrap();
     assert!(!m.is_available(1, 1) && m.is_available(1, 0));
 }
+
+#[test]
+fn an_unavailable_action_is_the_same_as_a_copy_of_an_offered_one() {
+    // Duplicating a state's only action changes no robust value (the agent can put all its
+    // weight on one copy and nature gains nothing from a row without weight), for every set.
+    let partial = craam::parse(LOTTERY, 0.9).unwrap();
+    let mut dup = String::from(LOTTERY);
+    for (s, r) in [(1, 2), (2, 3), (3, 1), (4, 4)] {
+        dup.push_str(&format!("{s},1,{s},1,{r}\n"));
+    }
+    let full = craam::parse(&dup, 0.9).unwrap();
+    assert!(full.available().is_empty());
+    for set in [
+        "sa-rect-l1",
+        "s-rect-l1",
+        "sa-rect-linf",
+        "s-rect-linf",
+        "sa-rect-l2",
+        "s-rect-l2",
+        "sa-rect-kl",
+    ] {
+        for m in METHODS {
+            let a = run(&partial, set, 0.4, Nature::Adversarial, m);
+            let b = run(&full, set, 0.4, Nature::Adversarial, m);
+            for s in 0..5 {
+                assert!(
+                    (a.values[s] - b.values[s]).abs() < 1e-7,
+                    "{set} {m:?} V({s}): {} vs {}",
+                    a.values[s],
+                    b.values[s]
+                );
+                if s > 0 {
+                    assert_eq!(a.policy[s * 2 + 1], 0.0, "{set} {m:?} state {s}");
+                }
+            }
+        }
+    }
+}
