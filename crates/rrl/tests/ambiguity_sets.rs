@@ -24,21 +24,26 @@ const SETS: [&str; 7] = [
     "sa-rect-kl",
 ];
 
+/// Row `(s, a)` of a random sparse model: 2..=ns distinct next states and their probabilities.
+fn random_row(r: &mut rand_chacha::ChaCha8Rng, ns: usize) -> Vec<(usize, f64)> {
+    let k = 2 + (r.next_u64() as usize) % (ns - 1);
+    let mut next: Vec<usize> = (0..ns).collect();
+    for i in 0..ns {
+        let j = i + (r.next_u64() as usize) % (ns - i);
+        next.swap(i, j);
+    }
+    let p = distribution(r, k);
+    next[..k].iter().copied().zip(p).collect()
+}
+
 /// A model whose rows list 2..=ns next states (so `support = "nominal"` differs from full).
 fn sparse_mdp(seed: u64, ns: usize, na: usize) -> Mdp {
     let mut r = rng(seed);
     let mut b = MdpBuilder::new(ns, na, Sense::Cost);
     for s in 0..ns {
         for a in 0..na {
-            let k = 2 + (r.next_u64() as usize) % (ns - 1);
-            let mut next: Vec<usize> = (0..ns).collect();
-            for i in 0..ns {
-                let j = i + (r.next_u64() as usize) % (ns - i);
-                next.swap(i, j);
-            }
-            let p = distribution(&mut r, k);
-            for (i, &t) in next[..k].iter().enumerate() {
-                b.add_transition(s, a, t, p[i]);
+            for (t, p) in random_row(&mut r, ns) {
+                b.add_transition(s, a, t, p);
             }
             b.set_cost(s, a, unif(&mut r));
         }
@@ -554,16 +559,9 @@ fn transition_cost_mdp(
     let mut costs = std::collections::HashMap::new();
     for s in 0..ns {
         for a in 0..na {
-            let k = 2 + (r.next_u64() as usize) % (ns - 1);
-            let mut next: Vec<usize> = (0..ns).collect();
-            for i in 0..ns {
-                let j = i + (r.next_u64() as usize) % (ns - i);
-                next.swap(i, j);
-            }
-            let p = distribution(&mut r, k);
-            for (i, &t) in next[..k].iter().enumerate() {
+            for (t, p) in random_row(&mut r, ns) {
                 let c = 2.0 * unif(&mut r) - 0.5;
-                b.add_transition_with_cost(s, a, t, p[i], c);
+                b.add_transition_with_cost(s, a, t, p, c);
                 costs.insert((s, a, t), c);
             }
         }

@@ -14,33 +14,6 @@ use rrl::robust::{Nature, RobustMdp};
 use rrl::solve::robust_dp::{solve, DpMethod, DpResult, DpSettings};
 use rrl::solve::Status;
 
-const METHODS: [DpMethod; 4] = [
-    DpMethod::ValueIteration,
-    DpMethod::GaussSeidel,
-    DpMethod::ModifiedPolicyIteration,
-    DpMethod::PartialPolicyIteration,
-];
-
-fn run(
-    mdp: &Mdp,
-    set: &str,
-    radius: f64,
-    support: Support,
-    nature: Nature,
-    m: DpMethod,
-) -> DpResult {
-    let set = build(set, mdp.kernel(), &Radius::Scalar(radius), support, 0.0).unwrap();
-    let settings = DpSettings {
-        method: m,
-        nature,
-        tolerance: 1e-9,
-        ..DpSettings::default()
-    };
-    let r = solve(RobustMdp::new(mdp, set.as_ref(), nature), settings).unwrap();
-    assert_eq!(r.status, Status::Converged, "{}", r.message);
-    r
-}
-
 #[test]
 fn craam_l1_oracle() {
     // z = [1,2,5,4] under q̄ = [0.4,0.3,0.1,0.2]: nature minimizes the reward.

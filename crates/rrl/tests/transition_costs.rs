@@ -3,38 +3,17 @@
 
 #![allow(clippy::needless_range_loop)]
 
-use rrl::ambiguity::{build, Radius, Support};
+mod common;
+
+use common::METHODS;
+use rrl::ambiguity::Support;
 use rrl::io::craam;
 use rrl::model::{Mdp, MdpBuilder, Sense};
-use rrl::robust::{Nature, RobustMdp};
-use rrl::solve::robust_dp::{solve, DpMethod, DpResult, DpSettings};
-use rrl::solve::Status;
-
-const METHODS: [DpMethod; 4] = [
-    DpMethod::ValueIteration,
-    DpMethod::GaussSeidel,
-    DpMethod::ModifiedPolicyIteration,
-    DpMethod::PartialPolicyIteration,
-];
+use rrl::robust::Nature;
+use rrl::solve::robust_dp::{DpMethod, DpResult};
 
 fn run(mdp: &Mdp, set: &str, radius: f64, nature: Nature, m: DpMethod) -> DpResult {
-    let set = build(
-        set,
-        mdp.kernel(),
-        &Radius::Scalar(radius),
-        Support::Nominal,
-        0.0,
-    )
-    .unwrap();
-    let settings = DpSettings {
-        method: m,
-        nature,
-        tolerance: 1e-9,
-        ..DpSettings::default()
-    };
-    let r = solve(RobustMdp::new(mdp, set.as_ref(), nature), settings).unwrap();
-    assert_eq!(r.status, Status::Converged, "{}", r.message);
-    r
+    common::run(mdp, set, radius, Support::Nominal, nature, m)
 }
 
 /// Two states, one action: from either state to 0 (reward 1) or 1 (reward 2), ½ each.

@@ -6,7 +6,47 @@ pub mod conic;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use rrl::ambiguity::{build, Support};
 use rrl::model::{Mdp, Sense};
+use rrl::robust::{Nature, RobustMdp};
+use rrl::solve::robust_dp::{solve, DpMethod, DpResult, DpSettings};
+use rrl::solve::Status;
+
+/// Every robust DP method.
+pub const METHODS: [DpMethod; 4] = [
+    DpMethod::ValueIteration,
+    DpMethod::GaussSeidel,
+    DpMethod::ModifiedPolicyIteration,
+    DpMethod::PartialPolicyIteration,
+];
+
+/// A robust DP solve to 1e-9 with a scalar radius; it must converge.
+pub fn run(
+    mdp: &Mdp,
+    set: &str,
+    radius: f64,
+    support: Support,
+    nature: Nature,
+    m: DpMethod,
+) -> DpResult {
+    let set = build(
+        set,
+        mdp.kernel(),
+        &rrl::ambiguity::Radius::Scalar(radius),
+        support,
+        0.0,
+    )
+    .unwrap();
+    let settings = DpSettings {
+        method: m,
+        nature,
+        tolerance: 1e-9,
+        ..DpSettings::default()
+    };
+    let r = solve(RobustMdp::new(mdp, set.as_ref(), nature), settings).unwrap();
+    assert_eq!(r.status, Status::Converged, "{}", r.message);
+    r
+}
 
 pub fn rng(seed: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed)
