@@ -184,6 +184,17 @@ fn transition_costs_keep_every_row_and_their_expectation() {
     assert_eq!(m.cost()[0], 0.25 * 4.0 + 0.75 * 8.0);
     let tc = m.transition_cost().expect("costs on transitions are kept");
     assert_eq!(tc.values(), &[4.0, 8.0, 0.0]);
+    // A transition given once keeps its cost exactly (p·c/p would round), also at p = 0.
+    let mut b = MdpBuilder::new(2, 1, Sense::Reward);
+    b.add_transition_with_cost(0, 0, 0, 0.1, 0.3)
+        .add_transition_with_cost(0, 0, 1, 0.9, 0.3)
+        .add_transition_with_cost(1, 0, 0, 0.0, 7.0)
+        .add_transition_with_cost(1, 0, 1, 1.0, 0.3);
+    let m = b.build().unwrap();
+    assert_eq!(
+        m.transition_cost().unwrap().values(),
+        &[-0.3, -0.3, -7.0, -0.3]
+    );
     // A model with costs per pair only stores none.
     let mut b = MdpBuilder::new(1, 1, Sense::Cost);
     b.add_transition(0, 0, 0, 1.0).set_cost(0, 0, 3.0);

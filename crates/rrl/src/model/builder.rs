@@ -24,8 +24,9 @@ pub struct MdpBuilder {
     row_tolerance: f64,
     rows: Vec<BTreeMap<usize, f64>>,
     cost: Vec<f64>,
-    /// `Σ p · c` per `(s, a, s')` (divided by the probability when built).
-    transition_cost: Vec<BTreeMap<usize, f64>>,
+    /// Per `(s, a, s')`: `Σ p · c`, `Σ c` and how many times it was given (a transition given
+    /// once keeps its cost exactly; repeats average by probability).
+    transition_cost: Vec<BTreeMap<usize, (f64, f64, u32)>>,
     /// Whether some transition carries a nonzero cost of its own.
     has_transition_cost: bool,
     declared: Vec<bool>,
@@ -113,7 +114,10 @@ impl MdpBuilder {
     ) -> &mut Self {
         if let Some(r) = self.slot(s, a, next) {
             *self.rows[r].entry(next).or_insert(0.0) += p;
-            *self.transition_cost[r].entry(next).or_insert(0.0) += p * c;
+            let e = self.transition_cost[r].entry(next).or_insert((0.0, 0.0, 0));
+            e.0 += p * c;
+            e.1 += c;
+            e.2 += 1;
             if c != 0.0 {
                 self.has_transition_cost = true;
             }
@@ -233,9 +237,17 @@ impl MdpBuilder {
                     sum += p;
                     cols.push(next as u32);
                     values.push(p);
-                    let pc = self.transition_cost[r].get(&next).copied().unwrap_or(0.0);
+                    let (pc, c_sum, n) = self.transition_cost[r]
+                        .get(&next)
+                        .copied()
+                        .unwrap_or((0.0, 0.0, 0));
                     tsum += pc;
-                    let c = if p > 0.0 { pc / p } else { 0.0 };
+                    let c = match n {
+                        0 => 0.0,
+                        1 => c_sum,
+                        _ if p > 0.0 => pc / p,
+                        _ => c_sum / f64::from(n),
+                    };
                     let c = self.cost[r] + c;
                     if !c.is_finite() {
                         return Err(ModelError::TransitionCost {

@@ -38,7 +38,7 @@ pub struct RobustMdp<'a> {
     dense_rows: bool,
     /// Cost per pair `c(s, a)` (internal sense).
     cost: Vec<f64>,
-    /// Per-entry costs of the states in `entry_states`, on the set's pattern.
+    /// Per-entry costs of the states with rows of unequal costs, on the set's pattern.
     entry: Option<EntryCosts>,
 }
 
@@ -214,15 +214,13 @@ impl<'a> RobustMdp<'a> {
     }
 
     /// The state's per-pair costs, with actions the state does not offer priced above
-    /// anything an offered action can cost (so no robust choice takes them), into `lo.c`.
+    /// anything an offered action can cost (so no robust choice takes them), into `lo.c`;
+    /// `scale` bounds `|γ ⟨ξ, v⟩|` (or the per-entry objective) over the state's rows.
     fn priced_costs(&self, s: usize, scale: f64, lo: &mut Local) {
         let na = self.n_actions();
         let c = &self.cost[s * na..(s + 1) * na];
         lo.c.clear();
         lo.c.extend_from_slice(c);
-        if self.mdp.available().is_empty() {
-            return;
-        }
         let top = c.iter().fold(0.0f64, |m, x| m.max(x.abs()));
         let price = 2.0 * (top + scale) + 1.0;
         for a in 0..na {
@@ -312,13 +310,23 @@ impl<'a> RobustMdp<'a> {
         } else {
             (v, self.gamma())
         };
-        let scale = if per_entry {
-            z.iter().fold(0.0f64, |m, x| m.max(x.abs()))
-        } else {
-            g * v.iter().fold(0.0f64, |m, x| m.max(x.abs()))
+        // Actions the state does not offer are priced out (only where some state lacks one).
+        let masked = !self.mdp.available().is_empty();
+        let priced = masked.then(|| {
+            let scale = if per_entry {
+                z.iter().fold(0.0f64, |m, x| m.max(x.abs()))
+            } else {
+                let p = self.set.pattern();
+                let cols = &p.cols()[p.state_rows(s)];
+                g * cols.iter().fold(0.0f64, |m, &j| m.max(v[j as usize].abs()))
+            };
+            self.priced_costs(s, scale, lo);
+            std::mem::take(&mut lo.c)
+        });
+        let c: &[f64] = match &priced {
+            Some(c) => c,
+            None => &self.cost[s * na..(s + 1) * na],
         };
-        self.priced_costs(s, scale, lo);
-        let c = std::mem::take(&mut lo.c);
         let entry = match (per_entry, &self.entry) {
             (true, Some(e)) => Some((&z[..], &e.local[..])),
             _ => None,
@@ -351,7 +359,9 @@ impl<'a> RobustMdp<'a> {
             }
         };
         lo.z = z;
-        lo.c = c;
+        if let Some(c) = priced {
+            lo.c = c;
+        }
         value
     }
 
