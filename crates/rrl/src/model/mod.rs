@@ -345,11 +345,14 @@ impl TransitionCost {
             values: Arc::new(values),
         })
     }
+    /// Whether `p` is this pattern (the same object or the same entries).
+    pub fn is_on(&self, p: &Pattern) -> bool {
+        std::ptr::eq(p, &*self.pattern)
+            || (p.row_ptr == self.pattern.row_ptr && p.cols == self.pattern.cols)
+    }
     /// The costs over the entries of another pattern (0 where this one has no entry).
     pub fn on_pattern(&self, p: &Pattern) -> Vec<f64> {
-        if std::ptr::eq(p, &*self.pattern)
-            || (p.row_ptr == self.pattern.row_ptr && p.cols == self.pattern.cols)
-        {
+        if self.is_on(p) {
             return self.values.to_vec();
         }
         let mut out = vec![0.0; p.nnz()];

@@ -151,7 +151,12 @@ impl<'a> RobustMdp<'a> {
         let ptr = p.row_ptr();
         let dense_rows = (0..ns * na).any(|r| ptr[r + 1] - ptr[r] == ns);
         let entry = transition.and_then(|tc| {
-            let ec = tc.on_pattern(p);
+            // The costs on the set's pattern: borrowed when it is the model's own.
+            let ec: std::borrow::Cow<'_, [f64]> = if tc.is_on(p) {
+                std::borrow::Cow::Borrowed(tc.values())
+            } else {
+                std::borrow::Cow::Owned(tc.on_pattern(p))
+            };
             let row = |r: usize| &ec[ptr[r]..ptr[r + 1]];
             let uneven = |r: usize| row(r).iter().any(|&c| c != row(r)[0]);
             let states: Vec<bool> = (0..ns)
@@ -174,7 +179,7 @@ impl<'a> RobustMdp<'a> {
                 }
             }
             Some(EntryCosts {
-                cost: ec,
+                cost: ec.into_owned(),
                 states,
                 local,
             })
