@@ -444,19 +444,24 @@ fn solve_path(
 ) -> f64 {
     let eval = |t: f64, x: &mut Vec<f64>, sort: &mut Vec<f64>| -> (f64, f64, f64, f64) {
         // Returns ‖x(t) − x0‖² and the coefficients (A, B, C) of that quadratic on t's piece.
-        // Each row is shifted by −t·max(d_row) before the projection (which a constant shift
-        // does not change): for large t, x0 + t d − τ would cancel catastrophically and lose
-        // the row's mass above the floor.
+        // On the worst-case path (t unbounded) each row is shifted by −t·max(d_row) before the
+        // projection (which a constant shift does not change): for large t, x0 + t d − τ would
+        // cancel catastrophically and lose the row's mass above the floor. Projections (t ≤ 1)
+        // need no shift and keep their rounding.
         x.clear();
-        x.extend_from_slice(x0);
-        for r in rows {
-            let r = r.start - offset..r.end - offset;
-            let top = d[r.clone()]
-                .iter()
-                .copied()
-                .fold(f64::NEG_INFINITY, f64::max);
-            for k in r {
-                x[k] += t * (d[k] - top);
+        if t_max.is_some() {
+            x.extend(x0.iter().zip(d).map(|(a, b)| a + t * b));
+        } else {
+            x.extend_from_slice(x0);
+            for r in rows {
+                let r = r.start - offset..r.end - offset;
+                let top = d[r.clone()]
+                    .iter()
+                    .copied()
+                    .fold(f64::NEG_INFINITY, f64::max);
+                for k in r {
+                    x[k] += t * (d[k] - top);
+                }
             }
         }
         let (mut qa, mut qb, mut qc) = (0.0, 0.0, 0.0);

@@ -230,8 +230,9 @@ pub struct Algorithm1<'a> {
     interior_steps: usize,
 }
 
-/// The smallest policy entry a direct-policy iterate keeps (SPEC §4: iterates stay where a
-/// utility with logarithms is defined). Far below any accuracy the method reaches; a step that
+/// The smallest policy entry a direct-policy iterate keeps when the utility takes logarithms
+/// of `λ(s,a)` ([`crate::utility::Utility::needs_interior_policy`]; SPEC §4: iterates stay
+/// where it is defined). Far below any accuracy the method reaches; a step that
 /// would go below it mixes that state's row with the uniform policy just enough.
 pub const INTERIOR_FLOOR: f64 = 1e-12;
 
@@ -269,7 +270,9 @@ impl<'a> Algorithm1<'a> {
         let mut theta = theta0;
         let mut xi = xi0;
         problem.policy.project(&mut theta);
-        problem.policy.keep_interior(&mut theta, INTERIOR_FLOOR);
+        if problem.utility.needs_interior_policy() {
+            problem.policy.keep_interior(&mut theta, INTERIOR_FLOOR);
+        }
         set.project(&mut xi);
         Ok(Algorithm1 {
             problem,
@@ -415,10 +418,11 @@ impl<'a> Algorithm1<'a> {
             *t -= step * gi;
         }
         self.problem.policy.project(&mut self.theta);
-        if self
-            .problem
-            .policy
-            .keep_interior(&mut self.theta, INTERIOR_FLOOR)
+        if self.problem.utility.needs_interior_policy()
+            && self
+                .problem
+                .policy
+                .keep_interior(&mut self.theta, INTERIOR_FLOOR)
         {
             self.interior_steps += 1;
         }

@@ -69,6 +69,9 @@ impl Utility for StateEntropy {
 }
 
 impl Utility for StateActionEntropy {
+    fn needs_interior_policy(&self) -> bool {
+        true
+    }
     fn name(&self) -> &'static str {
         "state-action-entropy"
     }

@@ -60,6 +60,9 @@ impl EntropyRegularized {
 }
 
 impl Utility for EntropyRegularized {
+    fn needs_interior_policy(&self) -> bool {
+        true
+    }
     fn name(&self) -> &'static str {
         "entropy-regularized"
     }

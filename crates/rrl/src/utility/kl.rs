@@ -61,6 +61,9 @@ impl KlImitation {
 }
 
 impl Utility for KlImitation {
+    fn needs_interior_policy(&self) -> bool {
+        true
+    }
     fn name(&self) -> &'static str {
         "kl-imitation"
     }

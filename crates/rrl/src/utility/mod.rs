@@ -122,6 +122,12 @@ pub trait Utility: Send + Sync {
     fn linear_cost(&self) -> Option<&[f64]> {
         None
     }
+    /// Whether `f` or its pseudo-cost is undefined where a policy entry `π(a|s)` is 0 at a
+    /// reachable state (a logarithm of `λ(s,a)`): solvers then keep policy iterates strictly
+    /// inside the simplex.
+    fn needs_interior_policy(&self) -> bool {
+        false
+    }
     /// Costs on the model's transitions that this utility adds as `⟨c_ξ, λ⟩`, where
     /// `c_ξ(s,a) = Σ_{s'} ξ(s,a,s') c(s,a,s')` moves with the kernel (SPEC §1); `None` for a
     /// utility of `λ` alone. [`Self::value`], [`Self::pseudo_cost`], [`Self::linear_cost`] and

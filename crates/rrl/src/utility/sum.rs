@@ -67,6 +67,9 @@ impl Utility for Sum {
     fn transition_cost(&self) -> Option<&TransitionCost> {
         self.transition.as_ref()
     }
+    fn needs_interior_policy(&self) -> bool {
+        self.terms.iter().any(|(_, u)| u.needs_interior_policy())
+    }
     fn conic_form(&self) -> Option<ConicForm> {
         let mut terms = Vec::new();
         for (w, u) in &self.terms {

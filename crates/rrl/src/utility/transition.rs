@@ -46,6 +46,9 @@ impl Utility for OnTransitions {
     fn transition_cost(&self) -> Option<&TransitionCost> {
         Some(&self.cost)
     }
+    fn needs_interior_policy(&self) -> bool {
+        self.inner.needs_interior_policy()
+    }
     fn check_domain(&self, shape: Shape, lambda: &[f64]) -> Result<(), UtilityError> {
         self.inner.check_domain(shape, lambda)
     }
