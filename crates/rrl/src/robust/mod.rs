@@ -341,7 +341,7 @@ impl<'a> RobustMdp<'a> {
             Nature::Adversarial => {
                 let obj = objective(obj_v);
                 self.set
-                    .robust_choice(s, &c, g, obj, pi_s, xi, &mut lo.scratch)
+                    .robust_choice(s, c, g, obj, pi_s, xi, &mut lo.scratch)
             }
             Nature::Optimistic => {
                 // min_π min_ξ: deterministic; each action with the whole budget on its row.
