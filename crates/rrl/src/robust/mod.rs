@@ -556,8 +556,10 @@ impl<'a> RobustMdp<'a> {
 
     /// Robust evaluation of a fixed policy: the fixed point of `T_π`, by policy iteration for
     /// nature (respond to `v`, solve the linear system under that kernel, repeat), starting
-    /// from `v`. Stops when `‖T_π v − v‖∞ ≤ residual`; returns the number of linear solves and
-    /// the last residual, with `v = T_π v` and nature's response in `xi`.
+    /// from `v`. Stops when `‖T_π v − v‖∞ ≤ residual`, or when two solves in a row fail to
+    /// halve the residual (the linear solver's accuracy is reached: asking for more only
+    /// repeats solves); returns the number of linear solves and the last residual, with
+    /// `v = T_π v` and nature's response in `xi`.
     #[allow(clippy::too_many_arguments)]
     pub fn evaluate_policy(
         &self,
@@ -572,6 +574,7 @@ impl<'a> RobustMdp<'a> {
         let ns = self.n_states();
         let mut tv = vec![0.0; ns];
         let mut solves = 0;
+        let (mut best, mut flat) = (f64::INFINITY, 0);
         loop {
             self.bellman_policy(pi, v, &mut tv, xi, ws);
             let r = sup_dist(&tv, v);
@@ -579,6 +582,15 @@ impl<'a> RobustMdp<'a> {
             if r <= residual || solves >= max_solves {
                 return Ok((solves, r));
             }
+            if r > 0.5 * best {
+                flat += 1;
+                if flat >= 2 {
+                    return Ok((solves, r));
+                }
+            } else {
+                flat = 0;
+            }
+            best = best.min(r);
             self.evaluate_fixed(pi, xi, v, lin)?;
             solves += 1;
         }
