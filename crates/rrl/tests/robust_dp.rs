@@ -408,3 +408,35 @@ fn results_do_not_depend_on_the_thread_count() {
         }
     }
 }
+
+#[test]
+fn a_tolerance_below_double_precision_ends_stalled() {
+    // s-rect L2 (bisection on its level, accurate to rounding) with γ = 0.999 and a tolerance
+    // of 1e-13: the guarantee γ/(1−γ)·residual cannot get there in double precision, so the
+    // residual stops falling and the solve says so instead of running to max_iterations.
+    let mdp = random_mdp(61, 5, 2, 0.999);
+    let set = build(
+        "s-rect-l2",
+        mdp.kernel(),
+        &Radius::Scalar(0.1),
+        Support::Full,
+        0.0,
+    )
+    .unwrap();
+    // (Value iteration stalls the same way after about 27,000 iterations: too slow for a test.)
+    for m in [DpMethod::PartialPolicyIteration] {
+        let settings = DpSettings {
+            method: m,
+            tolerance: 1e-13,
+            ..DpSettings::default()
+        };
+        let r = solve(
+            RobustMdp::new(&mdp, set.as_ref(), Nature::Adversarial),
+            settings,
+        )
+        .unwrap();
+        assert_eq!(r.status, Status::Stalled, "{m:?}: {}", r.message);
+        assert!(r.iterations < 1_000, "{m:?}: {} iterations", r.iterations);
+        assert!(r.message.contains("did not converge"), "{}", r.message);
+    }
+}

@@ -123,7 +123,14 @@ pub struct RobustDp<'a> {
     sweeps: usize,
     solves: usize,
     failure: Option<String>,
+    /// The smallest residual so far and the iterations since it last fell.
+    best_residual: f64,
+    since_best: usize,
 }
+
+/// Iterations without a new smallest residual after which the residual is taken to have
+/// reached the rounding floor (every method contracts it in exact arithmetic).
+const STALL_AFTER: usize = 100;
 
 impl<'a> RobustDp<'a> {
     /// A solve starting from `v = 0`. The nature setting of `settings` overrides the one of
@@ -167,6 +174,8 @@ impl<'a> RobustDp<'a> {
             sweeps: 0,
             solves: 0,
             failure: None,
+            best_residual: f64::INFINITY,
+            since_best: 0,
         })
     }
 
@@ -282,12 +291,21 @@ impl Solver for RobustDp<'_> {
                 self.greedy();
             }
         }
+        if self.residual < self.best_residual * (1.0 - 1e-12) {
+            self.best_residual = self.residual;
+            self.since_best = 0;
+        } else {
+            self.since_best += 1;
+        }
         Ok(self.record(clock))
     }
 
     fn terminate(&self) -> Option<Status> {
         if self.bound() <= self.settings.tolerance {
             Some(Status::Converged)
+        } else if self.since_best >= STALL_AFTER {
+            // Double precision cannot reach the tolerance: the residual stopped falling.
+            Some(Status::Stalled)
         } else if self.iterations >= self.settings.max_iterations {
             Some(Status::MaxIterations)
         } else {
