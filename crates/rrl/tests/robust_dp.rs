@@ -424,19 +424,18 @@ fn a_tolerance_below_double_precision_ends_stalled() {
     )
     .unwrap();
     // (Value iteration stalls the same way after about 27,000 iterations: too slow for a test.)
-    for m in [DpMethod::PartialPolicyIteration] {
-        let settings = DpSettings {
-            method: m,
-            tolerance: 1e-13,
-            ..DpSettings::default()
-        };
-        let r = solve(
-            RobustMdp::new(&mdp, set.as_ref(), Nature::Adversarial),
-            settings,
-        )
-        .unwrap();
-        assert_eq!(r.status, Status::Stalled, "{m:?}: {}", r.message);
-        assert!(r.iterations < 1_000, "{m:?}: {} iterations", r.iterations);
-        assert!(r.message.contains("did not converge"), "{}", r.message);
-    }
+    let m = DpMethod::PartialPolicyIteration;
+    let settings = DpSettings {
+        method: m,
+        tolerance: 1e-13,
+        ..DpSettings::default()
+    };
+    let r = solve(
+        RobustMdp::new(&mdp, set.as_ref(), Nature::Adversarial),
+        settings,
+    )
+    .unwrap();
+    assert_eq!(r.status, Status::Stalled, "{m:?}: {}", r.message);
+    assert!(r.iterations < 1_000, "{m:?}: {} iterations", r.iterations);
+    assert!(r.message.contains("did not converge"), "{}", r.message);
 }
