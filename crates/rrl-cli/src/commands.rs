@@ -42,6 +42,17 @@ fn print_summary(s: &Solution, lp: &LoadedProblem) {
     let _ = lp;
 }
 
+/// The result with its kernel in the form asked for (sparse unless `--dense-kernel`).
+fn kernel_form(mut s: Solution, lp: &LoadedProblem, dense: bool) -> Result<Solution> {
+    if dense {
+        s.kernel = s
+            .kernel
+            .to_dense(lp.mdp.n_states())
+            .map_err(anyhow::Error::msg)?;
+    }
+    Ok(s)
+}
+
 fn write_result(out: &Path, s: &Solution) -> Result<()> {
     output::write_text(out, &(serde_json::to_string_pretty(s)? + "\n"))
 }
@@ -53,7 +64,7 @@ pub fn solve(
     algorithm: Option<&str>,
     seed: Option<u64>,
     log: Option<&Path>,
-    certify: bool,
+    (certify, dense_kernel): (bool, bool),
     quiet: bool,
 ) -> Result<ExitCode> {
     let lp = problem::load(file)?;
@@ -81,6 +92,7 @@ pub fn solve(
     if certify {
         dispatch::add_certificate(&lp, &mut solution)?;
     }
+    let solution = kernel_form(solution, &lp, dense_kernel && out.is_some())?;
     if let Some(out) = out {
         write_result(out, &solution)?;
     }
@@ -98,7 +110,7 @@ pub fn policy_command(
     file: &Path,
     policy: &Path,
     out: Option<&Path>,
-    certify: bool,
+    (certify, dense_kernel): (bool, bool),
     quiet: bool,
 ) -> Result<ExitCode> {
     let lp = problem::load(file)?;
@@ -110,6 +122,7 @@ pub fn policy_command(
         solution.command = "certify".into();
         dispatch::add_certificate(&lp, &mut solution)?;
     }
+    let solution = kernel_form(solution, &lp, dense_kernel && out.is_some())?;
     if let Some(out) = out {
         write_result(out, &solution)?;
     }

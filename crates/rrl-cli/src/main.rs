@@ -55,6 +55,10 @@ enum Command {
         /// Certify the solution: add a lower bound and the gap (conic programs, SPEC §9).
         #[arg(long)]
         certify: bool,
+        /// Write the kernel as a dense p[s][a][s'] array instead of the sparse form (refused
+        /// above 5e7 entries).
+        #[arg(long)]
+        dense_kernel: bool,
     },
     /// Certify a given policy on a problem: its worst case (upper bound), the best lower bound
     /// over several kernels (conic programs with clarabel) and the gap.
@@ -67,6 +71,10 @@ enum Command {
         /// Result JSON to write.
         #[arg(short, long)]
         out: Option<PathBuf>,
+        /// Write the kernel as a dense p[s][a][s'] array instead of the sparse form (refused
+        /// above 5e7 entries).
+        #[arg(long)]
+        dense_kernel: bool,
     },
     /// Robust evaluation of a given policy on a problem: its worst case, worst kernel and
     /// occupancy (exact for a linear utility, successive linearization otherwise).
@@ -79,6 +87,10 @@ enum Command {
         /// Result JSON to write.
         #[arg(short, long)]
         out: Option<PathBuf>,
+        /// Write the kernel as a dense p[s][a][s'] array instead of the sparse form (refused
+        /// above 5e7 entries).
+        #[arg(long)]
+        dense_kernel: bool,
     },
     /// Convert a model between CRAAM CSV (.csv), JSON (.json) and NumPy (a folder with P.npy
     /// and c.npy or r.npy); the input may also be a problem file (its [mdp]).
@@ -187,6 +199,7 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             seed,
             log,
             certify,
+            dense_kernel,
         } => pool.install(|| {
             commands::solve(
                 &problem,
@@ -194,7 +207,7 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
                 algorithm.as_deref(),
                 seed,
                 log.as_deref(),
-                certify,
+                (certify, dense_kernel),
                 quiet,
             )
         }),
@@ -202,14 +215,30 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             problem,
             policy,
             out,
-        } => pool
-            .install(|| commands::policy_command(&problem, &policy, out.as_deref(), true, quiet)),
+            dense_kernel,
+        } => pool.install(|| {
+            commands::policy_command(
+                &problem,
+                &policy,
+                out.as_deref(),
+                (true, dense_kernel),
+                quiet,
+            )
+        }),
         Command::Evaluate {
             problem,
             policy,
             out,
-        } => pool
-            .install(|| commands::policy_command(&problem, &policy, out.as_deref(), false, quiet)),
+            dense_kernel,
+        } => pool.install(|| {
+            commands::policy_command(
+                &problem,
+                &policy,
+                out.as_deref(),
+                (false, dense_kernel),
+                quiet,
+            )
+        }),
         Command::Convert {
             input,
             output,

@@ -72,7 +72,9 @@ fn every_example_solves() {
                 path.display()
             );
         }
-        assert_eq!(r["kernel"].as_array().unwrap().len(), pol.len());
+        assert_eq!(r["kernel"]["format"], "sparse");
+        assert_eq!(r["kernel"]["p"].as_array().unwrap().len(), pol.len());
+        assert_eq!(r["kernel"]["next"].as_array().unwrap().len(), pol.len());
         n += 1;
     }
     assert!(n >= 10, "only {n} examples");
@@ -566,4 +568,52 @@ fn an_output_that_cannot_be_written_is_exit_three() {
         .arg(dir.path().join("missing.toml"))
         .assert()
         .code(2);
+}
+
+#[test]
+fn kernels_are_sparse_unless_asked_and_evaluate_reads_sparse_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let sparse = dir.path().join("s.json");
+    let dense = dir.path().join("d.json");
+    for (out, extra) in [(&sparse, None), (&dense, Some("--dense-kernel"))] {
+        let mut c = rrl();
+        c.arg("solve")
+            .arg(examples().join("craam-chain.toml"))
+            .arg("--out")
+            .arg(out);
+        if let Some(e) = extra {
+            c.arg(e);
+        }
+        c.assert().success();
+    }
+    let (s, d) = (read_json(&sparse), read_json(&dense));
+    assert_eq!(s["kernel"]["format"], "sparse");
+    // Both forms list the same kernel: p[s][a][s'] = the sparse row's entry (0 elsewhere).
+    let ns = d["kernel"].as_array().unwrap().len();
+    for st in 0..ns {
+        for a in 0..2 {
+            let mut row = vec![0.0; ns];
+            let next = s["kernel"]["next"][st][a].as_array().unwrap();
+            let p = floats(&s["kernel"]["p"][st][a]);
+            for (t, v) in next.iter().zip(p) {
+                row[t.as_u64().unwrap() as usize] = v;
+            }
+            assert_eq!(row, floats(&d["kernel"][st][a]), "(s={st}, a={a})");
+        }
+    }
+    // A sparse result is a policy file: evaluating it reproduces its values.
+    let again = dir.path().join("e.json");
+    rrl()
+        .arg("evaluate")
+        .arg(examples().join("craam-chain.toml"))
+        .arg("--policy")
+        .arg(&sparse)
+        .arg("--out")
+        .arg(&again)
+        .assert()
+        .success();
+    let (v0, v1) = (floats(&s["values"]), floats(&read_json(&again)["values"]));
+    for (a, b) in v0.iter().zip(&v1) {
+        assert!((a - b).abs() < 1e-9, "{v0:?} vs {v1:?}");
+    }
 }

@@ -263,7 +263,7 @@ fn s_rect_l2_with_a_binding_floor_stays_in_the_simplex() {
         "{}",
         r["worst_case"]
     );
-    for s in r["kernel"].as_array().unwrap() {
+    for s in r["kernel"]["p"].as_array().unwrap() {
         for row in s.as_array().unwrap() {
             let sum: f64 = floats(row).iter().sum();
             assert!((sum - 1.0).abs() < 1e-12, "row sums to {sum}");

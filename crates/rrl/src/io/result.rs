@@ -28,8 +28,8 @@ pub struct Solution {
     pub gap: Option<f64>,
     /// `π[s][a]`.
     pub policy: Vec<Vec<f64>>,
-    /// The worst-case kernel for the policy, `p[s][a][s']`.
-    pub kernel: Vec<Vec<Vec<f64>>>,
+    /// The worst-case kernel for the policy: sparse (the default) or `p[s][a][s']`.
+    pub kernel: ResultKernel,
     /// Robust values `v[s]` (linear utility), in the model's sense.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub values: Option<Vec<f64>>,
@@ -48,6 +48,109 @@ pub struct Solution {
 /// `x[s*n + a]` as rows.
 pub fn rows(x: &[f64], n: usize) -> Vec<Vec<f64>> {
     x.chunks(n.max(1)).map(<[f64]>::to_vec).collect()
+}
+
+/// Refused above this many entries (`S·A·S`): the dense kernel form (`--dense-kernel`).
+pub const DENSE_KERNEL_LIMIT: usize = 50_000_000;
+
+/// A kernel in a result file: sparse (per `(s, a)` the next states with positive
+/// probability and their probabilities: `next[s][a]`, `p[s][a]`), or dense `p[s][a][s']` on
+/// request. The sparse form grows with the model, the dense one with `S²A`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum ResultKernel {
+    Sparse {
+        /// Always `"sparse"`.
+        format: String,
+        next: Vec<Vec<Vec<u32>>>,
+        p: Vec<Vec<Vec<f64>>>,
+    },
+    Dense(Vec<Vec<Vec<f64>>>),
+}
+
+impl ResultKernel {
+    /// The sparse form of `k` (entries with positive probability).
+    pub fn sparse(k: &Kernel) -> Self {
+        let pat = k.pattern();
+        let (ns, na) = (pat.n_states(), pat.n_actions());
+        let (mut next, mut p) = (Vec::with_capacity(ns), Vec::with_capacity(ns));
+        for s in 0..ns {
+            let (mut ns_row, mut p_row) = (Vec::with_capacity(na), Vec::with_capacity(na));
+            for a in 0..na {
+                let r = pat.row(s, a);
+                let keep: Vec<usize> = r.filter(|&j| k.values()[j] > 0.0).collect();
+                ns_row.push(keep.iter().map(|&j| pat.cols()[j]).collect());
+                p_row.push(keep.iter().map(|&j| k.values()[j]).collect());
+            }
+            next.push(ns_row);
+            p.push(p_row);
+        }
+        ResultKernel::Sparse {
+            format: "sparse".into(),
+            next,
+            p,
+        }
+    }
+    /// The dense form `p[s][a][s']`, refused above [`DENSE_KERNEL_LIMIT`] entries.
+    pub fn dense(k: &Kernel) -> Result<Self, String> {
+        let pat = k.pattern();
+        let (ns, na) = (pat.n_states(), pat.n_actions());
+        let size = ns.saturating_mul(na).saturating_mul(ns);
+        if size > DENSE_KERNEL_LIMIT {
+            return Err(format!(
+                "a dense kernel would have {ns}×{na}×{ns} = {size} entries, more than {DENSE_KERNEL_LIMIT}; use the sparse form (drop --dense-kernel)"
+            ));
+        }
+        Ok(ResultKernel::Dense(dense_kernel(k)))
+    }
+    /// The kernel's values over pattern `p` (0 where the result has no entry).
+    pub fn on_pattern(&self, pat: &crate::model::Pattern) -> Vec<f64> {
+        let (ns, na) = (pat.n_states(), pat.n_actions());
+        let mut out = vec![0.0; pat.nnz()];
+        for s in 0..ns {
+            for a in 0..na {
+                match self {
+                    ResultKernel::Sparse { next, p, .. } => {
+                        for (&t, &v) in next[s][a].iter().zip(&p[s][a]) {
+                            if let Some(j) = pat.find(s, a, t as usize) {
+                                out[j] = v;
+                            }
+                        }
+                    }
+                    ResultKernel::Dense(d) => {
+                        for j in pat.row(s, a) {
+                            out[j] = d[s][a][pat.cols()[j] as usize];
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+    /// The same kernel in dense form, refused above [`DENSE_KERNEL_LIMIT`] entries.
+    pub fn to_dense(&self, n_states: usize) -> Result<Self, String> {
+        match self {
+            ResultKernel::Dense(_) => Ok(self.clone()),
+            ResultKernel::Sparse { next, p, .. } => {
+                let na = next.first().map_or(0, Vec::len);
+                let size = n_states.saturating_mul(na).saturating_mul(n_states);
+                if size > DENSE_KERNEL_LIMIT {
+                    return Err(format!(
+                        "a dense kernel would have {n_states}×{na}×{n_states} = {size} entries, more than {DENSE_KERNEL_LIMIT}; use the sparse form (drop --dense-kernel)"
+                    ));
+                }
+                let mut d = vec![vec![vec![0.0; n_states]; na]; n_states];
+                for s in 0..n_states {
+                    for a in 0..na {
+                        for (&t, &v) in next[s][a].iter().zip(&p[s][a]) {
+                            d[s][a][t as usize] += v;
+                        }
+                    }
+                }
+                Ok(ResultKernel::Dense(d))
+            }
+        }
+    }
 }
 
 /// A kernel as `p[s][a][s']`.

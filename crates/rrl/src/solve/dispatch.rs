@@ -10,7 +10,7 @@ use super::robust_dp::{DpSettings, RobustDp};
 use super::{run, Limits, Observer, SolveError, Status};
 use crate::eval::{Evaluator, Problem};
 use crate::io::problem::LoadedProblem;
-use crate::io::result::{dense_kernel, rows, Solution};
+use crate::io::result::{rows, ResultKernel, Solution};
 use crate::kernel::DirectKernel;
 use crate::model::{Kernel, Sense};
 use crate::robust::{
@@ -189,7 +189,7 @@ fn solve_unguarded(
             lower_bound: None,
             gap: None,
             policy: rows(&r.policy, na),
-            kernel: dense_kernel(&kernel),
+            kernel: ResultKernel::sparse(&kernel),
             values: Some(v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect()),
             occupancy: rows(&occ, na),
             iterations: r.iterations,
@@ -260,7 +260,7 @@ fn solve_unguarded(
                 lower_bound: None,
                 gap: None,
                 policy: rows(&r.policy, na),
-                kernel: dense_kernel(&ev.kernel),
+                kernel: ResultKernel::sparse(&ev.kernel),
                 values,
                 occupancy: rows(&ev.occupancy, na),
                 iterations: s.k + s.k2,
@@ -320,7 +320,7 @@ fn solve_unguarded(
                 lower_bound: None,
                 gap: None,
                 policy: rows(&r.policy, na),
-                kernel: dense_kernel(&r.kernel),
+                kernel: ResultKernel::sparse(&r.kernel),
                 values,
                 occupancy: rows(&occ, na),
                 iterations: r.iterations,
@@ -466,7 +466,7 @@ fn early_solution(
         gap: None,
         policy: rows(pi, lp.mdp.n_actions()),
         occupancy: rows(&occupancy(lp, &kernel, pi)?, lp.mdp.n_actions()),
-        kernel: dense_kernel(&kernel),
+        kernel: ResultKernel::sparse(&kernel),
         values: None,
         iterations: 0,
         samples: 0,
@@ -505,7 +505,7 @@ fn evaluate_unguarded(lp: &LoadedProblem, pi: &[f64]) -> Result<Solution, Dispat
             lower_bound: None,
             gap: None,
             policy: rows(pi, na),
-            kernel: dense_kernel(&kernel),
+            kernel: ResultKernel::sparse(&kernel),
             values: Some(v.iter().map(|&x| lp.mdp.to_model_sense(x)).collect()),
             occupancy: rows(&occ, na),
             iterations: 1,
@@ -547,7 +547,7 @@ fn evaluate_unguarded(lp: &LoadedProblem, pi: &[f64]) -> Result<Solution, Dispat
         lower_bound: None,
         gap: None,
         policy: rows(pi, na),
-        kernel: dense_kernel(&ev.kernel),
+        kernel: ResultKernel::sparse(&ev.kernel),
         values: regularized_values(lp, &ev.kernel, pi)?,
         occupancy: rows(&ev.occupancy, na),
         iterations: ev.iterations,
@@ -589,20 +589,9 @@ pub fn add_certificate(lp: &LoadedProblem, sol: &mut Solution) -> Result<(), Dis
     Ok(())
 }
 
-/// The solution's kernel (dense `[s][a][s']`) on the set's pattern.
+/// The solution's kernel on the set's pattern.
 fn kernel_on_set(lp: &LoadedProblem, sol: &Solution) -> Vec<f64> {
-    let dense: Vec<f64> = sol.kernel.iter().flatten().flatten().copied().collect();
-    let p = lp.set.pattern();
-    let (ns, na) = (p.n_states(), p.n_actions());
-    let mut on_pattern = vec![0.0; p.nnz()];
-    for s in 0..ns {
-        for a in 0..na {
-            for k in p.row(s, a) {
-                on_pattern[k] = dense[(s * na + a) * ns + p.cols()[k] as usize];
-            }
-        }
-    }
-    on_pattern
+    sol.kernel.on_pattern(lp.set.pattern())
 }
 
 /// Marks a solution failed when its kernel is not a member of the set (SPEC §3: every set
