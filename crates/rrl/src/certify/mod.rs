@@ -115,6 +115,9 @@ impl Program {
             tol_gap_rel: 1e-10,
             tol_feas: 1e-10,
             max_iter: 400,
+            // faer's supernodal sparse LDL: far faster than QDLDL on occupancy LPs of
+            // thousands of states.
+            direct_solve_method: "faer".to_string(),
             ..DefaultSettings::default()
         };
         let mut solver =
