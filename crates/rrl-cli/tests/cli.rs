@@ -617,3 +617,35 @@ fn kernels_are_sparse_unless_asked_and_evaluate_reads_sparse_results() {
         assert!((a - b).abs() < 1e-9, "{v0:?} vs {v1:?}");
     }
 }
+
+#[test]
+fn a_dense_kernel_too_large_is_refused_and_nothing_written() {
+    // 3000 × 6 × 3000 = 5.4e7 entries > 5e7: the sparse form only.
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("big.toml");
+    std::fs::write(
+        &p,
+        "[mdp]\nsource = \"garnet\"\nstates = 3000\nactions = 6\nbranching = 2\ngamma = 0.9\n\
+         [ambiguity]\nset = \"sa-rect-l1\"\nradius = 0.1\nsupport = \"nominal\"\n",
+    )
+    .unwrap();
+    let out = dir.path().join("r.json");
+    let a = rrl()
+        .arg("solve")
+        .arg(&p)
+        .arg("--out")
+        .arg(&out)
+        .arg("--dense-kernel")
+        .assert()
+        .code(2);
+    assert!(String::from_utf8_lossy(&a.get_output().stderr).contains("--dense-kernel"));
+    assert!(!out.exists());
+    rrl()
+        .arg("solve")
+        .arg(&p)
+        .arg("--out")
+        .arg(&out)
+        .assert()
+        .success();
+    assert_eq!(read_json(&out)["kernel"]["format"], "sparse");
+}

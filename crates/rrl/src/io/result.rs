@@ -94,13 +94,7 @@ impl ResultKernel {
     /// The dense form `p[s][a][s']`, refused above [`DENSE_KERNEL_LIMIT`] entries.
     pub fn dense(k: &Kernel) -> Result<Self, String> {
         let pat = k.pattern();
-        let (ns, na) = (pat.n_states(), pat.n_actions());
-        let size = ns.saturating_mul(na).saturating_mul(ns);
-        if size > DENSE_KERNEL_LIMIT {
-            return Err(format!(
-                "a dense kernel would have {ns}×{na}×{ns} = {size} entries, more than {DENSE_KERNEL_LIMIT}; use the sparse form (drop --dense-kernel)"
-            ));
-        }
+        check_dense_size(pat.n_states(), pat.n_actions())?;
         Ok(ResultKernel::Dense(dense_kernel(k)))
     }
     /// The kernel's values over pattern `p` (0 where the result has no entry).
@@ -133,12 +127,7 @@ impl ResultKernel {
             ResultKernel::Dense(_) => Ok(self.clone()),
             ResultKernel::Sparse { next, p, .. } => {
                 let na = next.first().map_or(0, Vec::len);
-                let size = n_states.saturating_mul(na).saturating_mul(n_states);
-                if size > DENSE_KERNEL_LIMIT {
-                    return Err(format!(
-                        "a dense kernel would have {n_states}×{na}×{n_states} = {size} entries, more than {DENSE_KERNEL_LIMIT}; use the sparse form (drop --dense-kernel)"
-                    ));
-                }
+                check_dense_size(n_states, na)?;
                 let mut d = vec![vec![vec![0.0; n_states]; na]; n_states];
                 for s in 0..n_states {
                     for a in 0..na {
@@ -151,6 +140,17 @@ impl ResultKernel {
             }
         }
     }
+}
+
+/// Refuses a dense kernel of more than [`DENSE_KERNEL_LIMIT`] entries.
+fn check_dense_size(ns: usize, na: usize) -> Result<(), String> {
+    let size = ns.saturating_mul(na).saturating_mul(ns);
+    if size > DENSE_KERNEL_LIMIT {
+        return Err(format!(
+            "a dense kernel would have {ns}×{na}×{ns} = {size} entries, more than {DENSE_KERNEL_LIMIT}; use the sparse form (drop --dense-kernel)"
+        ));
+    }
+    Ok(())
 }
 
 /// A kernel as `p[s][a][s']`.
