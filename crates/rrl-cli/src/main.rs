@@ -211,34 +211,29 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
                 quiet,
             )
         }),
-        Command::Certify {
-            problem,
-            policy,
-            out,
+        ref c @ (Command::Certify {
+            ref problem,
+            ref policy,
+            ref out,
             dense_kernel,
-        } => pool.install(|| {
-            commands::policy_command(
-                &problem,
-                &policy,
-                out.as_deref(),
-                (true, dense_kernel),
-                quiet,
-            )
-        }),
-        Command::Evaluate {
-            problem,
-            policy,
-            out,
+        }
+        | Command::Evaluate {
+            ref problem,
+            ref policy,
+            ref out,
             dense_kernel,
-        } => pool.install(|| {
-            commands::policy_command(
-                &problem,
-                &policy,
-                out.as_deref(),
-                (false, dense_kernel),
-                quiet,
-            )
-        }),
+        }) => {
+            let certify = matches!(c, Command::Certify { .. });
+            pool.install(|| {
+                commands::policy_command(
+                    problem,
+                    policy,
+                    out.as_deref(),
+                    (certify, dense_kernel),
+                    quiet,
+                )
+            })
+        }
         Command::Convert {
             input,
             output,

@@ -200,6 +200,18 @@ fn add_set(cp: &mut Conic, c: &Case, s: usize) {
     }
 }
 
+/// Clarabel's projection of `y` onto state `s`'s part of the set (the state's entries).
+fn clarabel_projection(c: &Case, s: usize, y: &[f64]) -> Vec<f64> {
+    let rows = c.set.pattern().state_rows(s);
+    let mut cp = Conic::new(rows.len());
+    for k in rows.clone() {
+        cp.p_diag[k - rows.start] = 1.0;
+        cp.q[k - rows.start] = -y[k];
+    }
+    add_set(&mut cp, c, s);
+    cp.solve().0
+}
+
 #[test]
 fn oracles_agree_with_clarabel() {
     let mut checked = 0;
@@ -366,13 +378,7 @@ fn projections_agree_with_clarabel_and_satisfy_the_variational_inequality() {
             );
             for s in 0..ns {
                 let rows = p.state_rows(s);
-                let mut cp = Conic::new(rows.len());
-                for k in rows.clone() {
-                    cp.p_diag[k - rows.start] = 1.0;
-                    cp.q[k - rows.start] = -y[k];
-                }
-                add_set(&mut cp, c, s);
-                let (sol, _) = cp.solve();
+                let sol = clarabel_projection(c, s, &y);
                 let d = rows
                     .clone()
                     .map(|k| (sol[k - rows.start] - x[k]).abs())
@@ -776,13 +782,7 @@ fn every_set_stays_exact_with_floors() {
                         "{tag}: projection outside the set"
                     );
                     let rows = p.state_rows(s);
-                    let mut cp = Conic::new(rows.len());
-                    for k in rows.clone() {
-                        cp.p_diag[k - rows.start] = 1.0;
-                        cp.q[k - rows.start] = -y[k];
-                    }
-                    add_set(&mut cp, &c, s);
-                    let (sol, _) = cp.solve();
+                    let sol = clarabel_projection(&c, s, &y);
                     let ours: f64 = rows.clone().map(|k| (x[k] - y[k]).powi(2)).sum();
                     let theirs: f64 = rows
                         .clone()

@@ -6,7 +6,7 @@
 mod common;
 
 use common::METHODS;
-use rrl::ambiguity::Support;
+use rrl::ambiguity::{Support, SET_NAMES};
 use rrl::io::craam;
 use rrl::model::{Mdp, MdpBuilder, Sense};
 use rrl::robust::Nature;
@@ -196,15 +196,7 @@ fn an_unavailable_action_is_the_same_as_a_copy_of_an_offered_one() {
     }
     let full = craam::parse(&dup, 0.9).unwrap();
     assert!(full.available().is_empty());
-    for set in [
-        "sa-rect-l1",
-        "s-rect-l1",
-        "sa-rect-linf",
-        "s-rect-linf",
-        "sa-rect-l2",
-        "s-rect-l2",
-        "sa-rect-kl",
-    ] {
+    for set in SET_NAMES.into_iter().filter(|&n| n != "none") {
         for m in METHODS {
             let a = run(&partial, set, 0.4, Nature::Adversarial, m);
             let b = run(&full, set, 0.4, Nature::Adversarial, m);

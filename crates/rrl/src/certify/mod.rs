@@ -16,7 +16,6 @@ use clarabel::solver::{
 use crate::ambiguity::RectangularSet;
 use crate::eval::{EvalError, EvalSettings, Evaluator, OccupancyMode};
 use crate::model::{Kernel, Mdp, TransitionCost};
-use crate::policy::ActionMask;
 use crate::robust::{
     robust_evaluate, BellmanWorkspace, LinearEval, Nature, RobustEvalSettings, RobustMdp,
 };
@@ -232,7 +231,7 @@ fn add_form(pr: &mut Program, form: &ConicForm, weight: f64, shape: Shape) -> Re
 /// `π = λ/λ(s)` on the offered actions (uniform over them where `λ(s) = 0`).
 fn policy_from(mdp: &Mdp, lambda: &[f64]) -> Vec<f64> {
     let na = mdp.n_actions();
-    let mask = ActionMask::new(mdp.available().clone());
+    let mask = mdp.action_mask();
     let mut pi = mask.uniform(Shape::new(mdp.n_states(), na));
     for s in 0..mdp.n_states() {
         let ok = |a: usize| mdp.is_available(s, a);
@@ -345,7 +344,7 @@ pub fn frank_wolfe(
 ) -> Result<LowerBound, CertifyError> {
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let mut ev = Evaluator::new(shape, eval.clone());
-    let mut pi = ActionMask::new(mdp.available().clone()).uniform(shape);
+    let mut pi = mdp.action_mask().uniform(shape);
     let mut lam = ev
         .evaluate(mdp.gamma(), mdp.initial(), kernel, &pi, utility)?
         .occupancy

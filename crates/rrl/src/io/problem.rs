@@ -10,7 +10,7 @@ use serde::Deserialize;
 use crate::ambiguity::{self, Radius, RectangularSet, Support};
 use crate::eval::{EvalSettings, Evaluator, OccupancyMode};
 use crate::model::{domains, generators, Mdp, Sense};
-use crate::policy::{ActionMask, Direct, LogLinear, PolicyParameterization, Softmax};
+use crate::policy::{Direct, LogLinear, PolicyParameterization, Softmax};
 use crate::utility::{
     Constrained, ConstraintForm, Distance, EntropyRegularized, KlImitation, Linear, OnTransitions,
     Shape, StateActionEntropy, StateEntropy, Sum, Utility,
@@ -268,7 +268,7 @@ pub fn load(path: &Path) -> Result<LoadedProblem, ProblemError> {
     let utility: Arc<dyn Utility> =
         Arc::from(build_utility(&util, &mdp, &eval, &err, "[utility]")?);
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
-    let mask = ActionMask::new(mdp.available().clone());
+    let mask = mdp.action_mask();
     let policy: Arc<dyn PolicyParameterization> = match pol.parameterization.as_str() {
         "direct" => {
             if !(pol.floor >= 0.0 && pol.floor * mdp.n_actions() as f64 <= 1.0) {

@@ -194,11 +194,6 @@ impl<'a> RobustMdp<'a> {
         }
     }
 
-    /// The per-pair costs of the robust MDP (internal sense).
-    pub fn pair_cost(&self) -> &[f64] {
-        &self.cost
-    }
-
     /// The per-entry objective of state `s` into `lo.z`: `±(c(s,a,s') + γ v(s'))`, when the
     /// state has rows with unequal entry costs.
     fn entry_objective(&self, s: usize, v: &[f64], lo: &mut Local) -> bool {
