@@ -146,6 +146,7 @@ pub struct OracleScratch {
     g: Vec<f64>,
     h: Vec<f64>,
     bp: Vec<f64>,
+    l1: Vec<rows::L1RowProx>,
 }
 
 /// A rectangular set of direct kernels with worst-case oracles for linear objectives

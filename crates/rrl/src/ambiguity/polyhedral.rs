@@ -6,8 +6,8 @@
 //! with exact per-row subproblems (soft thresholds, box-constrained simplices).
 
 use super::rows::{
-    dot_row, l1_prefix, l1_row_max, l1_row_prox, l1_segments, linf_row_max, linf_segments,
-    nominal_row, project_box_simplex, sorted_row,
+    dot_row, l1_prefix, l1_row_max, l1_segments, linf_row_max, linf_segments, nominal_row,
+    project_box_simplex, sorted_row, L1RowProx,
 };
 use super::srect::{self, Curves};
 use super::{
@@ -268,7 +268,9 @@ impl PolyhedralBall {
         for r in rows {
             sc.y.extend_from_slice(&xi[r.clone()]);
         }
-        let OracleScratch { y, f, g, h, bp, .. } = sc;
+        let OracleScratch {
+            y, f, g, h, bp, l1, ..
+        } = sc;
         let offsets: Vec<usize> = rows
             .iter()
             .scan(0, |o, r| {
@@ -288,22 +290,42 @@ impl PolyhedralBall {
                 project_box_simplex(&y[..n], &f[..n], &g[..n], 1.0, &mut xi[r], bp);
             }
             Norm::L1 => {
-                // dist(η) = Σ_rows ‖prox_η(y) − x0‖₁ is nonincreasing; find dist = κ.
-                let mut dist_at = |eta: f64, xi: &mut [f64]| -> f64 {
-                    let mut d = 0.0;
-                    for (r, &o) in rows.iter().zip(&offsets) {
+                // dist(η) = Σ_rows ‖prox_η(y) − x0‖₁ is nonincreasing and piecewise linear in
+                // η; on a piece its slope is Σ_rows −4|U||D|/(|U|+|D|) (U, D: the entries above
+                // and strictly between the floor and below x0), so a safeguarded Newton search
+                // lands on dist = κ in a few evaluations.
+                if l1.len() < rows.len() {
+                    l1.resize_with(rows.len(), L1RowProx::default);
+                }
+                for ((r, &o), p) in rows.iter().zip(&offsets).zip(l1.iter_mut()) {
+                    p.prepare(&y[o..o + r.len()], &x0[r.clone()]);
+                }
+                let mut dist_at = |eta: f64, xi: &mut [f64]| -> (f64, f64) {
+                    let (mut d, mut slope) = (0.0, 0.0);
+                    for ((r, &o), p) in rows.iter().zip(&offsets).zip(l1.iter_mut()) {
                         let n = r.len();
-                        l1_row_prox(&y[o..o + n], &x0[r.clone()], floor, eta, &mut f[..n], bp);
+                        p.apply(&y[o..o + n], &x0[r.clone()], floor, eta, &mut f[..n]);
+                        let (mut up, mut down) = (0usize, 0usize);
                         d += f[..n]
                             .iter()
                             .zip(&x0[r.clone()])
-                            .map(|(a, b)| (a - b).abs())
+                            .map(|(&a, &b)| {
+                                if a > b {
+                                    up += 1;
+                                } else if a < b && a > floor {
+                                    down += 1;
+                                }
+                                (a - b).abs()
+                            })
                             .sum::<f64>();
+                        if up + down > 0 {
+                            slope -= 4.0 * (up * down) as f64 / (up + down) as f64;
+                        }
                         xi[r.clone()].copy_from_slice(&f[..n]);
                     }
-                    d
+                    (d, slope)
                 };
-                if dist_at(0.0, xi) <= kappa {
+                if dist_at(0.0, xi).0 <= kappa {
                     return;
                 }
                 let mut hi = 0.0f64;
@@ -314,8 +336,10 @@ impl PolyhedralBall {
                     });
                     hi = hi.max(0.5 * (mx - mn) + 1e-300);
                 }
-                let eta = bisect_decreasing(|e| dist_at(e, xi), 0.0, hi, kappa);
-                dist_at(eta, xi);
+                let (eta, written) = newton_decreasing(|e| dist_at(e, xi), 0.0, hi, kappa);
+                if !written {
+                    dist_at(eta, xi);
+                }
             }
             Norm::Linf => {
                 // Σ_a ε_a(η) = κ where ε_a(η) makes the row's marginal gain −D_a'(ε) equal η.
@@ -378,6 +402,55 @@ impl PolyhedralBall {
 /// pins every entry and the simplex multiplier is not determined.
 const EPS0: f64 = 1e-14;
 
+/// For a nonincreasing piecewise-linear `f` on `[lo, hi]` with `f(lo) > target ≥ f(hi)`, a
+/// point with `f = target` (up to rounding). `f` returns its value and the slope of the piece
+/// to the right of the point. Newton steps go from the bracket's left end (for a convex `f`,
+/// like the L1 budget curves, they stay left of the root and reach it piece by piece; on the
+/// piece that holds the root one step is exact), with a bisection whenever three steps have
+/// not halved the bracket. Returns a point with `f ≤ target` (up to rounding), and whether
+/// it was the last point `f` saw.
+fn newton_decreasing(
+    mut f: impl FnMut(f64) -> (f64, f64),
+    lo: f64,
+    hi: f64,
+    target: f64,
+) -> (f64, bool) {
+    let (mut lo, mut hi) = (lo, hi);
+    let (mut f_lo, mut s_lo) = f(lo);
+    let tol = 1e-14 * target.abs().max(1e-300);
+    let (mut width, mut since) = (hi - lo, 0);
+    for _ in 0..200 {
+        if hi - lo <= 2.0 * f64::EPSILON * hi.abs().max(1e-300) {
+            break;
+        }
+        let newton = if s_lo < 0.0 {
+            lo + (f_lo - target) / -s_lo
+        } else {
+            f64::NAN
+        };
+        let t = if since < 3 && newton > lo && newton < hi {
+            since += 1;
+            newton
+        } else {
+            since = 0;
+            0.5 * (lo + hi)
+        };
+        let (ft, st) = f(t);
+        if (ft - target).abs() <= tol {
+            return (t, true);
+        }
+        if ft > target {
+            (lo, f_lo, s_lo) = (t, ft, st);
+        } else {
+            hi = t;
+        }
+        if hi - lo <= 0.5 * width {
+            (width, since) = (hi - lo, 0);
+        }
+    }
+    (hi, false)
+}
+
 /// For a nonincreasing `f` on `[lo, hi]` with `f(lo) > target ≥ f(hi)`, the smallest point
 /// with `f ≤ target` found by bisection to machine precision, refined by a secant step when
 /// the bracket is one affine piece. The result always satisfies `f ≤ target` (up to rounding).
@@ -432,7 +505,7 @@ impl AmbiguitySet for PolyhedralBall {
         &self.nominal
     }
     fn project(&self, xi: &mut [f64]) {
-        let p = self.nominal.pattern().clone();
+        let p = self.nominal.pattern();
         let mut sc = OracleScratch::default();
         for s in 0..p.n_states() {
             if self.by_state {

@@ -339,7 +339,9 @@ pub(crate) fn project_box_simplex(
 }
 
 /// `argmin ½‖x − y‖² + η‖x − x0‖₁` over `{x ≥ floor, Σ x = 1}`, exact: per entry a soft
-/// threshold towards `x0` shifted by the row multiplier `μ`, clipped at the floor.
+/// threshold towards `x0` shifted by the row multiplier `μ`, clipped at the floor. The
+/// reference form (sorts `3n` breakpoints); [`L1RowProx`] is the same map for many `η`.
+#[cfg(test)]
 pub(crate) fn l1_row_prox(
     y: &[f64],
     x0: &[f64],
@@ -362,5 +364,161 @@ pub(crate) fn l1_row_prox(
     let mu = pwl_root(|mu| (0..y.len()).map(|i| at(i, mu)).sum(), bp, 1.0);
     for i in 0..y.len() {
         x[i] = at(i, mu);
+    }
+}
+
+/// The row prox of [`l1_row_prox`] for one row and many `η`: the entries are sorted once (by
+/// `w = y − x0` and by `y`), and each `η` sweeps the `3n` breakpoints of `Σ_i x_i(μ)` in
+/// order (`μ = w_i − η`: entry `i` stops rising above `x0_i`; `w_i + η`: starts falling below
+/// it; `y_i + η − floor`: reaches the floor), keeping `Σ x = K − cμ` on each piece. `O(n)` per
+/// `η` after the `O(n log n)` sorts.
+#[derive(Default, Debug)]
+pub(crate) struct L1RowProx {
+    /// `(w_i, i)` and `(y_i, i)`, sorted.
+    by_w: Vec<(f64, u32)>,
+    by_y: Vec<(f64, u32)>,
+    /// Per entry during a sweep: 0 above x0, 1 at x0, 2 below, 3 at the floor; 4 at x0 with
+    /// its floor event already passed (rounding can order it first when `x0_i = floor`).
+    state: Vec<u8>,
+}
+
+impl L1RowProx {
+    /// Sorts the row `y` (with nominal `x0`).
+    pub(crate) fn prepare(&mut self, y: &[f64], x0: &[f64]) {
+        self.by_w.clear();
+        self.by_w.extend(
+            y.iter()
+                .zip(x0)
+                .enumerate()
+                .map(|(i, (a, b))| (a - b, i as u32)),
+        );
+        self.by_w.sort_unstable_by(|p, q| p.0.total_cmp(&q.0));
+        self.by_y.clear();
+        self.by_y
+            .extend(y.iter().enumerate().map(|(i, &v)| (v, i as u32)));
+        self.by_y.sort_unstable_by(|p, q| p.0.total_cmp(&q.0));
+    }
+
+    /// The prox at `η ≥ 0` into `x` (the row last given to [`Self::prepare`]).
+    pub(crate) fn apply(&mut self, y: &[f64], x0: &[f64], floor: f64, eta: f64, x: &mut [f64]) {
+        let n = y.len();
+        self.state.clear();
+        self.state.resize(n, 0);
+        // μ → −∞: every entry above x0, Σ x = Σ (y_i − η) − nμ.
+        let mut k: f64 = y.iter().map(|v| v - eta).sum();
+        let mut c = n;
+        let (mut a, mut b, mut f) = (0, 0, 0);
+        let mut mu = f64::NAN;
+        let mut last = f64::NEG_INFINITY;
+        let next = |v: &[(f64, u32)], j: usize, shift: f64| {
+            v.get(j).map_or(f64::INFINITY, |p| p.0 + shift)
+        };
+        loop {
+            // The next event: the smallest of the three sorted streams (ties: in this order).
+            let (ea, eb, ef) = (
+                next(&self.by_w, a, -eta),
+                next(&self.by_w, b, eta),
+                next(&self.by_y, f, eta - floor),
+            );
+            let at = ea.min(eb).min(ef);
+            if at == f64::INFINITY {
+                break;
+            }
+            if k - c as f64 * at <= 1.0 {
+                // The root lies on the piece that ends here.
+                mu = if c > 0 { (k - 1.0) / c as f64 } else { last };
+                break;
+            }
+            last = at;
+            if ea == at {
+                let i = self.by_w[a].1 as usize;
+                k += x0[i] - (y[i] - eta);
+                c -= 1;
+                self.state[i] = 1;
+                a += 1;
+            } else if eb == at {
+                let i = self.by_w[b].1 as usize;
+                if self.state[i] == 4 {
+                    // x0_i = floor: straight from x0 to the floor.
+                    k += floor - x0[i];
+                    self.state[i] = 3;
+                } else {
+                    k += (y[i] + eta) - x0[i];
+                    c += 1;
+                    self.state[i] = 2;
+                }
+                b += 1;
+            } else {
+                let i = self.by_y[f].1 as usize;
+                if self.state[i] == 2 {
+                    k += floor - (y[i] + eta);
+                    c -= 1;
+                    self.state[i] = 3;
+                } else {
+                    self.state[i] = 4;
+                }
+                f += 1;
+            }
+        }
+        if mu.is_nan() {
+            mu = last;
+        }
+        for i in 0..n {
+            let w = y[i] - mu - x0[i];
+            let soft = w.signum() * (w.abs() - eta).max(0.0);
+            x[i] = (x0[i] + soft).max(floor);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::generators::uniform;
+    use rand::SeedableRng;
+
+    /// The sweep gives the reference (sort every breakpoint, bisect) row prox, on rows with
+    /// floors, entries at the floor, ties and `η` from 0 to beyond the spread.
+    #[test]
+    fn sweep_row_prox_matches_the_reference() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut bp = Vec::new();
+        let mut prox = L1RowProx::default();
+        for case in 0..3000 {
+            let n = 1 + case % 12;
+            let floor = [0.0, 0.01, 1.0 / (n as f64 + 1.0)][case % 3].min(1.0 / n as f64);
+            let mut x0: Vec<f64> = (0..n).map(|_| uniform(&mut rng)).collect();
+            if case % 5 == 0 && n > 1 {
+                x0[0] = 0.0; // an entry at the floor
+            }
+            let total: f64 = x0.iter().sum();
+            let spare = 1.0 - floor * n as f64;
+            x0.iter_mut().for_each(|v| *v = floor + spare * *v / total);
+            let y: Vec<f64> = x0
+                .iter()
+                .map(|v| {
+                    if case % 7 == 0 {
+                        v + 0.25 // ties: one shift for every entry
+                    } else {
+                        v + 0.5 * (uniform(&mut rng) - 0.5)
+                    }
+                })
+                .collect();
+            let eta = [0.0, 1e-3, 0.05, 0.3, 2.0][case % 5];
+            let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
+            l1_row_prox(&y, &x0, floor, eta, &mut a, &mut bp);
+            prox.prepare(&y, &x0);
+            prox.apply(&y, &x0, floor, eta, &mut b);
+            for i in 0..n {
+                assert!(
+                    (a[i] - b[i]).abs() <= 1e-12,
+                    "case {case}: entry {i}: {} vs {}",
+                    a[i],
+                    b[i]
+                );
+                assert!(b[i] >= floor);
+            }
+            assert!((b.iter().sum::<f64>() - 1.0).abs() <= 1e-12, "case {case}");
+        }
     }
 }
