@@ -53,8 +53,12 @@ fn kernel_form(mut s: Solution, lp: &LoadedProblem, dense: bool) -> Result<Solut
     Ok(s)
 }
 
+/// Streams the result JSON (pretty-printed) into place: never a copy of it in memory.
 fn write_result(out: &Path, s: &Solution) -> Result<()> {
-    output::write_text(out, &(serde_json::to_string_pretty(s)? + "\n"))
+    output::write_stream(out, |w| {
+        serde_json::to_writer_pretty(&mut *w, s).map_err(std::io::Error::other)?;
+        w.write_all(b"\n")
+    })
 }
 
 /// `rrl solve`.

@@ -55,6 +55,21 @@ pub fn write_text(dest: &Path, text: &str) -> Result<()> {
     s.commit()
 }
 
+/// Writes what `write` streams into a staged file (buffered), then renames it into place.
+pub fn write_stream(
+    dest: &Path,
+    write: impl FnOnce(&mut dyn std::io::Write) -> std::io::Result<()>,
+) -> Result<()> {
+    use std::io::Write;
+    let s = Staged::new(dest)?;
+    let mut w = std::io::BufWriter::with_capacity(1 << 20, s.create()?);
+    write(&mut w)
+        .and_then(|()| w.flush())
+        .with_context(|| format!("writing {}", dest.display()))?;
+    drop(w);
+    s.commit()
+}
+
 pub fn write_figure(dest: &Path, draw: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let s = Staged::new(dest)?;
     draw(s.path()).with_context(|| format!("drawing {}", dest.display()))?;

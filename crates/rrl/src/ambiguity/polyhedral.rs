@@ -210,7 +210,10 @@ impl PolyhedralBall {
         sc.seg_ptr.clear();
         sc.seg_ptr.push(0);
         sc.f.clear();
-        sc.row.resize(p0.len().max(sc.row.len()), 0.0);
+        if self.norm == Norm::Linf {
+            // linf_segments writes rows at their kernel positions.
+            sc.row.resize(p0.len().max(sc.row.len()), 0.0);
+        }
         for a in 0..na {
             let r = p.row(s, a);
             sc.f.push(dot_row(r.clone(), cols, obj.v, p0));
