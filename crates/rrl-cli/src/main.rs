@@ -4,6 +4,7 @@ mod commands;
 mod output;
 mod plot;
 mod progress;
+mod scale;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -111,6 +112,20 @@ enum Command {
         /// Smaller instances, one run each.
         #[arg(long)]
         quick: bool,
+        /// Scaling study instead: every command (solve, evaluate, certify, Algorithm 1,
+        /// Algorithm 2) as a child process on Garnet S x 4 x 10 for each size; time, peak memory,
+        /// the fitted growth exponent, scale.md/.json and a log-log plot scale.png/.svg.
+        #[arg(long)]
+        scale: bool,
+        /// Sizes for --scale.
+        #[arg(long, value_delimiter = ',', default_value = "100,1000,10000,100000")]
+        sizes: Vec<usize>,
+        /// Seconds a --scale case may run before it is killed (larger sizes are then skipped).
+        #[arg(long, default_value_t = 120.0)]
+        limit: f64,
+        /// Output folder for --scale.
+        #[arg(long, default_value = "results/bench-scale")]
+        out: PathBuf,
     },
     /// Run the paper's Appendix-A experiment (Algorithm 1 on the built-in preset) and write
     /// log.jsonl, summary.json and figure.png/.svg.
@@ -240,7 +255,14 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             to,
             gamma,
         } => commands::convert(&input, &output, to, gamma, quiet),
-        Command::Bench { quick } => pool.install(|| commands::bench(quick)),
+        Command::Bench {
+            scale: true,
+            sizes,
+            limit,
+            out,
+            ..
+        } => scale::run(&sizes, limit, &out, pool.current_num_threads()).map(|_| ExitCode::SUCCESS),
+        Command::Bench { quick, .. } => pool.install(|| commands::bench(quick)),
         Command::Plot { log, output, title } => {
             let records = plot::read_log(&log)?;
             output::write_figure(&output, |p| plot::plot_records(&records, &title, p))?;

@@ -8,7 +8,7 @@ use rrl::solve::IterRecord;
 
 static FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
 
-fn register_font() {
+pub(crate) fn register_font() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
         let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);

@@ -287,7 +287,9 @@ pub fn build(
         "sa-rect-l2" => Box::new(L2Ball::sa_rect(nominal, radius, support, floor)?),
         "s-rect-l2" => Box::new(L2Ball::s_rect(nominal, radius, support, floor)?),
         "sa-rect-kl" => Box::new(KlBall::sa_rect(nominal, radius, support, floor)?),
-        "none" => Box::new(NoAmbiguity::new(nominal_on_support(nominal, support))),
+        // One kernel, the nominal one: entries of probability 0 outside its pattern change
+        // nothing, so `support` does not widen it (a full pattern would be S×A×S).
+        "none" => Box::new(NoAmbiguity::new(nominal.clone())),
         other => {
             return Err(AmbiguityError::UnknownSet {
                 name: other.to_string(),
