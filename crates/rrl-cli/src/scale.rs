@@ -338,6 +338,7 @@ where
         .configure_mesh()
         .x_desc("states S (4 actions, 10 next states)")
         .y_desc("seconds")
+        .x_label_formatter(&|x| format!("{x:.0}"))
         .label_style(("sans-serif", 15))
         .draw()
         .map_err(|e| err(&e))?;

@@ -262,6 +262,73 @@ fn form_at(utility: &dyn Utility, kernel: &Kernel) -> Option<ConicForm> {
     ]))
 }
 
+/// The cost vector of a linear form (`Linear`, or sums of them).
+fn linear_costs(form: &ConicForm) -> Option<Vec<f64>> {
+    match form {
+        ConicForm::Linear(c) => Some(c.clone()),
+        ConicForm::Sum(parts) => {
+            let mut total: Option<Vec<f64>> = None;
+            for (w, f) in parts {
+                let c = linear_costs(f)?;
+                match &mut total {
+                    None => total = Some(c.iter().map(|x| w * x).collect()),
+                    Some(t) => t.iter_mut().zip(&c).for_each(|(t, x)| *t += w * x),
+                }
+            }
+            total
+        }
+        _ => None,
+    }
+}
+
+/// For a linear utility `min_π ⟨c, λ_{π,ξ}⟩` is an MDP at the kernel `ξ`: solved exactly by
+/// partial policy iteration, it gives the bound `m (ρᵀv − ε)` with `ε` the solve's guaranteed
+/// value error (no conic program; linear in the model's size). `None` where the solve does not
+/// converge (the caller falls back to the conic program).
+fn mdp_bound(
+    mdp: &Mdp,
+    kernel: &Kernel,
+    utility: &dyn Utility,
+    eval: &EvalSettings,
+    cost: Vec<f64>,
+    mass: f64,
+) -> Result<Option<LowerBound>, CertifyError> {
+    use crate::solve::robust_dp::{self, DpMethod, DpSettings};
+    let scale = cost.iter().fold(1.0f64, |m, c| m.max(c.abs())) / (1.0 - mdp.gamma());
+    let set = crate::ambiguity::NoAmbiguity::new(kernel.clone());
+    let rm = RobustMdp::with_costs(mdp, &set, Nature::Adversarial, cost, None);
+    let Ok(r) = robust_dp::solve(
+        rm,
+        DpSettings {
+            method: DpMethod::PartialPolicyIteration,
+            tolerance: 1e-11 * scale,
+            ..DpSettings::default()
+        },
+    ) else {
+        return Ok(None);
+    };
+    if r.status != crate::solve::Status::Converged {
+        return Ok(None);
+    }
+    // Values in the internal (cost) sense.
+    let v_rho: f64 = mdp
+        .initial()
+        .iter()
+        .zip(&r.values)
+        .map(|(p, v)| p * mdp.to_model_sense(*v))
+        .sum();
+    let shape = Shape::new(mdp.n_states(), mdp.n_actions());
+    let mut ev = Evaluator::new(shape, eval.clone());
+    let e = ev.evaluate(mdp.gamma(), mdp.initial(), kernel, &r.policy, utility)?;
+    Ok(Some(LowerBound {
+        value: (mass * (v_rho - r.error_bound)).min(e.objective),
+        primal: e.objective,
+        policy: r.policy,
+        occupancy: e.occupancy.clone(),
+        method: "policy iteration (exact MDP at the kernel)".into(),
+    }))
+}
+
 /// `min_π f(λ_{π,ξ})` for the kernel `kernel` (on any pattern).
 pub fn lower_bound(
     mdp: &Mdp,
@@ -269,10 +336,30 @@ pub fn lower_bound(
     utility: &dyn Utility,
     eval: &EvalSettings,
 ) -> Result<LowerBound, CertifyError> {
-    let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let Some(form) = form_at(utility, kernel) else {
         return frank_wolfe(mdp, kernel, utility, eval, 1e-9, 10_000);
     };
+    let mass = match eval.occupancy {
+        OccupancyMode::Unnormalized => 1.0,
+        OccupancyMode::Normalized => 1.0 - mdp.gamma(),
+    };
+    if let Some(c) = linear_costs(&form) {
+        if let Some(b) = mdp_bound(mdp, kernel, utility, eval, c, mass)? {
+            return Ok(b);
+        }
+    }
+    conic_bound(mdp, kernel, utility, eval, &form)
+}
+
+/// `min_π f(λ_{π,ξ})` as a conic program over the occupancy polytope (clarabel).
+fn conic_bound(
+    mdp: &Mdp,
+    kernel: &Kernel,
+    utility: &dyn Utility,
+    eval: &EvalSettings,
+    form: &ConicForm,
+) -> Result<LowerBound, CertifyError> {
+    let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let (ns, na) = (shape.n_states, shape.n_actions);
     let g = mdp.gamma();
     let mass = match eval.occupancy {
@@ -309,7 +396,7 @@ pub fn lower_bound(
             pr.zero(vec![(k, 1.0)], 0.0);
         }
     }
-    add_form(&mut pr, &form, 1.0, shape).map_err(|status| CertifyError::Conic { status })?;
+    add_form(&mut pr, form, 1.0, shape).map_err(|status| CertifyError::Conic { status })?;
     let (x, primal_obj, dual_obj, status) = pr.solve()?;
     let method = match status {
         SolverStatus::Solved => "conic (solved)",
@@ -541,4 +628,44 @@ pub fn certify(
         bounds,
         trouble,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{domains, generators};
+
+    /// The exact-MDP bound of a linear utility equals the LP that clarabel solves over the
+    /// occupancy polytope, on a cost model and a reward model (RiverSwim), both conventions.
+    #[test]
+    fn linear_bounds_by_policy_iteration_equal_the_lp() {
+        let models = [
+            generators::garnet(30, 3, 4, 0.95, 3),
+            domains::river_swim(6, 0.9).unwrap(),
+        ];
+        for mdp in &models {
+            let u = Linear::new(mdp.cost().to_vec());
+            for occupancy in [OccupancyMode::Unnormalized, OccupancyMode::Normalized] {
+                let eval = EvalSettings {
+                    occupancy,
+                    ..EvalSettings::default()
+                };
+                let dp = lower_bound(mdp, mdp.kernel(), &u, &eval).unwrap();
+                assert!(dp.method.starts_with("policy iteration"), "{}", dp.method);
+                let form = form_at(&u, mdp.kernel()).unwrap();
+                let lp = conic_bound(mdp, mdp.kernel(), &u, &eval, &form).unwrap();
+                let scale = lp.primal.abs().max(1.0);
+                assert!(
+                    (dp.value - lp.value).abs() <= 1e-7 * scale
+                        && (dp.primal - lp.primal).abs() <= 1e-7 * scale,
+                    "{occupancy:?}: policy iteration {} / {} vs LP {} / {}",
+                    dp.value,
+                    dp.primal,
+                    lp.value,
+                    lp.primal
+                );
+                assert!(dp.value <= dp.primal);
+            }
+        }
+    }
 }
