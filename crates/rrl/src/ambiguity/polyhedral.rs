@@ -253,10 +253,12 @@ impl PolyhedralBall {
         }
     }
 
-    /// Projection of one block (rows `rows`, each a range of entries) with budget `kappa`.
+    /// Projection of one block (rows `rows`, each a range of entries) with budget `kappa`;
+    /// `xi` holds the kernel's entries from `base` on.
     fn project_block(
         &self,
         xi: &mut [f64],
+        base: usize,
         rows: &[std::ops::Range<usize>],
         kappa: f64,
         sc: &mut OracleScratch,
@@ -269,7 +271,7 @@ impl PolyhedralBall {
         sc.h.resize(width, 0.0);
         sc.y.clear();
         for r in rows {
-            sc.y.extend_from_slice(&xi[r.clone()]);
+            sc.y.extend_from_slice(&xi[r.start - base..r.end - base]);
         }
         let OracleScratch {
             y, f, g, h, bp, l1, ..
@@ -290,7 +292,14 @@ impl PolyhedralBall {
                     f[i] = (x0[k] - kappa).max(floor);
                     g[i] = (x0[k] + kappa).min(1.0);
                 }
-                project_box_simplex(&y[..n], &f[..n], &g[..n], 1.0, &mut xi[r], bp);
+                project_box_simplex(
+                    &y[..n],
+                    &f[..n],
+                    &g[..n],
+                    1.0,
+                    &mut xi[r.start - base..r.end - base],
+                    bp,
+                );
             }
             Norm::L1 => {
                 // dist(η) = Σ_rows ‖prox_η(y) − x0‖₁ is nonincreasing and piecewise linear in
@@ -324,7 +333,7 @@ impl PolyhedralBall {
                         if up + down > 0 {
                             slope -= 4.0 * (up * down) as f64 / (up + down) as f64;
                         }
-                        xi[r.clone()].copy_from_slice(&f[..n]);
+                        xi[r.start - base..r.end - base].copy_from_slice(&f[..n]);
                     }
                     (d, slope)
                 };
@@ -359,7 +368,7 @@ impl PolyhedralBall {
                     }
                     let mu =
                         project_box_simplex(&y[o..o + n], &f[..n], &g[..n], 1.0, &mut h[..n], bp);
-                    out[r.clone()].copy_from_slice(&h[..n]);
+                    out[r.start - base..r.end - base].copy_from_slice(&h[..n]);
                     let mut gsum = 0.0;
                     for (i, k) in r.clone().enumerate() {
                         let free = y[o + i] - mu;
@@ -400,6 +409,11 @@ impl PolyhedralBall {
         }
     }
 }
+
+/// Kernels with at least this many entries are projected in parallel, in chunks of
+/// `PROJECTION_CHUNK` states.
+const PARALLEL_PROJECTION_ENTRIES: usize = 20_000;
+const PROJECTION_CHUNK: usize = 64;
 
 /// The radius standing in for `0⁺` where a row's marginal gain is read: at exactly 0 the box
 /// pins every entry and the simplex multiplier is not determined.
@@ -508,17 +522,45 @@ impl AmbiguitySet for PolyhedralBall {
         &self.nominal
     }
     fn project(&self, xi: &mut [f64]) {
+        use rayon::prelude::*;
         let p = self.nominal.pattern();
-        let mut sc = OracleScratch::default();
-        for s in 0..p.n_states() {
-            if self.by_state {
-                let rows: Vec<_> = (0..p.n_actions()).map(|a| p.row(s, a)).collect();
-                self.project_block(xi, &rows, self.radius[s], &mut sc);
-            } else {
-                for a in 0..p.n_actions() {
-                    self.project_block(xi, &[p.row(s, a)], self.radius(s, a), &mut sc);
+        // States in chunks of whole rows; chunks are independent, so the result does not
+        // depend on how many threads run them. Small kernels stay on this thread.
+        let chunk = if p.nnz() >= PARALLEL_PROJECTION_ENTRIES {
+            PROJECTION_CHUNK
+        } else {
+            p.n_states()
+        };
+        let mut pieces = Vec::new();
+        let mut rest = xi;
+        let mut s0 = 0;
+        while s0 < p.n_states() {
+            let s1 = (s0 + chunk).min(p.n_states());
+            let (start, end) = (p.state_rows(s0).start, p.state_rows(s1 - 1).end);
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(end - start);
+            pieces.push((s0..s1, start, head));
+            rest = tail;
+            s0 = s1;
+        }
+        let run = |(states, base, xi): (std::ops::Range<usize>, usize, &mut [f64])| {
+            let mut sc = OracleScratch::default();
+            let mut rows = Vec::with_capacity(p.n_actions());
+            for s in states {
+                if self.by_state {
+                    rows.clear();
+                    rows.extend((0..p.n_actions()).map(|a| p.row(s, a)));
+                    self.project_block(xi, base, &rows, self.radius[s], &mut sc);
+                } else {
+                    for a in 0..p.n_actions() {
+                        self.project_block(xi, base, &[p.row(s, a)], self.radius(s, a), &mut sc);
+                    }
                 }
             }
+        };
+        if pieces.len() > 1 {
+            pieces.into_par_iter().for_each(run);
+        } else {
+            pieces.into_iter().for_each(run);
         }
     }
 

@@ -47,6 +47,48 @@ impl AliasTables {
         t
     }
 
+    /// One table per row `ptr[r]..ptr[r + 1]` of `weights`; large kernels are built in
+    /// parallel (each row's table is the same whatever the thread count).
+    pub fn build_rows(weights: &[f64], ptr: &[usize]) -> Self {
+        let rows = ptr.len().saturating_sub(1);
+        if weights.len() < PARALLEL_ALIAS_ENTRIES || rows < 2 {
+            return Self::build(weights, (0..rows).map(|r| ptr[r]..ptr[r + 1]));
+        }
+        let mut t = AliasTables {
+            threshold: vec![0.0; weights.len()],
+            alias: vec![0; weights.len()],
+        };
+        // Chunks of whole rows with their slices of the tables.
+        let mut pieces = Vec::new();
+        let (mut th, mut al) = (&mut t.threshold[..], &mut t.alias[..]);
+        let mut r0 = 0;
+        while r0 < rows {
+            let r1 = (r0 + ALIAS_CHUNK_ROWS).min(rows);
+            let len = ptr[r1] - ptr[r0];
+            let (th_head, th_tail) = std::mem::take(&mut th).split_at_mut(len);
+            let (al_head, al_tail) = std::mem::take(&mut al).split_at_mut(len);
+            pieces.push((r0..r1, th_head, al_head));
+            (th, al) = (th_tail, al_tail);
+            r0 = r1;
+        }
+        pieces.into_par_iter().for_each(|(range, th, al)| {
+            let (mut small, mut large, mut p) = (Vec::new(), Vec::new(), Vec::new());
+            let base = ptr[range.start];
+            for r in range {
+                let (lo, hi) = (ptr[r], ptr[r + 1]);
+                fill_table(
+                    &weights[lo..hi],
+                    &mut th[lo - base..hi - base],
+                    &mut al[lo - base..hi - base],
+                    &mut small,
+                    &mut large,
+                    &mut p,
+                );
+            }
+        });
+        t
+    }
+
     fn fill(
         &mut self,
         w: &[f64],
@@ -56,35 +98,14 @@ impl AliasTables {
         p: &mut Vec<f64>,
     ) {
         let n = w.len();
-        if n == 0 {
-            return;
-        }
-        let total: f64 = w.iter().sum();
-        p.clear();
-        p.extend(w.iter().map(|x| x / total * n as f64));
-        small.clear();
-        large.clear();
-        for (i, &v) in p.iter().enumerate() {
-            if v < 1.0 {
-                small.push(i);
-            } else {
-                large.push(i);
-            }
-        }
-        while let (Some(&s), Some(&l)) = (small.last(), large.last()) {
-            small.pop();
-            self.threshold[base + s] = p[s];
-            self.alias[base + s] = l as u32;
-            p[l] -= 1.0 - p[s];
-            if p[l] < 1.0 {
-                large.pop();
-                small.push(l);
-            }
-        }
-        for &i in large.iter().chain(small.iter()) {
-            self.threshold[base + i] = 1.0;
-            self.alias[base + i] = i as u32;
-        }
+        fill_table(
+            w,
+            &mut self.threshold[base..base + n],
+            &mut self.alias[base..base + n],
+            small,
+            large,
+            p,
+        );
     }
 
     /// Draws an index in `0..len` of the table starting at `base`, from one 64-bit word.
@@ -99,6 +120,52 @@ impl AliasTables {
         }
     }
 }
+
+/// Vose's construction for one distribution `w` into its table slices.
+fn fill_table(
+    w: &[f64],
+    threshold: &mut [f64],
+    alias: &mut [u32],
+    small: &mut Vec<usize>,
+    large: &mut Vec<usize>,
+    p: &mut Vec<f64>,
+) {
+    let n = w.len();
+    if n == 0 {
+        return;
+    }
+    let total: f64 = w.iter().sum();
+    p.clear();
+    p.extend(w.iter().map(|x| x / total * n as f64));
+    small.clear();
+    large.clear();
+    for (i, &v) in p.iter().enumerate() {
+        if v < 1.0 {
+            small.push(i);
+        } else {
+            large.push(i);
+        }
+    }
+    while let (Some(&s), Some(&l)) = (small.last(), large.last()) {
+        small.pop();
+        threshold[s] = p[s];
+        alias[s] = l as u32;
+        p[l] -= 1.0 - p[s];
+        if p[l] < 1.0 {
+            large.pop();
+            small.push(l);
+        }
+    }
+    for &i in large.iter().chain(small.iter()) {
+        threshold[i] = 1.0;
+        alias[i] = i as u32;
+    }
+}
+
+/// Kernels with at least this many entries get their alias tables built in parallel, in
+/// chunks of `ALIAS_CHUNK_ROWS` rows.
+const PARALLEL_ALIAS_ENTRIES: usize = 20_000;
+const ALIAS_CHUNK_ROWS: usize = 256;
 
 /// One step of a trajectory: state, action and the pattern entry `k` of the transition taken.
 #[derive(Clone, Copy, Debug, Default)]
@@ -127,10 +194,7 @@ impl<'a> Sampler<'a> {
             pattern,
             initial: AliasTables::build(initial, std::iter::once(0..ns)),
             policy: AliasTables::build(pi, (0..ns).map(|s| s * na..(s + 1) * na)),
-            kernel: AliasTables::build(
-                kernel,
-                (0..ns * na).map(|r| pattern.row_ptr()[r]..pattern.row_ptr()[r + 1]),
-            ),
+            kernel: AliasTables::build_rows(kernel, pattern.row_ptr()),
             n_actions: na,
             entry_cost: None,
         }
