@@ -53,12 +53,51 @@ fn kernel_form(mut s: Solution, lp: &LoadedProblem, dense: bool) -> Result<Solut
     Ok(s)
 }
 
-/// Streams the result JSON (pretty-printed) into place: never a copy of it in memory.
+/// Streams the result JSON into place (never a copy of it in memory): one line per top-level
+/// key, its value compact, so that a 100,000-state kernel is not four million lines.
 fn write_result(out: &Path, s: &Solution) -> Result<()> {
+    use serde::Serialize;
     output::write_stream(out, |w| {
-        serde_json::to_writer_pretty(&mut *w, s).map_err(std::io::Error::other)?;
+        let mut ser = serde_json::Serializer::with_formatter(&mut *w, TopLevelLines::default());
+        s.serialize(&mut ser).map_err(std::io::Error::other)?;
         w.write_all(b"\n")
     })
+}
+
+/// A JSON formatter that breaks lines between the top-level object's entries only.
+#[derive(Default)]
+struct TopLevelLines {
+    depth: usize,
+}
+
+impl serde_json::ser::Formatter for TopLevelLines {
+    fn begin_object<W: ?Sized + std::io::Write>(&mut self, w: &mut W) -> std::io::Result<()> {
+        self.depth += 1;
+        w.write_all(b"{")
+    }
+    fn end_object<W: ?Sized + std::io::Write>(&mut self, w: &mut W) -> std::io::Result<()> {
+        self.depth -= 1;
+        if self.depth == 0 {
+            w.write_all(b"\n}")
+        } else {
+            w.write_all(b"}")
+        }
+    }
+    fn begin_object_key<W: ?Sized + std::io::Write>(
+        &mut self,
+        w: &mut W,
+        first: bool,
+    ) -> std::io::Result<()> {
+        match (first, self.depth) {
+            (true, 1) => w.write_all(b"\n  "),
+            (false, 1) => w.write_all(b",\n  "),
+            (true, _) => Ok(()),
+            (false, _) => w.write_all(b", "),
+        }
+    }
+    fn begin_object_value<W: ?Sized + std::io::Write>(&mut self, w: &mut W) -> std::io::Result<()> {
+        w.write_all(b": ")
+    }
 }
 
 /// `rrl solve`.

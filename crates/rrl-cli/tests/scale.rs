@@ -1,0 +1,113 @@
+//! A 100,000-state Garnet (4 actions, 10 next states) solves, evaluates and certifies from the
+//! command line within 2 GiB of memory per process (issue: scale). Ignored in the quick suite
+//! (about a minute); the README's test command (`-- --include-ignored`) runs it.
+
+#![cfg(unix)]
+
+use std::path::Path;
+use std::process::Command;
+
+use serde_json::Value;
+
+/// Runs the binary, returns (exit code, peak resident MiB of that process).
+fn run(args: &[&str]) -> (i32, f64) {
+    let child = Command::new(env!("CARGO_BIN_EXE_rrl"))
+        .args(args)
+        .spawn()
+        .expect("starting rrl");
+    let pid = child.id() as libc::pid_t;
+    let mut status = 0;
+    // SAFETY: plain-data out parameters for wait4.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    let r = unsafe { libc::wait4(pid, &mut status, 0, &mut usage) };
+    assert_eq!(r, pid, "wait4: {}", std::io::Error::last_os_error());
+    assert!(
+        libc::WIFEXITED(status),
+        "rrl {args:?} did not exit normally"
+    );
+    (libc::WEXITSTATUS(status), usage.ru_maxrss as f64 / 1024.0)
+}
+
+fn read(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn floats(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+#[test]
+#[ignore = "about a minute: the README's test command runs it (--include-ignored)"]
+fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
+    let dir = tempfile::tempdir().unwrap();
+    let problem = dir.path().join("garnet.toml");
+    std::fs::write(
+        &problem,
+        "[mdp]\nsource = \"garnet\"\nstates = 100000\nactions = 4\nbranching = 10\nseed = 1\n\
+         gamma = 0.99\n\n[ambiguity]\nset = \"s-rect-l1\"\nradius = 0.1\nsupport = \"nominal\"\n\n\
+         [solver]\nalgorithm = \"ppi\"\n",
+    )
+    .unwrap();
+    let p = problem.to_str().unwrap();
+    let (solved, evaluated, certified) = (
+        dir.path().join("solve.json"),
+        dir.path().join("evaluate.json"),
+        dir.path().join("certify.json"),
+    );
+    let limit = 2048.0;
+    let (code, peak) = run(&["--quiet", "solve", p, "--out", solved.to_str().unwrap()]);
+    assert_eq!(code, 0, "solve");
+    assert!(peak < limit, "solve peaked at {peak:.0} MiB");
+    let s = read(&solved);
+    assert_eq!(s["status"], "converged");
+    assert_eq!(s["kernel"]["format"], "sparse");
+
+    let policy = solved.to_str().unwrap();
+    let (code, peak) = run(&[
+        "--quiet",
+        "evaluate",
+        p,
+        "--policy",
+        policy,
+        "--out",
+        evaluated.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "evaluate");
+    assert!(peak < limit, "evaluate peaked at {peak:.0} MiB");
+    // The robust values of the returned policy are its own (PPI's guarantee is 1e-6).
+    let e = read(&evaluated);
+    let (vs, ve) = (floats(&s["values"]), floats(&e["values"]));
+    let worst = vs
+        .iter()
+        .zip(&ve)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(worst <= 2e-6, "evaluate differs from solve by {worst}");
+
+    let (code, peak) = run(&[
+        "--quiet",
+        "certify",
+        p,
+        "--policy",
+        policy,
+        "--out",
+        certified.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "certify");
+    assert!(peak < limit, "certify peaked at {peak:.0} MiB");
+    let c = read(&certified);
+    let (upper, lower) = (
+        c["worst_case"].as_f64().unwrap(),
+        c["lower_bound"].as_f64().unwrap(),
+    );
+    // A robust-optimal policy of an s-rectangular set with a linear utility: the bound at its
+    // saddle kernel closes the gap up to the solves' accuracy.
+    assert!(
+        lower <= upper + 1e-7 * upper.abs() && upper - lower <= 1e-5 * upper.abs(),
+        "certificate {lower} .. {upper}"
+    );
+}
