@@ -171,6 +171,8 @@ fn tempfile_dir() -> Result<TempDir> {
 
 /// Runs `exe args` with a time limit: (outcome, seconds, peak MiB).
 #[cfg(unix)]
+// The child is reaped by `wait4` (which also gives its peak memory), not `Child::wait`.
+#[allow(clippy::zombie_processes)]
 fn measure(exe: &Path, args: &[String], limit: f64) -> Result<(String, Option<f64>, Option<f64>)> {
     let child = Command::new(exe)
         .args(args)

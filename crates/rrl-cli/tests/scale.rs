@@ -10,6 +10,8 @@ use std::process::Command;
 use serde_json::Value;
 
 /// Runs the binary, returns (exit code, peak resident MiB of that process).
+// The child is reaped by `wait4` (which also gives its peak memory), not `Child::wait`.
+#[allow(clippy::zombie_processes)]
 fn run(args: &[&str]) -> (i32, f64) {
     let child = Command::new(env!("CARGO_BIN_EXE_rrl"))
         .args(args)
