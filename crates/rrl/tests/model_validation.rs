@@ -258,3 +258,43 @@ fn utility_domain_errors_name_the_place() {
     );
     assert!(e.to_string().contains("constraint 1"), "{e}");
 }
+
+/// Files of several MiB are parsed in parallel chunks: errors still name their line in the
+/// whole file, the first one in file order wins, and repeated next states add up in order
+/// (an unsorted row, listed out of order across chunk boundaries, gives the sorted model).
+#[test]
+fn large_craam_files_keep_line_numbers_and_order() {
+    let mut text = String::from("idstatefrom,idaction,idstateto,probability,reward\n");
+    let n = 200_000; // about 4 MiB: several chunks
+    for s in 0..n {
+        // Two lines per state, the second next state first; a repeated half of the first.
+        text.push_str(&format!("{s},0,{},0.5,1\n", (s + 1) % n));
+        text.push_str(&format!("{s},0,{s},0.25,2\n{s},0,{s},0.25,4\n"));
+    }
+    let m = craam::parse(&text, 0.9).unwrap();
+    let p = m.kernel().pattern();
+    assert_eq!(m.n_states(), n);
+    for s in [0, 1, 77_777, n - 1] {
+        let row = p.row(s, 0);
+        let cols: Vec<u32> = p.cols()[row.clone()].to_vec();
+        let mut want = vec![s as u32, ((s + 1) % n) as u32];
+        want.sort();
+        want.dedup();
+        assert_eq!(cols, want, "state {s}");
+        let k_self = row.clone().find(|&k| p.cols()[k] as usize == s).unwrap();
+        assert_eq!(m.kernel().values()[k_self], 0.5);
+        // Rewards 2 and 4 with probability 0.25 each: the transition's reward is 3.
+        let tc = m.transition_cost().unwrap().values();
+        assert_eq!(-tc[k_self], 3.0, "state {s}");
+    }
+    let lines: Vec<&str> = text.lines().collect();
+    let bad_at = 512_345; // 1-based line number of the first bad line
+    let mut broken: Vec<String> = lines.iter().map(|l| l.to_string()).collect();
+    broken[bad_at - 1] = "1,0,x,0.5,1".into();
+    broken[bad_at + 50_000] = "1,0,1,0.5".into();
+    let e = craam::parse(&(broken.join("\n") + "\n"), 0.9).unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        format!("line {bad_at}: field idstateto: \"x\" is not a non-negative integer")
+    );
+}

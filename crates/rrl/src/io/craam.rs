@@ -14,19 +14,76 @@ pub enum CraamError {
     Model(#[from] ModelError),
 }
 
+type Row = (usize, usize, usize, f64, f64);
+
 /// Parses CRAAM CSV text into a reward-sense MDP with the given discount and uniform initial
-/// distribution.
+/// distribution. Large files are parsed in parallel, in chunks of whole lines.
 pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
-    let mut rows: Vec<(usize, usize, usize, f64, f64)> = Vec::new();
+    use rayon::prelude::*;
+    // Chunks of about PARSE_CHUNK bytes ending at line ends, with their first line numbers.
+    let bytes = text.as_bytes();
+    let mut chunks = Vec::new();
+    let mut start = 0;
+    while start < bytes.len() {
+        let mut end = (start + PARSE_CHUNK).min(bytes.len());
+        while end < bytes.len() && bytes[end - 1] != b'\n' {
+            end += 1;
+        }
+        chunks.push(&text[start..end]);
+        start = end;
+    }
+    let firsts: Vec<usize> = chunks
+        .iter()
+        .scan(1, |line, c| {
+            let first = *line;
+            *line += c.bytes().filter(|&b| b == b'\n').count();
+            Some(first)
+        })
+        .collect();
+    let parts: Vec<Result<Vec<Row>, CraamError>> = chunks
+        .par_iter()
+        .zip(&firsts)
+        .map(|(c, &first)| parse_lines(c, first))
+        .collect();
+    let mut rows: Vec<Row> =
+        Vec::with_capacity(parts.iter().map(|p| p.as_ref().map_or(0, Vec::len)).sum());
+    for p in parts {
+        rows.extend(p?);
+    }
+    if rows.is_empty() {
+        return Err(CraamError::Empty);
+    }
+    let n_states = rows.iter().map(|r| r.0.max(r.2)).max().unwrap_or(0) + 1;
+    let n_actions = rows.iter().map(|r| r.1).max().unwrap_or(0) + 1;
+    let mut b = MdpBuilder::new(n_states, n_actions, Sense::Reward).gamma(gamma);
+    for &(s, a, t, p, r) in &rows {
+        b.add_transition_with_cost(s, a, t, p, r);
+    }
+    Ok(b.build()?)
+}
+
+/// Bytes per parallel parsing chunk.
+const PARSE_CHUNK: usize = 1 << 20;
+
+/// The rows of `text`, whose first line is line `first` of the file (1-based).
+fn parse_lines(text: &str, first: usize) -> Result<Vec<Row>, CraamError> {
+    let mut rows = Vec::with_capacity(text.len() / 24);
     for (i, raw) in text.lines().enumerate() {
-        let line = i + 1;
+        let line = first + i;
         let l = raw.trim();
         if l.is_empty() {
             continue;
         }
-        let fields: Vec<&str> = l.split(',').map(str::trim).collect();
-        if i == 0 && fields.iter().any(|f| f.starts_with("id")) {
-            if fields.contains(&"idoutcome") {
+        let mut fields = [""; 5];
+        let mut count = 0;
+        for f in l.split(',') {
+            if count < 5 {
+                fields[count] = f.trim();
+            }
+            count += 1;
+        }
+        if line == 1 && fields[..count.min(5)].iter().any(|f| f.starts_with("id")) {
+            if l.split(',').any(|f| f.trim() == "idoutcome") {
                 return Err(CraamError::Parse {
                     line,
                     message:
@@ -37,12 +94,11 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
             }
             continue;
         }
-        if fields.len() != 5 {
+        if count != 5 {
             return Err(CraamError::Parse {
                 line,
                 message: format!(
-                    "expected 5 fields (idstatefrom,idaction,idstateto,probability,reward), got {}",
-                    fields.len()
+                    "expected 5 fields (idstatefrom,idaction,idstateto,probability,reward), got {count}"
                 ),
             });
         }
@@ -71,16 +127,7 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
             num(4, "reward")?,
         ));
     }
-    if rows.is_empty() {
-        return Err(CraamError::Empty);
-    }
-    let n_states = rows.iter().map(|r| r.0.max(r.2)).max().unwrap_or(0) + 1;
-    let n_actions = rows.iter().map(|r| r.1).max().unwrap_or(0) + 1;
-    let mut b = MdpBuilder::new(n_states, n_actions, Sense::Reward).gamma(gamma);
-    for &(s, a, t, p, r) in &rows {
-        b.add_transition_with_cost(s, a, t, p, r);
-    }
-    Ok(b.build()?)
+    Ok(rows)
 }
 
 /// Writes a model as CRAAM CSV (every pattern entry, rewards in the reward sense; a cost model

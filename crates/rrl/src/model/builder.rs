@@ -1,6 +1,5 @@
 //! Building an [`Mdp`] from row lists, with validation that names the offending place.
 
-use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use super::{check_gamma, check_initial, Kernel, Mdp, ModelError, Pattern, Sense, TransitionCost};
@@ -14,6 +13,15 @@ use super::{check_gamma, check_initial, Kernel, Mdp, ModelError, Pattern, Sense,
 /// expectation; a cost set with `set_cost` applies to every next state. A state that never
 /// appears becomes absorbing with zero cost; a state that lists some actions offers only those
 /// (the others are unavailable: a zero-cost self-loop that no policy may use).
+/// One transition as given to the builder.
+#[derive(Clone, Copy, Debug)]
+struct Added {
+    next: u32,
+    p: f64,
+    /// Its cost, where the source gave one.
+    cost: Option<f64>,
+}
+
 #[derive(Clone, Debug)]
 pub struct MdpBuilder {
     n_states: usize,
@@ -22,11 +30,11 @@ pub struct MdpBuilder {
     gamma: f64,
     initial: Option<Vec<f64>>,
     row_tolerance: f64,
-    rows: Vec<BTreeMap<usize, f64>>,
-    cost: Vec<f64>,
-    /// Per `(s, a, s')`: `Σ p · c`, `Σ c` and how many times it was given (a transition given
+    /// Per row, the transitions as given; a next state given several times gets the sum of
+    /// its probabilities and, from `Σ p · c`, `Σ c` and the count, its cost (a transition given
     /// once keeps its cost exactly; repeats average by probability).
-    transition_cost: Vec<BTreeMap<usize, (f64, f64, u32)>>,
+    rows: Vec<Vec<Added>>,
+    cost: Vec<f64>,
     /// Whether some transition carries a nonzero cost of its own.
     has_transition_cost: bool,
     declared: Vec<bool>,
@@ -44,9 +52,8 @@ impl MdpBuilder {
             gamma: 0.95,
             initial: None,
             row_tolerance: 1e-9,
-            rows: vec![BTreeMap::new(); n_states * n_actions],
+            rows: vec![Vec::new(); n_states * n_actions],
             cost: vec![0.0; n_states * n_actions],
-            transition_cost: vec![BTreeMap::new(); n_states * n_actions],
             has_transition_cost: false,
             declared: vec![false; n_states * n_actions],
             masked: vec![false; n_states * n_actions],
@@ -98,7 +105,11 @@ impl MdpBuilder {
     /// Adds probability `p` to the transition `(s, a) -> next`.
     pub fn add_transition(&mut self, s: usize, a: usize, next: usize, p: f64) -> &mut Self {
         if let Some(r) = self.slot(s, a, next) {
-            *self.rows[r].entry(next).or_insert(0.0) += p;
+            self.rows[r].push(Added {
+                next: next as u32,
+                p,
+                cost: None,
+            });
         }
         self
     }
@@ -113,11 +124,11 @@ impl MdpBuilder {
         c: f64,
     ) -> &mut Self {
         if let Some(r) = self.slot(s, a, next) {
-            *self.rows[r].entry(next).or_insert(0.0) += p;
-            let e = self.transition_cost[r].entry(next).or_insert((0.0, 0.0, 0));
-            e.0 += p * c;
-            e.1 += c;
-            e.2 += 1;
+            self.rows[r].push(Added {
+                next: next as u32,
+                p,
+                cost: Some(c),
+            });
             if c != 0.0 {
                 self.has_transition_cost = true;
             }
@@ -225,7 +236,33 @@ impl MdpBuilder {
                 let start = values.len();
                 let mut sum = 0.0;
                 let mut tsum = 0.0;
-                for (&next, &p) in &self.rows[r] {
+                // Repeated next states add up in the order given (a stable sort keeps it).
+                let given = &self.rows[r];
+                let added: std::borrow::Cow<'_, [Added]> = if given.is_sorted_by_key(|e| e.next) {
+                    given.into()
+                } else {
+                    let mut v = given.clone();
+                    v.sort_by_key(|e| e.next);
+                    v.into()
+                };
+                let mut merged = Vec::with_capacity(added.len());
+                for e in added.iter() {
+                    let next = e.next as usize;
+                    if merged
+                        .last()
+                        .is_none_or(|m: &(usize, f64, (f64, f64, u32))| m.0 != next)
+                    {
+                        merged.push((next, 0.0, (0.0, 0.0, 0)));
+                    }
+                    let m = merged.last_mut().expect("pushed");
+                    m.1 += e.p;
+                    if let Some(c) = e.cost {
+                        m.2 .0 += e.p * c;
+                        m.2 .1 += c;
+                        m.2 .2 += 1;
+                    }
+                }
+                for (next, p, (pc, c_sum, n)) in merged {
                     if !(p.is_finite() && p >= 0.0) {
                         return Err(ModelError::Probability {
                             state: s,
@@ -237,10 +274,6 @@ impl MdpBuilder {
                     sum += p;
                     cols.push(next as u32);
                     values.push(p);
-                    let (pc, c_sum, n) = self.transition_cost[r]
-                        .get(&next)
-                        .copied()
-                        .unwrap_or((0.0, 0.0, 0));
                     tsum += pc;
                     let c = match n {
                         0 => 0.0,
