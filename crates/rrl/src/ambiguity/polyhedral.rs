@@ -474,6 +474,10 @@ fn newton_decreasing(
 fn bisect_decreasing(mut f: impl FnMut(f64) -> f64, lo: f64, hi: f64, target: f64) -> f64 {
     let (mut lo, mut hi) = (lo, hi);
     let (mut flo, mut fhi) = (f(lo), f(hi));
+    // Within rounding of the function's own range: on a piecewise-linear `f` the secant step
+    // lands there once the bracket is one affine piece (a bound relative to the target alone
+    // is out of reach when the target is small next to f's terms).
+    let tol = 1e-14 * flo.abs().max(fhi.abs()).max(target.abs()).max(1e-300);
     for _ in 0..200 {
         if hi - lo <= 2.0 * f64::EPSILON * hi.abs().max(1e-300) {
             break;
@@ -490,7 +494,7 @@ fn bisect_decreasing(mut f: impl FnMut(f64) -> f64, lo: f64, hi: f64, target: f6
             0.5 * (lo + hi)
         };
         let fm = f(mid);
-        if (fm - target).abs() <= 1e-15 * target.abs().max(1e-300) {
+        if (fm - target).abs() <= tol {
             return mid;
         }
         if fm > target {
