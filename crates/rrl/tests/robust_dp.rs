@@ -439,3 +439,54 @@ fn a_tolerance_below_double_precision_ends_stalled() {
     assert!(r.iterations < 1_000, "{m:?}: {} iterations", r.iterations);
     assert!(r.message.contains("did not converge"), "{}", r.message);
 }
+
+/// Every way robust MPI evaluates its greedy policies (nature held fixed in linear sweeps, the
+/// default; adaptive robust sweeps; a fixed number of robust sweeps) converges to value
+/// iteration's robust values, for adversarial and optimistic nature and every set family.
+#[test]
+fn every_mpi_inner_evaluation_reaches_the_robust_values() {
+    use rrl::solve::robust_dp::MpiInner;
+    for (seed, set) in [
+        (11, "s-rect-l1"),
+        (12, "sa-rect-l1"),
+        (13, "s-rect-linf"),
+        (14, "s-rect-l2"),
+        (15, "sa-rect-kl"),
+    ] {
+        let mdp = random_mdp(seed, 8, 3, 0.95);
+        for nature in [Nature::Adversarial, Nature::Optimistic] {
+            let reference = run(
+                &mdp,
+                set,
+                0.3,
+                Support::Full,
+                nature,
+                DpMethod::ValueIteration,
+            );
+            let s = build(set, mdp.kernel(), &Radius::Scalar(0.3), Support::Full, 0.0).unwrap();
+            for inner in [MpiInner::FixedNature, MpiInner::Adaptive, MpiInner::Fixed] {
+                let settings = DpSettings {
+                    method: DpMethod::ModifiedPolicyIteration,
+                    mpi_inner: inner,
+                    nature,
+                    tolerance: 1e-9,
+                    ..DpSettings::default()
+                };
+                let r = solve(RobustMdp::new(&mdp, s.as_ref(), nature), settings).unwrap();
+                assert_eq!(
+                    r.status,
+                    Status::Converged,
+                    "{set} {inner:?}: {}",
+                    r.message
+                );
+                let d = r
+                    .values
+                    .iter()
+                    .zip(&reference.values)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max);
+                assert!(d < 2e-9, "{set} {nature:?} {inner:?}: {d}");
+            }
+        }
+    }
+}

@@ -493,6 +493,43 @@ impl<'a> RobustMdp<'a> {
     }
 
     /// `v = (I − γ P_{π,ξ})⁻¹ c_π`: the value of `π` under the fixed kernel `ξ` (set pattern).
+    /// One Jacobi sweep with the agent's policy and nature's kernel both fixed:
+    /// `out = c_π + γ P_{π,ξ} v` (with costs on transitions where there are any).
+    pub fn sweep_fixed(&self, pi: &[f64], xi: &[f64], v: &[f64], out: &mut [f64]) {
+        use rayon::prelude::*;
+        let p = self.set.pattern();
+        let na = self.n_actions();
+        let (ptr, cols, g) = (p.row_ptr(), p.cols(), self.gamma());
+        let state = |s: usize| -> f64 {
+            (0..na)
+                .map(|a| {
+                    let r = s * na + a;
+                    if pi[r] == 0.0 {
+                        return 0.0;
+                    }
+                    let mut q = self.cost[r];
+                    let entry = self.entry.as_ref().filter(|e| e.states[s]);
+                    for k in ptr[r]..ptr[r + 1] {
+                        let c = entry.map_or(0.0, |e| e.cost[k]);
+                        q += xi[k] * (c + g * v[cols[k] as usize]);
+                    }
+                    pi[r] * q
+                })
+                .sum()
+        };
+        if p.nnz() >= 50_000 {
+            out.par_chunks_mut(256).enumerate().for_each(|(i, o)| {
+                for (j, x) in o.iter_mut().enumerate() {
+                    *x = state(i * 256 + j);
+                }
+            });
+        } else {
+            for (s, x) in out.iter_mut().enumerate() {
+                *x = state(s);
+            }
+        }
+    }
+
     pub fn evaluate_fixed(
         &self,
         pi: &[f64],

@@ -22,8 +22,8 @@ pub enum DpMethod {
     ValueIteration,
     /// Robust value iteration, Gauss-Seidel (states updated in place, in index order).
     GaussSeidel,
-    /// Robust modified policy iteration: a greedy step, then `mpi_steps − 1` applications of
-    /// the robust policy operator.
+    /// Robust modified policy iteration: a greedy step, then applications of the robust
+    /// policy operator (adaptive: until its residual is a fraction of the outer one).
     ModifiedPolicyIteration,
     /// Partial policy iteration: a greedy step, then robust evaluation of the greedy policy
     /// (policy iteration for nature with exact linear solves) to a shrinking tolerance.
@@ -48,6 +48,23 @@ impl std::fmt::Display for DpMethod {
     }
 }
 
+/// How robust MPI evaluates each greedy policy (see [`DpSettings::mpi_inner`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MpiInner {
+    /// Adaptive, with nature's kernel from the greedy step held fixed in the inner sweeps
+    /// (plain linear sweeps, as CRAAM's `mpi_jac`): far cheaper sweeps. Such a scheme can
+    /// cycle on robust models, so once an outer residual fails to fall the inner sweeps
+    /// switch to the robust policy operator for the rest of the solve.
+    #[default]
+    FixedNature,
+    /// Inner sweeps of the robust policy operator until their change falls to
+    /// `mpi_inner_fraction` of the outer residual.
+    Adaptive,
+    /// `mpi_steps − 1` sweeps of the robust policy operator (the textbook scheme).
+    Fixed,
+}
+
 /// Settings of the robust DP solvers.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -57,8 +74,17 @@ pub struct DpSettings {
     pub tolerance: f64,
     /// Outer iterations at most (default 100,000).
     pub max_iterations: usize,
-    /// Operator applications per MPI iteration (default 20).
+    /// Operator applications per MPI iteration with `mpi_inner = fixed` (default 20).
     pub mpi_steps: usize,
+    /// How MPI evaluates each greedy policy (see [`MpiInner`]): sweeps until their change
+    /// falls to `mpi_inner_fraction` times the outer residual (an inner tolerance tied to the
+    /// outer one, as in CRAAM's MPI), at most `mpi_max_sweeps`; `fixed` applies the robust
+    /// policy operator `mpi_steps − 1` times.
+    pub mpi_inner: MpiInner,
+    /// Adaptive MPI: the inner residual target as a fraction of the outer one (default 0.1).
+    pub mpi_inner_fraction: f64,
+    /// Adaptive MPI: policy-operator sweeps per iteration at most (default 1,000).
+    pub mpi_max_sweeps: usize,
     /// PPI: the inner evaluation stops at a residual of this fraction of the outer one
     /// (times `1 − γ`), default 0.1.
     pub ppi_inner_fraction: f64,
@@ -75,6 +101,9 @@ impl Default for DpSettings {
             tolerance: 1e-6,
             max_iterations: 100_000,
             mpi_steps: 20,
+            mpi_inner: MpiInner::FixedNature,
+            mpi_inner_fraction: 0.1,
+            mpi_max_sweeps: 1000,
             ppi_inner_fraction: 0.1,
             ppi_max_solves: 1000,
             nature: Nature::Adversarial,
@@ -126,6 +155,9 @@ pub struct RobustDp<'a> {
     /// The smallest residual so far and the iterations since it last fell.
     best_residual: f64,
     since_best: usize,
+    /// MPI with `fixed-nature` inner sweeps: set once an outer residual grew, after which the
+    /// inner sweeps use the robust policy operator (whose scheme contracts).
+    robust_inner: bool,
 }
 
 /// Iterations without a new smallest residual after which the residual is taken to have
@@ -145,6 +177,16 @@ impl<'a> RobustDp<'a> {
         };
         if !(settings.tolerance.is_finite() && settings.tolerance > 0.0) {
             return bad("tolerance", settings.tolerance, "must be a positive number");
+        }
+        if !(settings.mpi_inner_fraction > 0.0 && settings.mpi_inner_fraction <= 1.0) {
+            return bad(
+                "mpi_inner_fraction",
+                settings.mpi_inner_fraction,
+                "must lie in (0, 1]",
+            );
+        }
+        if settings.mpi_max_sweeps == 0 {
+            return bad("mpi_max_sweeps", 0.0, "must be at least 1");
         }
         if settings.mpi_steps == 0 {
             return bad("mpi_steps", 0.0, "must be at least 1");
@@ -176,6 +218,7 @@ impl<'a> RobustDp<'a> {
             failure: None,
             best_residual: f64::INFINITY,
             since_best: 0,
+            robust_inner: false,
         })
     }
 
@@ -257,20 +300,51 @@ impl Solver for RobustDp<'_> {
                 self.sweeps += 1;
             }
             DpMethod::ModifiedPolicyIteration => {
-                // v ← T_π^{m−1} (T v) with π greedy for v.
+                // v ← T_π^{m−1} (T v) with π greedy for v (m fixed, or until T_π's residual
+                // is a fraction of the outer one).
+                let target =
+                    (self.settings.mpi_inner_fraction * self.residual).max(f64::MIN_POSITIVE);
                 std::mem::swap(&mut self.v, &mut self.tv);
-                for _ in 1..self.settings.mpi_steps {
-                    self.rmdp.bellman_policy(
-                        &self.pi,
-                        &self.v,
-                        &mut self.tv,
-                        &mut self.xi,
-                        &mut self.ws,
-                    );
+                let inner = match self.settings.mpi_inner {
+                    MpiInner::FixedNature if self.robust_inner => MpiInner::Adaptive,
+                    other => other,
+                };
+                let before = self.residual;
+                let sweeps = match inner {
+                    MpiInner::Fixed => self.settings.mpi_steps - 1,
+                    _ => self.settings.mpi_max_sweeps,
+                };
+                for _ in 0..sweeps {
+                    if inner == MpiInner::FixedNature {
+                        self.rmdp
+                            .sweep_fixed(&self.pi, &self.xi, &self.v, &mut self.tv);
+                    } else {
+                        self.rmdp.bellman_policy(
+                            &self.pi,
+                            &self.v,
+                            &mut self.tv,
+                            &mut self.xi,
+                            &mut self.ws,
+                        );
+                    }
                     self.sweeps += 1;
+                    let change = self
+                        .v
+                        .iter()
+                        .zip(&self.tv)
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0.0, f64::max);
                     std::mem::swap(&mut self.v, &mut self.tv);
+                    if inner != MpiInner::Fixed && (change <= target || change.is_nan()) {
+                        break;
+                    }
                 }
                 self.greedy();
+                if inner == MpiInner::FixedNature
+                    && (self.residual >= before || self.residual.is_nan())
+                {
+                    self.robust_inner = true;
+                }
             }
             DpMethod::PartialPolicyIteration => {
                 let g = self.rmdp.gamma();
