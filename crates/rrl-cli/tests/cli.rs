@@ -649,3 +649,48 @@ fn a_dense_kernel_too_large_is_refused_and_nothing_written() {
         .success();
     assert_eq!(read_json(&out)["kernel"]["format"], "sparse");
 }
+
+/// `rrl bench --scale` on two small sizes: every case is measured or marked (a case past the
+/// limit is `timeout`, the command's larger sizes `skipped`), the growth exponent of a command
+/// that finished both sizes is a number, and the table, JSON and both figures are written.
+#[test]
+fn bench_scale_writes_its_table_and_figures() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("scale");
+    Command::cargo_bin("rrl")
+        .unwrap()
+        .args([
+            "bench", "--scale", "--sizes", "20,40", "--limit", "1.5", "--out",
+        ])
+        .arg(&out)
+        .assert()
+        .success();
+    let rows = read_json(&out.join("scale.json"));
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 5 * 2);
+    for r in rows {
+        let outcome = r["outcome"].as_str().unwrap();
+        assert!(["ok", "timeout", "skipped"].contains(&outcome), "{r}");
+        if outcome == "ok" {
+            assert!(r["seconds"].as_f64().unwrap() > 0.0, "{r}");
+            assert!(r["peak_mib"].as_f64().unwrap() > 1.0, "{r}");
+        }
+    }
+    // PPI finishes both sizes in well under the limit.
+    assert!(rows
+        .iter()
+        .filter(|r| r["case"].as_str().unwrap().starts_with("solve ppi"))
+        .all(|r| r["outcome"] == "ok"));
+    let table = std::fs::read_to_string(out.join("scale.md")).unwrap();
+    assert!(
+        table.contains("| solve ppi, s-rect-l1 0.1 |") && table.contains("S^"),
+        "{table}"
+    );
+    assert_eq!(
+        &std::fs::read(out.join("scale.png")).unwrap()[..4],
+        b"\x89PNG"
+    );
+    assert!(std::fs::read_to_string(out.join("scale.svg"))
+        .unwrap()
+        .contains("<svg"));
+}
