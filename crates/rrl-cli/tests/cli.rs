@@ -1,10 +1,12 @@
 //! The real `rrl` binary: every command, every example, every bad-input case (exit code,
 //! message, and no output file left behind).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
+
+mod common;
 
 use assert_cmd::Command;
-use serde_json::Value;
+use common::*;
 
 fn rrl() -> Command {
     let mut c = Command::cargo_bin("rrl").unwrap();
@@ -14,18 +16,6 @@ fn rrl() -> Command {
 
 fn examples() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../examples")
-}
-
-fn read_json(p: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
-}
-
-fn floats(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect()
 }
 
 #[test]

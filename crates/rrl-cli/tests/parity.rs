@@ -4,21 +4,16 @@
 
 use std::path::Path;
 
+mod common;
+
 use assert_cmd::Command;
+use common::*;
 use serde_json::Value;
 
 fn rrl() -> Command {
     let mut c = Command::cargo_bin("rrl").unwrap();
     c.arg("--quiet");
     c
-}
-
-fn floats(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect()
 }
 
 /// Writes `files` and `problem.toml` into `dir`, runs `rrl <command> problem.toml --out

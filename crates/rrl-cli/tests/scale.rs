@@ -4,10 +4,11 @@
 
 #![cfg(unix)]
 
-use std::path::Path;
+mod common;
+
 use std::process::Command;
 
-use serde_json::Value;
+use common::{floats, max_diff, read_json};
 
 /// Runs the binary, returns (exit code, peak resident MiB of that process).
 // The child is reaped by `wait4` (which also gives its peak memory), not `Child::wait`.
@@ -28,18 +29,6 @@ fn run(args: &[&str]) -> (i32, f64) {
         "rrl {args:?} did not exit normally"
     );
     (libc::WEXITSTATUS(status), usage.ru_maxrss as f64 / 1024.0)
-}
-
-fn read(path: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
-}
-
-fn floats(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect()
 }
 
 #[test]
@@ -64,7 +53,7 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
     let (code, peak) = run(&["--quiet", "solve", p, "--out", solved.to_str().unwrap()]);
     assert_eq!(code, 0, "solve");
     assert!(peak < limit, "solve peaked at {peak:.0} MiB");
-    let s = read(&solved);
+    let s = read_json(&solved);
     assert_eq!(s["status"], "converged");
     assert_eq!(s["kernel"]["format"], "sparse");
 
@@ -81,13 +70,9 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
     assert_eq!(code, 0, "evaluate");
     assert!(peak < limit, "evaluate peaked at {peak:.0} MiB");
     // The robust values of the returned policy are its own (PPI's guarantee is 1e-6).
-    let e = read(&evaluated);
+    let e = read_json(&evaluated);
     let (vs, ve) = (floats(&s["values"]), floats(&e["values"]));
-    let worst = vs
-        .iter()
-        .zip(&ve)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f64::max);
+    let worst = max_diff(&vs, &ve);
     assert!(worst <= 2e-6, "evaluate differs from solve by {worst}");
 
     let (code, peak) = run(&[
@@ -101,7 +86,7 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
     ]);
     assert_eq!(code, 0, "certify");
     assert!(peak < limit, "certify peaked at {peak:.0} MiB");
-    let c = read(&certified);
+    let c = read_json(&certified);
     let (upper, lower) = (
         c["worst_case"].as_f64().unwrap(),
         c["lower_bound"].as_f64().unwrap(),

@@ -297,12 +297,7 @@ fn every_method_agrees_on_random_models() {
         );
         for m in METHODS {
             let r = run(&mdp, set, 0.2, Support::Full, Nature::Adversarial, m);
-            let d = r
-                .values
-                .iter()
-                .zip(&reference.values)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f64::max);
+            let d = max_diff(&r.values, &reference.values);
             assert!(d < 2e-9, "{set} {m:?}: {d}");
         }
     }
@@ -479,12 +474,7 @@ fn every_mpi_inner_evaluation_reaches_the_robust_values() {
                     "{set} {inner:?}: {}",
                     r.message
                 );
-                let d = r
-                    .values
-                    .iter()
-                    .zip(&reference.values)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0, f64::max);
+                let d = max_diff(&r.values, &reference.values);
                 assert!(d < 2e-9, "{set} {nature:?} {inner:?}: {d}");
             }
         }
