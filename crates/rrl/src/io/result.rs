@@ -170,11 +170,17 @@ pub fn dense_kernel(k: &Kernel) -> Vec<Vec<Vec<f64>>> {
 /// Reads the `policy` field of any JSON (a result file or `{"policy": [[...]]}`), checking its
 /// shape and that every row is a distribution.
 pub fn read_policy(text: &str, mdp: &Mdp, file: &str) -> Result<Vec<f64>, String> {
-    let v: serde_json::Value = serde_json::from_str(text).map_err(|e| format!("{file}: {e}"))?;
+    // Only the policy is kept: the other fields (a result's kernel may be 100 MB) are skipped
+    // as they are read, never built.
+    #[derive(serde::Deserialize)]
+    struct PolicyField {
+        policy: Option<serde_json::Value>,
+    }
+    let v: PolicyField = serde_json::from_str(text).map_err(|e| format!("{file}: {e}"))?;
     let p = v
-        .get("policy")
+        .policy
         .ok_or_else(|| format!("{file}: no \"policy\" field"))?;
-    let rows: Vec<Vec<f64>> = serde_json::from_value(p.clone())
+    let rows: Vec<Vec<f64>> = serde_json::from_value(p)
         .map_err(|e| format!("{file}: field policy: {e} (expected [s][a] numbers)"))?;
     let (ns, na) = (mdp.n_states(), mdp.n_actions());
     if rows.len() != ns {
