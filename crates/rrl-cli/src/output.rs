@@ -50,9 +50,7 @@ impl Drop for Staged {
 }
 
 pub fn write_text(dest: &Path, text: &str) -> Result<()> {
-    let s = Staged::new(dest)?;
-    std::fs::write(s.path(), text).with_context(|| format!("writing {}", dest.display()))?;
-    s.commit()
+    write_stream(dest, |w| w.write_all(text.as_bytes()))
 }
 
 /// Writes what `write` streams into a staged file (buffered), then renames it into place.

@@ -5,7 +5,7 @@
 //! that runs past the time limit is killed, and the command's larger sizes are skipped.
 
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -58,7 +58,10 @@ const CASES: &[(&str, &str, &str)] = &[
 /// Runs every case at every size (Garnet, 4 actions, 10 next states, γ = 0.99, seed 1).
 pub fn run(sizes: &[usize], limit: f64, out: &Path, threads: usize) -> Result<Vec<Measured>> {
     let exe = std::env::current_exe().context("finding the rrl binary")?;
-    let work = tempfile_dir()?;
+    let work = tempfile::Builder::new()
+        .prefix("rrl-bench-scale-")
+        .tempdir()
+        .context("creating a scratch folder")?;
     let mut results = Vec::new();
     println!(
         "rrl {} bench --scale: Garnet S x 4 actions x 10 next states, gamma 0.99; whole process, {threads} thread(s), limit {limit} s per case",
@@ -77,7 +80,7 @@ pub fn run(sizes: &[usize], limit: f64, out: &Path, threads: usize) -> Result<Ve
                 });
                 continue;
             }
-            let problem = work.path.join(format!("garnet-{ns}.toml"));
+            let problem = work.path().join(format!("garnet-{ns}.toml"));
             let text = format!(
                 "[mdp]\nsource = \"garnet\"\nstates = {ns}\nactions = 4\nbranching = 10\nseed = 1\ngamma = 0.99\n\n{body}"
             );
@@ -89,7 +92,7 @@ pub fn run(sizes: &[usize], limit: f64, out: &Path, threads: usize) -> Result<Ve
                 command.to_string(),
             ];
             if *command != "solve" {
-                let policy = work.path.join(format!("uniform-{ns}.json"));
+                let policy = work.path().join(format!("uniform-{ns}.json"));
                 if !policy.exists() {
                     let mut json = String::from("{\"policy\": [");
                     for s in 0..ns {
@@ -104,7 +107,7 @@ pub fn run(sizes: &[usize], limit: f64, out: &Path, threads: usize) -> Result<Ve
             }
             args.push(problem.display().to_string());
             args.push("--out".into());
-            args.push(work.path.join("result.json").display().to_string());
+            args.push(work.path().join("result.json").display().to_string());
             let m = measure(&exe, &args, limit)?;
             let row = Measured {
                 case: name,
@@ -150,23 +153,6 @@ pub fn run(sizes: &[usize], limit: f64, out: &Path, threads: usize) -> Result<Ve
         out.display()
     );
     Ok(results)
-}
-
-/// A scratch folder removed on drop.
-struct TempDir {
-    path: PathBuf,
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.path);
-    }
-}
-
-fn tempfile_dir() -> Result<TempDir> {
-    let path = std::env::temp_dir().join(format!("rrl-bench-scale-{}", std::process::id()));
-    std::fs::create_dir_all(&path).with_context(|| format!("creating {}", path.display()))?;
-    Ok(TempDir { path })
 }
 
 /// Runs `exe args` with a time limit: (outcome, seconds, peak MiB).

@@ -14,7 +14,7 @@ use clarabel::solver::{
 };
 
 use crate::ambiguity::RectangularSet;
-use crate::eval::{EvalError, EvalSettings, Evaluator, OccupancyMode};
+use crate::eval::{EvalError, EvalSettings, Evaluator};
 use crate::model::{Kernel, Mdp, TransitionCost};
 use crate::robust::{
     robust_evaluate, BellmanWorkspace, LinearEval, Nature, RobustEvalSettings, RobustMdp,
@@ -310,13 +310,8 @@ fn mdp_bound(
     if r.status != crate::solve::Status::Converged {
         return Ok(None);
     }
-    // Values in the internal (cost) sense.
-    let v_rho: f64 = mdp
-        .initial()
-        .iter()
-        .zip(&r.values)
-        .map(|(p, v)| p * mdp.to_model_sense(*v))
-        .sum();
+    // ρᵀv in the internal (cost) sense.
+    let v_rho = mdp.to_model_sense(r.objective);
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let mut ev = Evaluator::new(shape, eval.clone());
     let e = ev.evaluate(mdp.gamma(), mdp.initial(), kernel, &r.policy, utility)?;
@@ -339,10 +334,7 @@ pub fn lower_bound(
     let Some(form) = form_at(utility, kernel) else {
         return frank_wolfe(mdp, kernel, utility, eval, 1e-9, 10_000);
     };
-    let mass = match eval.occupancy {
-        OccupancyMode::Unnormalized => 1.0,
-        OccupancyMode::Normalized => 1.0 - mdp.gamma(),
-    };
+    let mass = eval.occupancy.scale(mdp.gamma());
     if let Some(c) = linear_costs(&form) {
         if let Some(b) = mdp_bound(mdp, kernel, utility, eval, c, mass)? {
             return Ok(b);
@@ -362,10 +354,7 @@ fn conic_bound(
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let (ns, na) = (shape.n_states, shape.n_actions);
     let g = mdp.gamma();
-    let mass = match eval.occupancy {
-        OccupancyMode::Unnormalized => 1.0,
-        OccupancyMode::Normalized => 1.0 - g,
-    };
+    let mass = eval.occupancy.scale(g);
     let mut pr = Program {
         n: ns * na,
         p_diag: vec![0.0; ns * na],
@@ -633,6 +622,7 @@ pub fn certify(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::eval::OccupancyMode;
     use crate::model::{domains, generators};
 
     /// The exact-MDP bound of a linear utility equals the LP that clarabel solves over the

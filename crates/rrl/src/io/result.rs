@@ -91,12 +91,6 @@ impl ResultKernel {
             p,
         }
     }
-    /// The dense form `p[s][a][s']`, refused above [`DENSE_KERNEL_LIMIT`] entries.
-    pub fn dense(k: &Kernel) -> Result<Self, String> {
-        let pat = k.pattern();
-        check_dense_size(pat.n_states(), pat.n_actions())?;
-        Ok(ResultKernel::Dense(dense_kernel(k)))
-    }
     /// The kernel's values over pattern `p` (0 where the result has no entry).
     pub fn on_pattern(&self, pat: &crate::model::Pattern) -> Vec<f64> {
         let (ns, na) = (pat.n_states(), pat.n_actions());

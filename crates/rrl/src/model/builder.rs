@@ -4,15 +4,6 @@ use std::sync::Arc;
 
 use super::{check_gamma, check_initial, Kernel, Mdp, ModelError, Pattern, Sense, TransitionCost};
 
-/// Collects transitions row by row, then validates them into an [`Mdp`].
-///
-/// Numbers are read in the model's sense (a reward model takes rewards). Repeated
-/// `(s, a, s')` entries add up (their costs are averaged by probability). Costs on transitions
-/// (`add_transition_with_cost`) are kept per transition (SPEC §1: under a kernel `ξ` the cost
-/// of `(s, a)` is `Σ_{s'} ξ(s,a,s') c(s,a,s')`), and [`Mdp::cost`] holds their nominal
-/// expectation; a cost set with `set_cost` applies to every next state. A state that never
-/// appears becomes absorbing with zero cost; a state that lists some actions offers only those
-/// (the others are unavailable: a zero-cost self-loop that no policy may use).
 /// One transition as given to the builder.
 #[derive(Clone, Copy, Debug)]
 struct Added {
@@ -22,6 +13,25 @@ struct Added {
     cost: Option<f64>,
 }
 
+/// A next state of a row with its transitions as given merged: the summed probability, and
+/// `Σ p·c`, `Σ c` and the count of those given with a cost.
+struct Merged {
+    next: usize,
+    p: f64,
+    pc: f64,
+    c_sum: f64,
+    n: u32,
+}
+
+/// Collects transitions row by row, then validates them into an [`Mdp`].
+///
+/// Numbers are read in the model's sense (a reward model takes rewards). Repeated
+/// `(s, a, s')` entries add up (their costs are averaged by probability). Costs on transitions
+/// (`add_transition_with_cost`) are kept per transition (SPEC §1: under a kernel `ξ` the cost
+/// of `(s, a)` is `Σ_{s'} ξ(s,a,s') c(s,a,s')`), and [`Mdp::cost`] holds their nominal
+/// expectation; a cost set with `set_cost` applies to every next state. A state that never
+/// appears becomes absorbing with zero cost; a state that lists some actions offers only those
+/// (the others are unavailable: a zero-cost self-loop that no policy may use).
 #[derive(Clone, Debug)]
 pub struct MdpBuilder {
     n_states: usize,
@@ -245,24 +255,34 @@ impl MdpBuilder {
                     v.sort_by_key(|e| e.next);
                     v.into()
                 };
-                let mut merged = Vec::with_capacity(added.len());
+                let mut merged: Vec<Merged> = Vec::with_capacity(added.len());
                 for e in added.iter() {
                     let next = e.next as usize;
-                    if merged
-                        .last()
-                        .is_none_or(|m: &(usize, f64, (f64, f64, u32))| m.0 != next)
-                    {
-                        merged.push((next, 0.0, (0.0, 0.0, 0)));
+                    if merged.last().is_none_or(|m| m.next != next) {
+                        merged.push(Merged {
+                            next,
+                            p: 0.0,
+                            pc: 0.0,
+                            c_sum: 0.0,
+                            n: 0,
+                        });
                     }
                     let m = merged.last_mut().expect("pushed");
-                    m.1 += e.p;
+                    m.p += e.p;
                     if let Some(c) = e.cost {
-                        m.2 .0 += e.p * c;
-                        m.2 .1 += c;
-                        m.2 .2 += 1;
+                        m.pc += e.p * c;
+                        m.c_sum += c;
+                        m.n += 1;
                     }
                 }
-                for (next, p, (pc, c_sum, n)) in merged {
+                for Merged {
+                    next,
+                    p,
+                    pc,
+                    c_sum,
+                    n,
+                } in merged
+                {
                     if !(p.is_finite() && p >= 0.0) {
                         return Err(ModelError::Probability {
                             state: s,

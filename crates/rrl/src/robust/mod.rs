@@ -80,6 +80,10 @@ thread_local! {
 /// States per task in a parallel sweep, and the fewest states worth splitting.
 const STATE_CHUNK: usize = 16;
 const PARALLEL_MIN_STATES: usize = 64;
+/// [`RobustMdp::sweep_fixed`] (a dot product per pair, far cheaper than an oracle) runs in
+/// parallel from this many kernel entries, in chunks of this many states.
+const FIXED_SWEEP_PARALLEL_ENTRIES: usize = 50_000;
+const FIXED_SWEEP_CHUNK: usize = 256;
 
 impl BellmanWorkspace {
     /// Sorts the states by ascending `v` (by descending `v` for an optimistic nature, which
@@ -492,7 +496,17 @@ impl<'a> RobustMdp<'a> {
         change
     }
 
-    /// `v = (I − γ P_{π,ξ})⁻¹ c_π`: the value of `π` under the fixed kernel `ξ` (set pattern).
+    /// The expected cost of pair `r = (s, a)` under the kernel `ξ`: `c(s, a)` plus, where the
+    /// state's rows have costs on their transitions, `Σ_k ξ_k c_k` over the row.
+    fn pair_cost_under(&self, s: usize, r: usize, xi: &[f64]) -> f64 {
+        let mut cr = self.cost[r];
+        if let Some(e) = self.entry.as_ref().filter(|e| e.states[s]) {
+            let ptr = self.set.pattern().row_ptr();
+            cr += (ptr[r]..ptr[r + 1]).map(|k| xi[k] * e.cost[k]).sum::<f64>();
+        }
+        cr
+    }
+
     /// One Jacobi sweep with the agent's policy and nature's kernel both fixed:
     /// `out = c_π + γ P_{π,ξ} v` (with costs on transitions where there are any).
     pub fn sweep_fixed(&self, pi: &[f64], xi: &[f64], v: &[f64], out: &mut [f64]) {
@@ -507,22 +521,21 @@ impl<'a> RobustMdp<'a> {
                     if pi[r] == 0.0 {
                         return 0.0;
                     }
-                    let mut q = self.cost[r];
-                    let entry = self.entry.as_ref().filter(|e| e.states[s]);
-                    for k in ptr[r]..ptr[r + 1] {
-                        let c = entry.map_or(0.0, |e| e.cost[k]);
-                        q += xi[k] * (c + g * v[cols[k] as usize]);
-                    }
-                    pi[r] * q
+                    let next: f64 = (ptr[r]..ptr[r + 1])
+                        .map(|k| xi[k] * v[cols[k] as usize])
+                        .sum();
+                    pi[r] * (self.pair_cost_under(s, r, xi) + g * next)
                 })
                 .sum()
         };
-        if p.nnz() >= 50_000 {
-            out.par_chunks_mut(256).enumerate().for_each(|(i, o)| {
-                for (j, x) in o.iter_mut().enumerate() {
-                    *x = state(i * 256 + j);
-                }
-            });
+        if p.nnz() >= FIXED_SWEEP_PARALLEL_ENTRIES {
+            out.par_chunks_mut(FIXED_SWEEP_CHUNK)
+                .enumerate()
+                .for_each(|(i, o)| {
+                    for (j, x) in o.iter_mut().enumerate() {
+                        *x = state(i * FIXED_SWEEP_CHUNK + j);
+                    }
+                });
         } else {
             for (s, x) in out.iter_mut().enumerate() {
                 *x = state(s);
@@ -530,6 +543,7 @@ impl<'a> RobustMdp<'a> {
         }
     }
 
+    /// `v = (I − γ P_{π,ξ})⁻¹ c_π`: the value of `π` under the fixed kernel `ξ` (set pattern).
     pub fn evaluate_fixed(
         &self,
         pi: &[f64],
@@ -540,17 +554,11 @@ impl<'a> RobustMdp<'a> {
         let p = self.set.pattern();
         let (ns, na) = (self.n_states(), self.n_actions());
         lin.rhs.resize(ns, 0.0);
-        let c = &self.cost;
-        let ptr = p.row_ptr();
         for s in 0..ns {
             lin.rhs[s] = (0..na)
                 .map(|a| {
                     let r = s * na + a;
-                    let mut cr = c[r];
-                    if let Some(e) = self.entry.as_ref().filter(|e| e.states[s]) {
-                        cr += (ptr[r]..ptr[r + 1]).map(|k| xi[k] * e.cost[k]).sum::<f64>();
-                    }
-                    pi[r] * cr
+                    pi[r] * self.pair_cost_under(s, r, xi)
                 })
                 .sum();
         }

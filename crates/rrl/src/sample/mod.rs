@@ -42,7 +42,14 @@ impl AliasTables {
         };
         let (mut small, mut large, mut p) = (Vec::new(), Vec::new(), Vec::new());
         for r in ranges {
-            t.fill(&weights[r.clone()], r.start, &mut small, &mut large, &mut p);
+            fill_table(
+                &weights[r.clone()],
+                &mut t.threshold[r.clone()],
+                &mut t.alias[r],
+                &mut small,
+                &mut large,
+                &mut p,
+            );
         }
         t
     }
@@ -87,25 +94,6 @@ impl AliasTables {
             }
         });
         t
-    }
-
-    fn fill(
-        &mut self,
-        w: &[f64],
-        base: usize,
-        small: &mut Vec<usize>,
-        large: &mut Vec<usize>,
-        p: &mut Vec<f64>,
-    ) {
-        let n = w.len();
-        fill_table(
-            w,
-            &mut self.threshold[base..base + n],
-            &mut self.alias[base..base + n],
-            small,
-            large,
-            p,
-        );
     }
 
     /// Draws an index in `0..len` of the table starting at `base`, from one 64-bit word.

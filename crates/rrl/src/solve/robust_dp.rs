@@ -328,12 +328,7 @@ impl Solver for RobustDp<'_> {
                         );
                     }
                     self.sweeps += 1;
-                    let change = self
-                        .v
-                        .iter()
-                        .zip(&self.tv)
-                        .map(|(a, b)| (a - b).abs())
-                        .fold(0.0, f64::max);
+                    let change = sup_dist(&self.v, &self.tv);
                     std::mem::swap(&mut self.v, &mut self.tv);
                     if inner != MpiInner::Fixed && (change <= target || change.is_nan()) {
                         break;
