@@ -19,7 +19,7 @@ fn preset_sampling_one_thread(b: divan::Bencher) {
     let p = PaperAppendixA::new();
     let pi = p.problem.policy_of(&p.theta0);
     let k = p.set.nominal();
-    let sampler = Sampler::new(k.pattern(), k.values(), &pi, &p.problem.initial);
+    let mut sampler = Sampler::new(k.pattern(), k.values(), &pi, &p.problem.initial);
     let est = EstimatorSettings {
         gamma: 0.95,
         horizon_mode: HorizonMode::Truncated,
@@ -36,7 +36,7 @@ fn preset_sampling_one_thread(b: divan::Bencher) {
             call += 1;
             pool.install(|| {
                 sample::occupancy_estimate(
-                    &sampler,
+                    &mut sampler,
                     1,
                     call,
                     Batch {

@@ -94,11 +94,11 @@ fn check(problem: &Problem, theta: &[f64], xi: &[f64], mode: HorizonMode, tag: &
     );
     for rep in 0..reps {
         let call = 3 * rep as u64;
-        sl.push(&sample::occupancy_estimate(&sampler, 11, call, b, &est, shape).0);
+        sl.push(&sample::occupancy_estimate(&mut sampler, 11, call, b, &est, shape).0);
         // The gradient estimators are checked with the exact pseudo-cost r = ∇f(λ).
         st.push(
             &sample::policy_gradient_estimate(
-                &sampler,
+                &mut sampler,
                 11,
                 call + 1,
                 b,
@@ -112,7 +112,7 @@ fn check(problem: &Problem, theta: &[f64], xi: &[f64], mode: HorizonMode, tag: &
         );
         sx.push(
             &sample::kernel_gradient_estimate(
-                &sampler,
+                &mut sampler,
                 11,
                 call + 2,
                 b,

@@ -316,28 +316,22 @@ impl PolyhedralBall {
                     let (mut d, mut slope) = (0.0, 0.0);
                     for ((r, &o), p) in rows.iter().zip(&offsets).zip(l1.iter_mut()) {
                         let n = r.len();
-                        p.apply(&y[o..o + n], &x0[r.clone()], floor, eta, &mut f[..n]);
-                        let (mut up, mut down) = (0usize, 0usize);
-                        d += f[..n]
-                            .iter()
-                            .zip(&x0[r.clone()])
-                            .map(|(&a, &b)| {
-                                if a > b {
-                                    up += 1;
-                                } else if a < b && a > floor {
-                                    down += 1;
-                                }
-                                (a - b).abs()
-                            })
-                            .sum::<f64>();
-                        if up + down > 0 {
-                            slope -= 4.0 * (up * down) as f64 / (up + down) as f64;
+                        let m = p.apply(
+                            &y[o..o + n],
+                            &x0[r.clone()],
+                            floor,
+                            eta,
+                            &mut xi[r.start - base..r.end - base],
+                        );
+                        d += m.dist;
+                        if m.up + m.down > 0 {
+                            slope -= 4.0 * (m.up * m.down) as f64 / (m.up + m.down) as f64;
                         }
-                        xi[r.start - base..r.end - base].copy_from_slice(&f[..n]);
                     }
                     (d, slope)
                 };
-                if dist_at(0.0, xi).0 <= kappa {
+                let at_zero = dist_at(0.0, xi);
+                if at_zero.0 <= kappa {
                     return;
                 }
                 let mut hi = 0.0f64;
@@ -348,7 +342,7 @@ impl PolyhedralBall {
                     });
                     hi = hi.max(0.5 * (mx - mn) + 1e-300);
                 }
-                let (eta, written) = newton_decreasing(|e| dist_at(e, xi), 0.0, hi, kappa);
+                let (eta, written) = newton_decreasing(|e| dist_at(e, xi), 0.0, at_zero, hi, kappa);
                 if !written {
                     dist_at(eta, xi);
                 }
@@ -424,16 +418,18 @@ const EPS0: f64 = 1e-14;
 /// to the right of the point. Newton steps go from the bracket's left end (for a convex `f`,
 /// like the L1 budget curves, they stay left of the root and reach it piece by piece; on the
 /// piece that holds the root one step is exact), with a bisection whenever three steps have
-/// not halved the bracket. Returns a point with `f ≤ target` (up to rounding), and whether
-/// it was the last point `f` saw.
+/// not halved the bracket. `at_lo` is `f(lo)`, which the caller has already computed.
+/// Returns a point with `f ≤ target` (up to rounding), and whether it was the last point `f`
+/// saw.
 fn newton_decreasing(
     mut f: impl FnMut(f64) -> (f64, f64),
     lo: f64,
+    at_lo: (f64, f64),
     hi: f64,
     target: f64,
 ) -> (f64, bool) {
     let (mut lo, mut hi) = (lo, hi);
-    let (mut f_lo, mut s_lo) = f(lo);
+    let (mut f_lo, mut s_lo) = at_lo;
     let tol = 1e-14 * target.abs().max(1e-300);
     let (mut width, mut since) = (hi - lo, 0);
     for _ in 0..200 {

@@ -374,12 +374,24 @@ pub(crate) fn l1_row_prox(
 /// `η` after the `O(n log n)` sorts.
 #[derive(Default, Debug)]
 pub(crate) struct L1RowProx {
-    /// `(w_i, i)` and `(y_i, i)`, sorted.
+    /// `(w_i, i)` and `(y_i, i)`, sorted; `by_y` only once a sweep reaches a floor event
+    /// (until then its least value `y_min` is all a sweep reads from it).
     by_w: Vec<(f64, u32)>,
     by_y: Vec<(f64, u32)>,
+    y_sorted: bool,
+    y_min: f64,
     /// Per entry during a sweep: 0 above x0, 1 at x0, 2 below, 3 at the floor; 4 at x0 with
     /// its floor event already passed (rounding can order it first when `x0_i = floor`).
     state: Vec<u8>,
+}
+
+/// What one row prox reports besides the row: `‖x − x0‖₁` and the counts of entries above
+/// `x0` and strictly between the floor and `x0` (they give the slope of the budget curve).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct RowMove {
+    pub dist: f64,
+    pub up: usize,
+    pub down: usize,
 }
 
 impl L1RowProx {
@@ -396,11 +408,24 @@ impl L1RowProx {
         self.by_y.clear();
         self.by_y
             .extend(y.iter().enumerate().map(|(i, &v)| (v, i as u32)));
-        self.by_y.sort_unstable_by(|p, q| p.0.total_cmp(&q.0));
+        self.y_sorted = false;
+        self.y_min = self
+            .by_y
+            .iter()
+            .map(|p| p.0)
+            .min_by(f64::total_cmp)
+            .unwrap_or(f64::INFINITY);
     }
 
     /// The prox at `η ≥ 0` into `x` (the row last given to [`Self::prepare`]).
-    pub(crate) fn apply(&mut self, y: &[f64], x0: &[f64], floor: f64, eta: f64, x: &mut [f64]) {
+    pub(crate) fn apply(
+        &mut self,
+        y: &[f64],
+        x0: &[f64],
+        floor: f64,
+        eta: f64,
+        x: &mut [f64],
+    ) -> RowMove {
         let n = y.len();
         self.state.clear();
         self.state.resize(n, 0);
@@ -413,13 +438,18 @@ impl L1RowProx {
         let next = |v: &[(f64, u32)], j: usize, shift: f64| {
             v.get(j).map_or(f64::INFINITY, |p| p.0 + shift)
         };
+        // The head of each of the three sorted event streams (ties: taken in this order).
+        let (rise, fall, to_floor) = (-eta, eta, eta - floor);
+        let mut ea = next(&self.by_w, 0, rise);
+        let mut eb = next(&self.by_w, 0, fall);
+        let mut ef = if self.y_sorted {
+            next(&self.by_y, 0, to_floor)
+        } else if n > 0 {
+            self.y_min + to_floor
+        } else {
+            f64::INFINITY
+        };
         loop {
-            // The next event: the smallest of the three sorted streams (ties: in this order).
-            let (ea, eb, ef) = (
-                next(&self.by_w, a, -eta),
-                next(&self.by_w, b, eta),
-                next(&self.by_y, f, eta - floor),
-            );
             let at = ea.min(eb).min(ef);
             if at == f64::INFINITY {
                 break;
@@ -436,6 +466,7 @@ impl L1RowProx {
                 c -= 1;
                 self.state[i] = 1;
                 a += 1;
+                ea = next(&self.by_w, a, rise);
             } else if eb == at {
                 let i = self.by_w[b].1 as usize;
                 if self.state[i] == 4 {
@@ -448,7 +479,13 @@ impl L1RowProx {
                     self.state[i] = 2;
                 }
                 b += 1;
+                eb = next(&self.by_w, b, fall);
             } else {
+                if !self.y_sorted {
+                    // The first floor event: the order by `y` is needed from here on.
+                    self.by_y.sort_unstable_by(|p, q| p.0.total_cmp(&q.0));
+                    self.y_sorted = true;
+                }
                 let i = self.by_y[f].1 as usize;
                 if self.state[i] == 2 {
                     k += floor - (y[i] + eta);
@@ -458,16 +495,30 @@ impl L1RowProx {
                     self.state[i] = 4;
                 }
                 f += 1;
+                ef = next(&self.by_y, f, to_floor);
             }
         }
         if mu.is_nan() {
             mu = last;
         }
+        let mut m = RowMove {
+            dist: 0.0,
+            up: 0,
+            down: 0,
+        };
         for i in 0..n {
             let w = y[i] - mu - x0[i];
             let soft = w.signum() * (w.abs() - eta).max(0.0);
-            x[i] = (x0[i] + soft).max(floor);
+            let v = (x0[i] + soft).max(floor);
+            x[i] = v;
+            if v > x0[i] {
+                m.up += 1;
+            } else if v < x0[i] && v > floor {
+                m.down += 1;
+            }
+            m.dist += (v - x0[i]).abs();
         }
+        m
     }
 }
 
@@ -508,7 +559,22 @@ mod tests {
             let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
             l1_row_prox(&y, &x0, floor, eta, &mut a, &mut bp);
             prox.prepare(&y, &x0);
-            prox.apply(&y, &x0, floor, eta, &mut b);
+            // Another η first: the sweep keeps what it sorted lazily between calls.
+            let (mut c, mut d) = (vec![0.0; n], vec![0.0; n]);
+            let other = [0.5, 0.0, 2.0, 1e-4, 0.05][case % 5];
+            prox.apply(&y, &x0, floor, other, &mut c);
+            l1_row_prox(&y, &x0, floor, other, &mut d, &mut bp);
+            assert!(c.iter().zip(&d).all(|(p, q)| (p - q).abs() <= 1e-12));
+            let m = prox.apply(&y, &x0, floor, eta, &mut b);
+            let dist: f64 = b.iter().zip(&x0).map(|(p, q)| (p - q).abs()).sum();
+            assert_eq!(m.dist, dist, "case {case}");
+            let up = b.iter().zip(&x0).filter(|(p, q)| p > q).count();
+            let down = b
+                .iter()
+                .zip(&x0)
+                .filter(|(p, q)| p < q && **p > floor)
+                .count();
+            assert_eq!((m.up, m.down), (up, down), "case {case}");
             for i in 0..n {
                 assert!(
                     (a[i] - b[i]).abs() <= 1e-12,

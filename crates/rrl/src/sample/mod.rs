@@ -163,26 +163,113 @@ pub struct Step {
     pub entry: u32,
 }
 
-/// Samples trajectories of a fixed policy and kernel.
+/// Alias tables for the rows `ptr[r]..ptr[r + 1]` of weights that change from time to time,
+/// each row's table built the first time a draw needs it (a row's table is the same whether
+/// it is built then or with all the others, so draws do not depend on which rows were built).
+#[derive(Clone, Debug)]
+struct LazyTables<'a> {
+    ptr: std::borrow::Cow<'a, [usize]>,
+    weights: Vec<f64>,
+    tables: AliasTables,
+    /// Row `r`'s table is current when `stamp[r] == generation`.
+    stamp: Vec<u32>,
+    generation: u32,
+    scratch: (Vec<usize>, Vec<usize>, Vec<f64>),
+}
+
+impl<'a> LazyTables<'a> {
+    fn new(ptr: std::borrow::Cow<'a, [usize]>, weights: &[f64]) -> Self {
+        let rows = ptr.len().saturating_sub(1);
+        let n = weights.len();
+        LazyTables {
+            ptr,
+            weights: weights.to_vec(),
+            tables: AliasTables {
+                threshold: vec![0.0; n],
+                alias: vec![0; n],
+            },
+            stamp: vec![0; rows],
+            generation: 1,
+            scratch: Default::default(),
+        }
+    }
+
+    /// New weights (same rows); every table is stale.
+    fn set(&mut self, weights: &[f64]) {
+        assert_eq!(
+            weights.len(),
+            self.weights.len(),
+            "weights must keep their rows"
+        );
+        self.weights.copy_from_slice(weights);
+        self.generation = self.generation.wrapping_add(1);
+        if self.generation == 0 {
+            self.stamp.iter_mut().for_each(|t| *t = 0);
+            self.generation = 1;
+        }
+    }
+
+    /// Draws from row `r`, building its table first if it is stale.
+    #[inline(always)]
+    fn draw(&mut self, r: usize, u: u64) -> usize {
+        let (lo, hi) = (self.ptr[r], self.ptr[r + 1]);
+        if self.stamp[r] != self.generation {
+            let (small, large, p) = &mut self.scratch;
+            fill_table(
+                &self.weights[lo..hi],
+                &mut self.tables.threshold[lo..hi],
+                &mut self.tables.alias[lo..hi],
+                small,
+                large,
+                p,
+            );
+            self.stamp[r] = self.generation;
+        }
+        self.tables.draw(lo, hi - lo, u)
+    }
+
+    /// Builds every stale table (in parallel for large tables), so that draws need no `&mut`.
+    fn build_all(&mut self) {
+        if self.stamp.iter().all(|&t| t == self.generation) {
+            return;
+        }
+        self.tables = AliasTables::build_rows(&self.weights, &self.ptr);
+        self.stamp.iter_mut().for_each(|t| *t = self.generation);
+    }
+
+    /// Draws from row `r` once [`Self::build_all`] has run.
+    #[inline(always)]
+    fn draw_built(&self, r: usize, u: u64) -> usize {
+        debug_assert_eq!(self.stamp[r], self.generation);
+        let lo = self.ptr[r];
+        self.tables.draw(lo, self.ptr[r + 1] - lo, u)
+    }
+}
+
+/// Samples trajectories of a policy and a kernel. Both can be replaced between batches
+/// ([`Self::set_policy`], [`Self::set_kernel`]) without reallocating; alias tables are built
+/// row by row as trajectories reach them, so a batch that visits a small part of a large
+/// model costs what it visits.
 pub struct Sampler<'a> {
     pattern: &'a Pattern,
     initial: AliasTables,
-    policy: AliasTables,
-    kernel: AliasTables,
+    policy: LazyTables<'a>,
+    kernel: LazyTables<'a>,
     n_actions: usize,
     /// Costs on transitions over the pattern (each sampled step pays its own), if any.
-    entry_cost: Option<&'a [f64]>,
+    entry_cost: Option<std::sync::Arc<[f64]>>,
 }
 
 impl<'a> Sampler<'a> {
     pub fn new(pattern: &'a Pattern, kernel: &[f64], pi: &[f64], initial: &[f64]) -> Self {
         let na = pattern.n_actions();
         let ns = pattern.n_states();
+        let policy_rows: Vec<usize> = (0..=ns).map(|s| s * na).collect();
         Sampler {
             pattern,
             initial: AliasTables::build(initial, std::iter::once(0..ns)),
-            policy: AliasTables::build(pi, (0..ns).map(|s| s * na..(s + 1) * na)),
-            kernel: AliasTables::build_rows(kernel, pattern.row_ptr()),
+            policy: LazyTables::new(policy_rows.into(), pi),
+            kernel: LazyTables::new(pattern.row_ptr().into(), kernel),
             n_actions: na,
             entry_cost: None,
         }
@@ -190,31 +277,60 @@ impl<'a> Sampler<'a> {
 
     /// Makes every sampled step pay the cost `costs[k]` of the transition `k` it takes, besides
     /// `r̂(s, a)` (SPEC §1, §6): costs over the sampler's pattern, internal sense.
-    pub fn with_transition_cost(mut self, costs: &'a [f64]) -> Self {
+    pub fn with_transition_cost(mut self, costs: &[f64]) -> Self {
         assert_eq!(
             costs.len(),
             self.pattern.nnz(),
             "costs must match the pattern"
         );
-        self.entry_cost = Some(costs);
+        self.entry_cost = Some(costs.into());
         self
+    }
+
+    /// Replaces the policy `π(a|s)` (same shape).
+    pub fn set_policy(&mut self, pi: &[f64]) {
+        self.policy.set(pi);
+    }
+
+    /// Replaces the kernel's values (same pattern).
+    pub fn set_kernel(&mut self, kernel: &[f64]) {
+        self.kernel.set(kernel);
     }
 
     /// Writes `len` steps `s_0, a_0, s_0→s_1, ...` into `out` (the last step's transition is
     /// drawn too, so `entry` always names the next state).
     #[inline]
-    pub fn trajectory<R: Rng>(&self, rng: &mut R, len: usize, out: &mut Vec<Step>) {
+    pub fn trajectory<R: Rng>(&mut self, rng: &mut R, len: usize, out: &mut Vec<Step>) {
         out.clear();
         let ns = self.pattern.n_states();
         let mut s = self.initial.draw(0, ns, rng.next_u64());
-        let ptr = self.pattern.row_ptr();
         let cols = self.pattern.cols();
         let na = self.n_actions;
         for _ in 0..len {
-            let a = self.policy.draw(s * na, na, rng.next_u64());
+            let a = self.policy.draw(s, rng.next_u64());
             let r = s * na + a;
-            let (lo, hi) = (ptr[r], ptr[r + 1]);
-            let k = lo + self.kernel.draw(lo, hi - lo, rng.next_u64());
+            let k = self.pattern.row_ptr()[r] + self.kernel.draw(r, rng.next_u64());
+            out.push(Step {
+                state: s as u32,
+                action: a as u32,
+                entry: k as u32,
+            });
+            s = cols[k] as usize;
+        }
+    }
+
+    /// [`Self::trajectory`] once every table is built (shared between threads).
+    #[inline]
+    fn trajectory_built<R: Rng>(&self, rng: &mut R, len: usize, out: &mut Vec<Step>) {
+        out.clear();
+        let ns = self.pattern.n_states();
+        let mut s = self.initial.draw(0, ns, rng.next_u64());
+        let cols = self.pattern.cols();
+        let na = self.n_actions;
+        for _ in 0..len {
+            let a = self.policy.draw_built(s, rng.next_u64());
+            let r = s * na + a;
+            let k = self.pattern.row_ptr()[r] + self.kernel.draw_built(r, rng.next_u64());
             out.push(Step {
                 state: s as u32,
                 action: a as u32,
@@ -263,7 +379,7 @@ pub struct EstimatorSettings {
 /// length `dim` by `visit(steps, scratch, acc)`; returns the mean in the chosen convention
 /// (`scale / m` times the sum) and the number of sampled transitions.
 fn batch<F>(
-    sampler: &Sampler<'_>,
+    sampler: &mut Sampler<'_>,
     seed: u64,
     call: u64,
     b: Batch,
@@ -276,37 +392,52 @@ where
 {
     let groups = b.trajectories.div_ceil(GROUP);
     let log_gamma = s.gamma.ln();
-    let group = |g: usize| {
+    let length = |rng: &mut ChaCha8Rng| match s.horizon_mode {
+        HorizonMode::Truncated => b.horizon,
+        HorizonMode::Random => {
+            // P(H ≥ h) = γ^h; the trajectory keeps steps 0..=H.
+            let u = 1.0 - crate::model::generators::uniform(rng);
+            let h = if s.gamma > 0.0 {
+                (u.ln() / log_gamma).floor()
+            } else {
+                0.0
+            };
+            (h.min(1e9) as usize) + 1
+        }
+    };
+    // One group of trajectories, each drawn by `draw(rng, len, steps)`.
+    let group = |g: usize, draw: &mut dyn FnMut(&mut ChaCha8Rng, usize, &mut Vec<Step>)| {
         let mut acc = vec![0.0; dim];
         let mut steps = Vec::with_capacity(b.horizon + 1);
         let mut scratch = Vec::with_capacity(b.horizon + 1);
         let mut count = 0u64;
         for t in g * GROUP..((g + 1) * GROUP).min(b.trajectories) {
             let mut rng = stream(seed, call, t as u64);
-            let len = match s.horizon_mode {
-                HorizonMode::Truncated => b.horizon,
-                HorizonMode::Random => {
-                    // P(H ≥ h) = γ^h; the trajectory keeps steps 0..=H.
-                    let u = 1.0 - crate::model::generators::uniform(&mut rng);
-                    let h = if s.gamma > 0.0 {
-                        (u.ln() / log_gamma).floor()
-                    } else {
-                        0.0
-                    };
-                    (h.min(1e9) as usize) + 1
-                }
-            };
-            sampler.trajectory(&mut rng, len, &mut steps);
+            let len = length(&mut rng);
+            draw(&mut rng, len, &mut steps);
             count += len as u64;
             visit(&steps, &mut scratch, &mut acc);
         }
         (acc, count)
     };
-    // Small batches stay on this thread: waking the pool costs more than the work.
+    // Small batches stay on this thread (waking the pool costs more than the work) and build
+    // the alias tables of the rows they reach; large ones build every table first.
     let parts: Vec<(Vec<f64>, u64)> = if b.trajectories * b.horizon >= PARALLEL_MIN_STEPS {
-        (0..groups).into_par_iter().map(group).collect()
+        sampler.kernel.build_all();
+        sampler.policy.build_all();
+        let shared = &*sampler;
+        (0..groups)
+            .into_par_iter()
+            .map(|g| {
+                group(g, &mut |rng, len, out| {
+                    shared.trajectory_built(rng, len, out)
+                })
+            })
+            .collect()
     } else {
-        (0..groups).map(group).collect()
+        (0..groups)
+            .map(|g| group(g, &mut |rng, len, out| sampler.trajectory(rng, len, out)))
+            .collect()
     };
     let mut total = vec![0.0; dim];
     let mut count = 0;
@@ -337,7 +468,7 @@ fn weights(s: &EstimatorSettings, len: usize) -> impl Iterator<Item = f64> + '_ 
 /// `λ̂ = (1/m) Σ_i Σ_h w_h e_{(s_h,a_h)}` in the chosen convention; returns it and the
 /// transitions sampled.
 pub fn occupancy_estimate(
-    sampler: &Sampler<'_>,
+    sampler: &mut Sampler<'_>,
     seed: u64,
     call: u64,
     b: Batch,
@@ -396,7 +527,7 @@ fn returns_to_go(
 /// reward-to-go `G_j = Σ_{h ≥ j} w_h r̂(s_h, a_h)`.
 #[allow(clippy::too_many_arguments)]
 fn score_batch<F>(
-    sampler: &Sampler<'_>,
+    sampler: &mut Sampler<'_>,
     seed: u64,
     call: u64,
     b: Batch,
@@ -409,8 +540,9 @@ fn score_batch<F>(
 where
     F: Fn(&[Step], &[f64], &mut [f64]) + Sync,
 {
+    let entry_cost = sampler.entry_cost.clone();
     batch(sampler, seed, call, b, s, dim, |steps, ret, acc| {
-        returns_to_go(steps, r_hat, sampler.entry_cost, na, s, ret);
+        returns_to_go(steps, r_hat, entry_cost.as_deref(), na, s, ret);
         add(steps, ret, acc);
     })
 }
@@ -418,7 +550,7 @@ where
 /// `ĝ_θ = (1/m) Σ_i Σ_j ∇log π(a_j|s_j) Σ_{h≥j} w_h r̂(s_h,a_h)`, scaled to the convention.
 #[allow(clippy::too_many_arguments)]
 pub fn policy_gradient_estimate(
-    sampler: &Sampler<'_>,
+    sampler: &mut Sampler<'_>,
     seed: u64,
     call: u64,
     b: Batch,
@@ -451,7 +583,7 @@ pub fn policy_gradient_estimate(
 /// score weighs `w_j c(s_j,a_j,s_{j+1})` too.
 #[allow(clippy::too_many_arguments)]
 pub fn kernel_gradient_estimate(
-    sampler: &Sampler<'_>,
+    sampler: &mut Sampler<'_>,
     seed: u64,
     call: u64,
     b: Batch,
@@ -461,6 +593,7 @@ pub fn kernel_gradient_estimate(
     r_hat: &[f64],
     na: usize,
 ) -> (Vec<f64>, u64) {
+    let entry_cost = sampler.entry_cost.clone();
     score_batch(
         sampler,
         seed,
@@ -470,7 +603,7 @@ pub fn kernel_gradient_estimate(
         kernel.n_params(),
         r_hat,
         na,
-        |steps, ret, acc| match sampler.entry_cost {
+        |steps, ret, acc| match entry_cost.as_deref() {
             None => {
                 for j in 0..steps.len().saturating_sub(1) {
                     kernel.add_score(xi, steps[j].entry as usize, ret[j + 1], acc);
@@ -485,4 +618,40 @@ pub fn kernel_gradient_estimate(
             }
         },
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::generators::uniform;
+
+    /// Tables built row by row as trajectories reach them draw what tables built all at once
+    /// draw (the parallel path), before and after the kernel and the policy are replaced.
+    #[test]
+    fn lazy_tables_draw_what_full_tables_draw() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (ns, na) = (12, 3);
+        let pattern = Pattern::dense(ns, na);
+        let mut weights = |n: usize| -> Vec<f64> { (0..n).map(|_| uniform(&mut rng)).collect() };
+        let (k1, k2) = (weights(ns * na * ns), weights(ns * na * ns));
+        let (p1, p2) = (weights(ns * na), weights(ns * na));
+        let initial = weights(ns);
+        let mut lazy = Sampler::new(&pattern, &k1, &p1, &initial);
+        for (k, p) in [(&k1, &p1), (&k2, &p1), (&k2, &p2)] {
+            lazy.set_kernel(k);
+            lazy.set_policy(p);
+            let mut full = Sampler::new(&pattern, k, p, &initial);
+            full.kernel.build_all();
+            full.policy.build_all();
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            for t in 0..20 {
+                lazy.trajectory(&mut stream(1, 2, t), 30, &mut a);
+                full.trajectory_built(&mut stream(1, 2, t), 30, &mut b);
+                let key = |v: &[Step]| -> Vec<(u32, u32, u32)> {
+                    v.iter().map(|s| (s.state, s.action, s.entry)).collect()
+                };
+                assert_eq!(key(&a), key(&b), "trajectory {t}");
+            }
+        }
+    }
 }

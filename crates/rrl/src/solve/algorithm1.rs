@@ -224,8 +224,15 @@ pub struct Algorithm1<'a> {
     last: Option<IterRecord>,
     g_theta: Vec<f64>,
     g_xi: Vec<f64>,
-    /// The utility's costs on transitions over the kernel's pattern (sampled steps pay them).
-    entry_cost: Option<Vec<f64>>,
+    /// The sampler, kept across steps: a step replaces its policy or kernel (flagged stale
+    /// by the step that moved θ or ξ), and its alias tables are rebuilt only where sampled.
+    sampler: Sampler<'a>,
+    /// `π_θ`, current unless `policy_stale`.
+    pi: Vec<f64>,
+    policy_stale: bool,
+    kernel_stale: bool,
+    /// The kernel's values when ξ is not itself the kernel.
+    kernel_buf: Vec<f64>,
     failure: Option<String>,
     interior_steps: usize,
 }
@@ -274,6 +281,21 @@ impl<'a> Algorithm1<'a> {
             problem.policy.keep_interior(&mut theta, INTERIOR_FLOOR);
         }
         set.project(&mut xi);
+        let pi = problem.policy_of(&theta);
+        let mut kernel_buf = Vec::new();
+        let values = match problem.kernel.direct_values(&xi) {
+            Some(v) => v,
+            None => {
+                kernel_buf.resize(problem.kernel.pattern().nnz(), 0.0);
+                problem.kernel.kernel_values(&xi, &mut kernel_buf);
+                &kernel_buf
+            }
+        };
+        let mut sampler = Sampler::new(problem.kernel.pattern(), values, &pi, &problem.initial);
+        // The utility's costs on transitions over the kernel's pattern (sampled steps pay them).
+        if let Some(tc) = problem.utility.transition_cost() {
+            sampler = sampler.with_transition_cost(&tc.on_pattern(problem.kernel.pattern()));
+        }
         Ok(Algorithm1 {
             problem,
             set,
@@ -292,10 +314,11 @@ impl<'a> Algorithm1<'a> {
             g_theta: vec![0.0; np],
             g_xi: vec![0.0; nk],
             s: settings,
-            entry_cost: problem
-                .utility
-                .transition_cost()
-                .map(|tc| tc.on_pattern(problem.kernel.pattern())),
+            sampler,
+            pi,
+            policy_stale: false,
+            kernel_stale: false,
+            kernel_buf,
             failure: None,
             interior_steps: 0,
         })
@@ -357,17 +380,27 @@ impl<'a> Algorithm1<'a> {
         }
         let g = self.s.groups[group];
         let shape = p.shape();
-        let pi = p.policy_of(&self.theta);
-        let kernel = p.kernel.kernel(&self.xi);
-        let mut sampler = Sampler::new(kernel.pattern(), kernel.values(), &pi, &p.initial);
-        if let Some(c) = &self.entry_cost {
-            sampler = sampler.with_transition_cost(c);
+        if self.policy_stale {
+            p.policy.policy(&self.theta, &mut self.pi);
+            self.sampler.set_policy(&self.pi);
+            self.policy_stale = false;
         }
+        if self.kernel_stale {
+            match p.kernel.direct_values(&self.xi) {
+                Some(v) => self.sampler.set_kernel(v),
+                None => {
+                    p.kernel.kernel_values(&self.xi, &mut self.kernel_buf);
+                    self.sampler.set_kernel(&self.kernel_buf);
+                }
+            }
+            self.kernel_stale = false;
+        }
+        let (sampler, pi) = (&mut self.sampler, &self.pi);
         let seed = self.s.seed;
         let call = self.call;
         self.call += 2;
         let (lam, n1) = sample::occupancy_estimate(
-            &sampler,
+            sampler,
             seed,
             call,
             Batch {
@@ -385,19 +418,19 @@ impl<'a> Algorithm1<'a> {
         };
         let (grad, n2) = if theta_side {
             sample::policy_gradient_estimate(
-                &sampler,
+                sampler,
                 seed,
                 call + 1,
                 batch,
                 &self.est,
                 p.policy.as_ref(),
                 &self.theta,
-                &pi,
+                pi,
                 &r_hat,
             )
         } else {
             sample::kernel_gradient_estimate(
-                &sampler,
+                sampler,
                 seed,
                 call + 1,
                 batch,
@@ -426,6 +459,7 @@ impl<'a> Algorithm1<'a> {
         {
             self.interior_steps += 1;
         }
+        self.policy_stale = true;
         Ok(())
     }
 
@@ -436,6 +470,7 @@ impl<'a> Algorithm1<'a> {
             *x += step * (gi - pull);
         }
         self.set.project(&mut self.xi);
+        self.kernel_stale = true;
         Ok(())
     }
 }
