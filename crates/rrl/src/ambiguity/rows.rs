@@ -507,9 +507,20 @@ impl L1RowProx {
             down: 0,
         };
         for i in 0..n {
+            // The soft threshold `x0 + sign(w) max(|w| − η, 0)`, clipped at the floor, written
+            // with comparisons (the same value, bit for bit; `w` is never NaN here).
             let w = y[i] - mu - x0[i];
-            let soft = w.signum() * (w.abs() - eta).max(0.0);
-            let v = (x0[i] + soft).max(floor);
+            let t = w.abs() - eta;
+            let v = if t > 0.0 {
+                if w > 0.0 {
+                    x0[i] + t
+                } else {
+                    x0[i] - t
+                }
+            } else {
+                x0[i]
+            };
+            let v = if v > floor { v } else { floor };
             x[i] = v;
             if v > x0[i] {
                 m.up += 1;
