@@ -118,7 +118,10 @@ pub fn solve(
         None => None,
     };
     let solution = {
-        let mut observers: Vec<&mut dyn Observer> = vec![&mut bar];
+        let mut observers: Vec<&mut dyn Observer> = Vec::new();
+        if bar.is_shown() {
+            observers.push(&mut bar);
+        }
         if let Some(j) = jsonl.as_mut() {
             observers.push(j);
         }

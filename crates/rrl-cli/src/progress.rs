@@ -16,6 +16,12 @@ impl Bar {
             bar: show.then(ProgressBar::hidden),
         }
     }
+
+    /// Whether the bar is drawn (a hidden bar need not observe: records nobody reads are not
+    /// computed).
+    pub fn is_shown(&self) -> bool {
+        self.bar.is_some()
+    }
 }
 
 impl Observer for Bar {

@@ -239,6 +239,61 @@ fn log_plot_and_bench() {
     );
 }
 
+/// `[solver] log_every` thins the log (the start, every N-th iteration, the last) and changes
+/// nothing else: the records kept are the full log's, and the result is the same, bit for bit.
+#[test]
+fn log_every_thins_the_log_and_nothing_else() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = std::fs::read_to_string(examples().join("garnet-exploration.toml"))
+        .unwrap()
+        .replace("mode = \"exact\"", "mode = \"sampled\"");
+    let mut runs = Vec::new();
+    for every in [None, Some(7), Some(0)] {
+        let p = dir.path().join(format!("p{every:?}.toml"));
+        let mut text = base.clone();
+        if let Some(n) = every {
+            text.push_str(&format!("log_every = {n}\n"));
+        }
+        std::fs::write(&p, text).unwrap();
+        let (out, log) = (dir.path().join("r.json"), dir.path().join("l.jsonl"));
+        rrl()
+            .arg("solve")
+            .arg(&p)
+            .arg("-o")
+            .arg(&out)
+            .arg("--log")
+            .arg(&log)
+            .assert()
+            .success();
+        let mut result = read_json(&out);
+        for key in ["seconds", "settings"] {
+            result.as_object_mut().unwrap().remove(key);
+        }
+        let records: Vec<serde_json::Value> = std::fs::read_to_string(&log)
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+                v.as_object_mut().unwrap().remove("seconds");
+                v
+            })
+            .collect();
+        runs.push((result, records));
+    }
+    let (full_result, full) = &runs[0];
+    assert_eq!(full.len(), 1 + 20 + 20);
+    // Records are numbered 0..=40 across both phases: the start, every 7th, the last.
+    let kept: Vec<usize> = (0..=40).filter(|i| i % 7 == 0 || *i == 40).collect();
+    assert_eq!(runs[1].1.len(), kept.len());
+    for (rec, &i) in runs[1].1.iter().zip(&kept) {
+        assert_eq!(rec, &full[i], "record {i}");
+    }
+    assert_eq!(runs[2].1, vec![full[0].clone(), full[40].clone()]);
+    for (result, _) in &runs[1..] {
+        assert_eq!(result, full_result);
+    }
+}
+
 #[test]
 fn seeds_reproduce_whatever_the_thread_count() {
     let dir = tempfile::tempdir().unwrap();

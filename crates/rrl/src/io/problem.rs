@@ -160,6 +160,10 @@ impl Default for PolicySpec {
 pub struct SolverSpec {
     pub algorithm: Option<String>,
     pub seed: Option<u64>,
+    /// Observers (the log, the progress bar) see every `log_every`-th iteration, the start and
+    /// the last (`0`: the start and the last only); default every iteration.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub log_every: Option<usize>,
     /// The algorithm's own keys (and `tolerance`, `max_iterations`), checked by its settings.
     pub settings: toml::Table,
 }
@@ -254,6 +258,15 @@ pub fn load(path: &Path) -> Result<LoadedProblem, ProblemError> {
                     format!("{sd} is not a non-negative integer"),
                 )
             })? as u64);
+        }
+        if let Some(le) = t.remove("log_every") {
+            let v = le.as_integer().filter(|v| *v >= 0);
+            solver.log_every = Some(v.ok_or_else(|| {
+                err(
+                    "[solver] log_every",
+                    format!("{le} is not a non-negative integer"),
+                )
+            })? as usize);
         }
         solver.settings = t;
     }

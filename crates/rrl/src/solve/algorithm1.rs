@@ -483,6 +483,11 @@ impl Solver for Algorithm1<'_> {
     }
 
     fn next_iter(&mut self, clock: &Instant) -> Result<IterRecord, SolveError> {
+        Ok(self.step(clock, true)?.expect("asked for its record"))
+    }
+
+    /// Skips the exact metrics unless asked for them, or the iteration ends Phase I.
+    fn step(&mut self, clock: &Instant, record: bool) -> Result<Option<IterRecord>, SolveError> {
         let s = self.s.clone();
         if self.phase == 1 {
             match s.orientation {
@@ -500,7 +505,11 @@ impl Solver for Algorithm1<'_> {
                 }
             }
             self.k += 1;
-            let rec = self.record(clock)?;
+            let rec = if record || self.k == s.k {
+                Some(self.record(clock)?)
+            } else {
+                None
+            };
             if self.k == s.k {
                 // Phase switch: ξ̂ = ξ_K, θ'_0 = θ_K.
                 self.phase = 2;
@@ -520,7 +529,15 @@ impl Solver for Algorithm1<'_> {
         if self.k == self.pick {
             self.picked = Some((self.theta.clone(), self.xi.clone(), self.k));
         }
-        self.record(clock)
+        if record {
+            self.record(clock).map(Some)
+        } else {
+            Ok(None)
+        }
+    }
+
+    fn record_now(&mut self, clock: &Instant) -> Result<Option<IterRecord>, SolveError> {
+        self.record(clock).map(Some)
     }
 
     fn terminate(&self) -> Option<Status> {

@@ -128,6 +128,10 @@ pub fn solve(
     observers: &mut [&mut dyn Observer],
     limits: Limits,
 ) -> Result<Solution, DispatchError> {
+    let limits = Limits {
+        log_every: limits.log_every.or(lp.solver.log_every),
+        ..limits
+    };
     Ok(guard_kernel(
         lp,
         solve_unguarded(lp, algorithm, seed, observers, limits)?,

@@ -88,6 +88,18 @@ pub trait Solver {
     fn init(&mut self, clock: &Instant) -> Result<IterRecord, SolveError>;
     /// Runs one outer iteration and returns its record.
     fn next_iter(&mut self, clock: &Instant) -> Result<IterRecord, SolveError>;
+    /// Runs one outer iteration; with `record` false nobody will read its record, and a
+    /// solver whose records cost real work (exact metrics beside a sampled method) may skip
+    /// it and return `None`. By default, [`Self::next_iter`].
+    fn step(&mut self, clock: &Instant, record: bool) -> Result<Option<IterRecord>, SolveError> {
+        let _ = record;
+        self.next_iter(clock).map(Some)
+    }
+    /// The record of the current iterate, after a [`Self::step`] that skipped it (the loop
+    /// asks for it when the solve ends there). By default none.
+    fn record_now(&mut self, _clock: &Instant) -> Result<Option<IterRecord>, SolveError> {
+        Ok(None)
+    }
     /// `Some(status)` when the solver should stop.
     fn terminate(&self) -> Option<Status>;
     /// Records the solve will produce at most (for progress bars).
@@ -99,28 +111,72 @@ pub trait Solver {
     fn fail(&mut self, _error: &SolveError) {}
 }
 
-/// Limits the driver enforces.
+/// Limits the driver enforces, and how often observers see a record.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Limits {
     pub max_seconds: Option<f64>,
+    /// Observers see the start, every `log_every`-th iteration and the last (`None`: every
+    /// iteration; `Some(0)`: the start and the last only). Records nobody reads are not
+    /// computed where a solver can skip them (Algorithm 1's exact metrics).
+    pub log_every: Option<usize>,
+}
+
+impl Limits {
+    /// Whether observers see the record of iteration `n` (1-based).
+    fn wants(&self, n: usize) -> bool {
+        match self.log_every.unwrap_or(1) {
+            0 => false,
+            every => n.is_multiple_of(every),
+        }
+    }
+
+    /// Records observers see when a solve runs `planned` records' worth of iterations.
+    fn thinned(&self, planned: usize) -> usize {
+        let n = planned.saturating_sub(1);
+        match self.log_every.unwrap_or(1) {
+            0 => 1 + usize::from(n > 0),
+            every => 1 + n / every + usize::from(!n.is_multiple_of(every)),
+        }
+    }
+}
+
+/// Whether a record is finite (NaN or ±∞ end the loop with [`Status::NumericalError`]).
+fn finite(rec: &IterRecord) -> bool {
+    rec.objective.is_finite()
+        && rec.grad_map_theta.is_finite()
+        && rec.grad_map_xi.is_finite()
+        && rec.residual.is_none_or(f64::is_finite)
 }
 
 /// The one driver loop for every iterative solver. An error while preparing the first iterate
 /// is returned; one in a later iteration ends the loop with [`Status::Failed`] (the solver is
-/// told why, through [`Solver::fail`]).
+/// told why, through [`Solver::fail`]). Observers see the records [`Limits::log_every`] asks
+/// for, and always the first and the last; without observers (and no `log_every` set) only
+/// those two are made.
 pub fn run<S: Solver>(
     mut solver: S,
     observers: &mut [&mut dyn Observer],
     limits: Limits,
 ) -> Result<S::Output, SolveError> {
     let clock = Instant::now();
+    let limits = match limits.log_every {
+        None if observers.is_empty() => Limits {
+            log_every: Some(0),
+            ..limits
+        },
+        _ => limits,
+    };
     for o in observers.iter_mut() {
-        o.start(solver.planned_records());
+        o.start(limits.thinned(solver.planned_records()));
     }
     let first = solver.init(&clock)?;
     for o in observers.iter_mut() {
         o.observe(&first);
     }
+    // The last iteration's record when observers have not seen it, and whether one was made.
+    let mut unseen: Option<IterRecord> = None;
+    let mut skipped = false;
+    let mut n = 0;
     let status = loop {
         if let Some(status) = solver.terminate() {
             break status;
@@ -131,24 +187,44 @@ pub fn run<S: Solver>(
         {
             break Status::TimeLimit;
         }
-        let rec = match solver.next_iter(&clock) {
+        n += 1;
+        let want = limits.wants(n);
+        let rec = match solver.step(&clock, want) {
             Ok(rec) => rec,
             Err(e) => {
                 solver.fail(&e);
                 break Status::Failed;
             }
         };
-        let bad = !(rec.objective.is_finite()
-            && rec.grad_map_theta.is_finite()
-            && rec.grad_map_xi.is_finite()
-            && rec.residual.is_none_or(f64::is_finite));
-        for o in observers.iter_mut() {
-            o.observe(&rec);
+        (unseen, skipped) = (None, rec.is_none());
+        let Some(rec) = rec else { continue };
+        let bad = !finite(&rec);
+        if want || bad {
+            for o in observers.iter_mut() {
+                o.observe(&rec);
+            }
+        } else {
+            unseen = Some(rec);
         }
         if bad {
             break Status::NumericalError;
         }
     };
+    // The last iterate's record, if observers have not seen it.
+    let last = match (unseen, skipped) {
+        (Some(rec), _) => Some(rec),
+        (None, true) => solver.record_now(&clock).ok().flatten(),
+        (None, false) => None,
+    };
+    let mut status = status;
+    if let Some(rec) = last {
+        for o in observers.iter_mut() {
+            o.observe(&rec);
+        }
+        if !finite(&rec) && matches!(status, Status::Converged | Status::Finished) {
+            status = Status::NumericalError;
+        }
+    }
     for o in observers.iter_mut() {
         o.finish();
     }
