@@ -10,7 +10,7 @@ mod common;
 use common::conic::{Conic, Terms};
 use common::*;
 use rrl::ambiguity::{
-    build, AmbiguityError, Objective, OracleScratch, Radius, RectangularSet, Support,
+    build, AmbiguityError, KernelRows, Objective, OracleScratch, Radius, RectangularSet, Support,
 };
 use rrl::model::{Mdp, MdpBuilder, Sense};
 
@@ -228,11 +228,13 @@ fn oracles_agree_with_clarabel() {
                 distribution(&mut r, na)
             };
             let mut xi = c.set.nominal().values().to_vec();
+            // The oracle sees only the state's own entries (as a parallel sweep gives it).
+            let own = c.set.pattern().state_rows(s);
             let got = c.set.worst_case(
                 s,
                 &w,
                 Objective::new(&v),
-                &mut xi,
+                &mut KernelRows::window(own.start, &mut xi[own]),
                 &mut OracleScratch::default(),
             );
             assert!(
@@ -434,7 +436,7 @@ fn robust_choices_are_saddle_points() {
                 gamma,
                 Objective::new(&v),
                 &mut pi,
-                &mut xi,
+                &mut KernelRows::whole(&mut xi),
                 &mut sc,
             );
             assert!(c.set.contains(&xi, 1e-9));
@@ -731,7 +733,7 @@ fn every_set_stays_exact_with_floors() {
                         s,
                         &w,
                         Objective::new(&v),
-                        &mut xi,
+                        &mut KernelRows::whole(&mut xi),
                         &mut OracleScratch::default(),
                     );
                     let tag = format!("{name} model {mi} {support:?} floor {floor} s={s}");

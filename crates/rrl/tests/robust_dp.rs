@@ -7,7 +7,7 @@
 mod common;
 
 use common::*;
-use rrl::ambiguity::{build, Objective, OracleScratch, Radius, Support, SET_NAMES};
+use rrl::ambiguity::{build, KernelRows, Objective, OracleScratch, Radius, Support, SET_NAMES};
 use rrl::io::craam;
 use rrl::model::{Mdp, MdpBuilder, Sense};
 use rrl::robust::{Nature, RobustMdp};
@@ -41,7 +41,7 @@ fn craam_l1_oracle() {
                 0,
                 0,
                 Objective::new(&cost_v),
-                &mut xi,
+                &mut KernelRows::whole(&mut xi),
                 &mut OracleScratch::default(),
             );
             assert!(

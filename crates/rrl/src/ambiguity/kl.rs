@@ -9,6 +9,7 @@ use super::{
     nominal_on_support, resolve_radius, simplex, AmbiguityError, AmbiguitySet, Objective,
     OracleScratch, Radius, RectangularSet, Rectangularity, Support,
 };
+use crate::ambiguity::KernelRows;
 use crate::model::Kernel;
 
 /// The KL ball around each nominal row. Entries where the nominal row is 0 stay 0.
@@ -288,7 +289,7 @@ impl RectangularSet for KlBall {
         s: usize,
         a: usize,
         obj: Objective<'_>,
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         sc: &mut OracleScratch,
     ) -> f64 {
         let p = self.nominal.pattern();

@@ -5,6 +5,7 @@ use super::{
     check_floor, nominal_on_support, resolve_radius, simplex, AmbiguityError, AmbiguitySet,
     Objective, OracleScratch, Radius, RectangularSet, Rectangularity, Support,
 };
+use crate::ambiguity::KernelRows;
 use crate::model::Kernel;
 
 /// `{ξ : rows in the simplex, ξ ≥ floor, ‖ξ_B − ξ⁰_B‖₂ ≤ κ_B}` for blocks `B` that are rows
@@ -93,7 +94,13 @@ impl L2Ball {
 
     /// Solves the worst case of block `b` for the direction `d` (one entry per block entry):
     /// writes the block's rows into `xi`. Returns the path parameter `t` (`∞` when saturated).
-    fn block_worst(&self, b: usize, d: &[f64], xi: &mut [f64], sc: &mut BallScratch) -> f64 {
+    fn block_worst(
+        &self,
+        b: usize,
+        d: &[f64],
+        xi: &mut KernelRows<'_>,
+        sc: &mut BallScratch,
+    ) -> f64 {
         let (range, rows) = &self.blocks[b];
         let x0 = &self.nominal.values()[range.clone()];
         solve_path(
@@ -161,7 +168,7 @@ impl RectangularSet for L2Ball {
         s: usize,
         a: usize,
         obj: Objective<'_>,
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         _sc: &mut OracleScratch,
     ) -> f64 {
         let p = self.nominal.pattern().clone();
@@ -195,7 +202,7 @@ impl RectangularSet for L2Ball {
         s: usize,
         w: &[f64],
         obj: Objective<'_>,
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         sc: &mut OracleScratch,
     ) -> f64 {
         if !self.by_state {
@@ -231,7 +238,7 @@ impl RectangularSet for L2Ball {
         gamma: f64,
         obj: Objective<'_>,
         pi: &mut [f64],
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         sc: &mut OracleScratch,
     ) -> f64 {
         if !self.by_state {

@@ -149,6 +149,57 @@ pub struct OracleScratch {
     l1: Vec<rows::L1RowProx>,
 }
 
+/// Some of a kernel's entries, `base..base + len`, indexed by their numbers in the whole
+/// kernel: what the oracles write a state's rows into. A parallel sweep gives each task the
+/// window of its own states (no kernel-length buffer per thread).
+#[derive(Debug)]
+pub struct KernelRows<'a> {
+    base: usize,
+    data: &'a mut [f64],
+}
+
+impl<'a> KernelRows<'a> {
+    /// The whole kernel.
+    pub fn whole(data: &'a mut [f64]) -> Self {
+        KernelRows { base: 0, data }
+    }
+
+    /// The entries `base..base + data.len()`.
+    pub fn window(base: usize, data: &'a mut [f64]) -> Self {
+        KernelRows { base, data }
+    }
+}
+
+impl std::ops::Index<usize> for KernelRows<'_> {
+    type Output = f64;
+    #[inline(always)]
+    fn index(&self, k: usize) -> &f64 {
+        &self.data[k - self.base]
+    }
+}
+
+impl std::ops::IndexMut<usize> for KernelRows<'_> {
+    #[inline(always)]
+    fn index_mut(&mut self, k: usize) -> &mut f64 {
+        &mut self.data[k - self.base]
+    }
+}
+
+impl std::ops::Index<std::ops::Range<usize>> for KernelRows<'_> {
+    type Output = [f64];
+    #[inline(always)]
+    fn index(&self, r: std::ops::Range<usize>) -> &[f64] {
+        &self.data[r.start - self.base..r.end - self.base]
+    }
+}
+
+impl std::ops::IndexMut<std::ops::Range<usize>> for KernelRows<'_> {
+    #[inline(always)]
+    fn index_mut(&mut self, r: std::ops::Range<usize>) -> &mut [f64] {
+        &mut self.data[r.start - self.base..r.end - self.base]
+    }
+}
+
 /// A rectangular set of direct kernels with worst-case oracles for linear objectives
 /// (SPEC §3). Internally nature maximizes a cost.
 pub trait RectangularSet: AmbiguitySet {
@@ -162,7 +213,7 @@ pub trait RectangularSet: AmbiguitySet {
         s: usize,
         a: usize,
         obj: Objective<'_>,
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         sc: &mut OracleScratch,
     ) -> f64;
 
@@ -174,7 +225,7 @@ pub trait RectangularSet: AmbiguitySet {
         s: usize,
         w: &[f64],
         obj: Objective<'_>,
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         sc: &mut OracleScratch,
     ) -> f64 {
         sa_worst_case(self, s, w, obj, xi, sc)
@@ -193,7 +244,7 @@ pub trait RectangularSet: AmbiguitySet {
         gamma: f64,
         obj: Objective<'_>,
         pi: &mut [f64],
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         sc: &mut OracleScratch,
     ) -> f64 {
         sa_robust_choice(self, s, cost, gamma, obj, pi, xi, sc)
@@ -207,7 +258,7 @@ pub(crate) fn sa_worst_case<S: RectangularSet + ?Sized>(
     s: usize,
     w: &[f64],
     obj: Objective<'_>,
-    xi: &mut [f64],
+    xi: &mut KernelRows<'_>,
     sc: &mut OracleScratch,
 ) -> f64 {
     let p = set.nominal().pattern().clone();
@@ -234,7 +285,7 @@ pub(crate) fn sa_robust_choice<S: RectangularSet + ?Sized>(
     gamma: f64,
     obj: Objective<'_>,
     pi: &mut [f64],
-    xi: &mut [f64],
+    xi: &mut KernelRows<'_>,
     sc: &mut OracleScratch,
 ) -> f64 {
     let p = set.nominal().pattern().clone();
@@ -330,7 +381,7 @@ impl RectangularSet for NoAmbiguity {
         s: usize,
         a: usize,
         obj: Objective<'_>,
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         _sc: &mut OracleScratch,
     ) -> f64 {
         let p = self.nominal.pattern();

@@ -14,6 +14,7 @@ use super::{
     check_floor, nominal_on_support, resolve_radius, AmbiguityError, AmbiguitySet, Objective,
     OracleScratch, Radius, RectangularSet, Rectangularity, Support,
 };
+use crate::ambiguity::KernelRows;
 use crate::model::Kernel;
 
 /// Which norm measures the distance of a row to its nominal row.
@@ -150,7 +151,7 @@ impl PolyhedralBall {
         a: usize,
         eps: f64,
         obj: Objective<'_>,
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         sc: &mut OracleScratch,
     ) -> f64 {
         let p = self.nominal.pattern();
@@ -188,7 +189,7 @@ impl PolyhedralBall {
         a: usize,
         eps: f64,
         obj: Objective<'_>,
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         sc: &mut OracleScratch,
     ) -> f64 {
         if eps > 0.0 {
@@ -210,10 +211,6 @@ impl PolyhedralBall {
         sc.seg_ptr.clear();
         sc.seg_ptr.push(0);
         sc.f.clear();
-        if self.norm == Norm::Linf {
-            // linf_segments writes rows at their kernel positions.
-            sc.row.resize(p0.len().max(sc.row.len()), 0.0);
-        }
         for a in 0..na {
             let r = p.row(s, a);
             sc.f.push(dot_row(r.clone(), cols, obj.v, p0));
@@ -236,7 +233,9 @@ impl PolyhedralBall {
                     l1_segments(&sc.idx, cols, obj.v, p0, self.floor, cap, &mut sc.segs)
                 }
                 Norm::Linf => {
-                    sorted_row(r, cols, p.n_states(), obj.v, obj.order, &mut sc.idx);
+                    sorted_row(r.clone(), cols, p.n_states(), obj.v, obj.order, &mut sc.idx);
+                    // Scratch for the row, at its kernel positions.
+                    sc.row.resize(r.len().max(sc.row.len()), 0.0);
                     linf_segments(
                         &sc.idx,
                         cols,
@@ -244,7 +243,7 @@ impl PolyhedralBall {
                         p0,
                         self.floor,
                         cap,
-                        &mut sc.row,
+                        &mut KernelRows::window(r.start, &mut sc.row[..r.len()]),
                         &mut sc.segs,
                     )
                 }
@@ -602,7 +601,7 @@ impl RectangularSet for PolyhedralBall {
         s: usize,
         a: usize,
         obj: Objective<'_>,
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         sc: &mut OracleScratch,
     ) -> f64 {
         self.row_at(s, a, self.radius(s, a), obj, xi, sc)
@@ -613,7 +612,7 @@ impl RectangularSet for PolyhedralBall {
         s: usize,
         w: &[f64],
         obj: Objective<'_>,
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         sc: &mut OracleScratch,
     ) -> f64 {
         if !self.by_state {
@@ -649,7 +648,7 @@ impl RectangularSet for PolyhedralBall {
         gamma: f64,
         obj: Objective<'_>,
         pi: &mut [f64],
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         sc: &mut OracleScratch,
     ) -> f64 {
         if !self.by_state {

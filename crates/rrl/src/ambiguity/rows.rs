@@ -4,6 +4,8 @@
 //!
 //! Entries are addressed by their index `k` in the pattern; `v` is indexed by next state.
 
+use crate::ambiguity::KernelRows;
+
 /// Fills `idx` with the entries of `row` sorted by ascending `v[cols[k]]`. With `order` (every
 /// state sorted by ascending `v`) a dense row is read off it in linear time.
 pub(crate) fn sorted_row(
@@ -34,7 +36,7 @@ pub(crate) fn nominal_row(
     cols: &[u32],
     v: &[f64],
     p0: &[f64],
-    out: &mut [f64],
+    out: &mut KernelRows<'_>,
 ) -> f64 {
     out[row.clone()].copy_from_slice(&p0[row.clone()]);
     dot_row(row, cols, v, p0)
@@ -64,7 +66,7 @@ pub(crate) fn l1_row_max(
     p0: &[f64],
     floor: f64,
     t: f64,
-    out: &mut [f64],
+    out: &mut KernelRows<'_>,
 ) -> f64 {
     let mut value = nominal_row(row, cols, v, p0, out);
     let Some(&top) = idx.last() else { return value };
@@ -177,7 +179,7 @@ pub(crate) fn linf_row_max(
     p0: &[f64],
     floor: f64,
     eps: f64,
-    out: &mut [f64],
+    out: &mut KernelRows<'_>,
 ) -> (f64, usize) {
     let mut rest = 1.0;
     for &k in idx {
@@ -212,7 +214,7 @@ pub(crate) fn linf_segments(
     p0: &[f64],
     floor: f64,
     cap: f64,
-    out: &mut [f64],
+    out: &mut KernelRows<'_>,
     segs: &mut Vec<(f64, f64)>,
 ) {
     if idx.len() < 2 {

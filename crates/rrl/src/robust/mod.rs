@@ -8,7 +8,7 @@ pub mod evaluate;
 
 pub use evaluate::{robust_evaluate, RobustEvalSettings, RobustEvaluation};
 
-use crate::ambiguity::{Objective, OracleScratch, RectangularSet};
+use crate::ambiguity::{KernelRows, Objective, OracleScratch, RectangularSet};
 use crate::eval::linear::{LinearSettings, LinearWorkspace, PolicyMatrix};
 use crate::eval::EvalError;
 use crate::model::{Kernel, Mdp, TransitionCost};
@@ -64,9 +64,6 @@ pub struct BellmanWorkspace {
 struct Local {
     scratch: OracleScratch,
     unit: Vec<f64>,
-    /// A full-length kernel buffer (parallel sweeps write their states' rows here first).
-    xi: Vec<f64>,
-    pi: Vec<f64>,
     /// The per-entry objective of one state.
     z: Vec<f64>,
     /// Per-pair costs of one state with unavailable actions priced out.
@@ -257,7 +254,7 @@ impl<'a> RobustMdp<'a> {
         v: &[f64],
         order: &[u32],
         neg: &[f64],
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         lo: &mut Local,
     ) -> f64 {
         let na = self.n_actions();
@@ -302,7 +299,7 @@ impl<'a> RobustMdp<'a> {
         order: &[u32],
         neg: &[f64],
         pi_s: &mut [f64],
-        xi: &mut [f64],
+        xi: &mut KernelRows<'_>,
         lo: &mut Local,
     ) -> f64 {
         let na = self.n_actions();
@@ -386,17 +383,17 @@ impl<'a> RobustMdp<'a> {
         });
     }
 
-    /// Runs `body(s, π(·|s) buffer, kernel buffer, locals)` for every state into `out` (and `pi`),
-    /// in parallel over fixed chunks of states when the model is large: each task writes its
-    /// states' rows into a thread-local kernel buffer and copies them into its own piece of
-    /// `xi`. Every state is computed alone, so the results do not depend on the thread count.
+    /// Runs `body(s, π(·|s) buffer, kernel rows, locals)` for every state into `out` (and
+    /// `pi`), in parallel over fixed chunks of states when the model is large: each task writes
+    /// its states' rows straight into its own window of `xi`. Every state is computed alone,
+    /// so the results do not depend on the thread count.
     fn sweep(
         &self,
         out: &mut [f64],
         pi: Option<&mut [f64]>,
         xi: &mut [f64],
         local: &mut Local,
-        body: impl Fn(usize, &mut [f64], &mut [f64], &mut Local) -> f64 + Sync,
+        body: impl Fn(usize, &mut [f64], &mut KernelRows<'_>, &mut Local) -> f64 + Sync,
     ) {
         use rayon::prelude::*;
         let (ns, na) = (self.n_states(), self.n_actions());
@@ -410,8 +407,9 @@ impl<'a> RobustMdp<'a> {
             }
         };
         if ns < PARALLEL_MIN_STATES || rayon::current_num_threads() == 1 {
+            let mut rows = KernelRows::whole(xi);
             for s in 0..ns {
-                out[s] = body(s, &mut pi[s * na..(s + 1) * na], xi, local);
+                out[s] = body(s, &mut pi[s * na..(s + 1) * na], &mut rows, local);
             }
             return;
         }
@@ -429,23 +427,14 @@ impl<'a> RobustMdp<'a> {
             (o, q, x) = (ot, qt, xt);
             s0 = s1;
         }
-        let nnz = p.nnz();
         pieces.into_par_iter().for_each(|(s0, oc, qc, xc)| {
             LOCAL.with(|cell| {
                 let mut lo = cell.borrow_mut();
                 let lo = &mut *lo;
-                lo.xi.resize(nnz, 0.0);
-                lo.pi.resize(na, 0.0);
-                let mut buf = std::mem::take(&mut lo.xi);
-                let mut pib = std::mem::take(&mut lo.pi);
+                let mut rows = KernelRows::window(p.state_rows(s0).start, xc);
                 for (i, v) in oc.iter_mut().enumerate() {
-                    *v = body(s0 + i, &mut pib, &mut buf, lo);
-                    qc[i * na..(i + 1) * na].copy_from_slice(&pib);
+                    *v = body(s0 + i, &mut qc[i * na..(i + 1) * na], &mut rows, lo);
                 }
-                let start = p.state_rows(s0).start;
-                xc.copy_from_slice(&buf[start..start + xc.len()]);
-                lo.xi = buf;
-                lo.pi = pib;
             })
         });
     }
@@ -478,6 +467,7 @@ impl<'a> RobustMdp<'a> {
         let na = self.n_actions();
         ws.sort(v, self.nature, self.dense_rows);
         let mut change = 0.0f64;
+        let mut rows = KernelRows::whole(xi);
         for s in 0..self.n_states() {
             let new = self.optimal_state(
                 s,
@@ -485,7 +475,7 @@ impl<'a> RobustMdp<'a> {
                 &ws.order,
                 &ws.neg,
                 &mut pi[s * na..(s + 1) * na],
-                xi,
+                &mut rows,
                 &mut ws.local,
             );
             change = change.max((new - v[s]).abs());
