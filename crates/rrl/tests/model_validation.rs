@@ -201,6 +201,53 @@ fn transition_costs_keep_every_row_and_their_expectation() {
     assert!(b.build().unwrap().transition_cost().is_none());
 }
 
+/// Transitions may come in any order of pairs: the model is the one given pair by pair (bit
+/// for bit), repeats of a next state add up, and a repeat's cost is the probability-weighted
+/// average.
+#[test]
+fn transitions_in_any_pair_order_build_the_same_model() {
+    // (s, a, next, p, cost): pair (0, 1) has a repeat of next state 2, with and without cost.
+    let given: &[(usize, usize, usize, f64, Option<f64>)] = &[
+        (0, 0, 1, 0.5, Some(1.0)),
+        (0, 0, 2, 0.5, Some(3.0)),
+        (0, 1, 2, 0.25, Some(2.0)),
+        (0, 1, 0, 0.5, None),
+        (0, 1, 2, 0.25, Some(6.0)),
+        (1, 0, 1, 1.0, None),
+        (1, 1, 0, 0.1, Some(1.0)),
+        (1, 1, 2, 0.9, None),
+        (2, 0, 2, 1.0, Some(0.5)),
+    ];
+    let build = |order: &[usize]| {
+        let mut b = MdpBuilder::new(3, 2, Sense::Cost).gamma(0.9);
+        for &i in order {
+            let (s, a, t, p, c) = given[i];
+            match c {
+                Some(c) => b.add_transition_with_cost(s, a, t, p, c),
+                None => b.add_transition(s, a, t, p),
+            };
+        }
+        b.build().unwrap()
+    };
+    let in_order = build(&[0, 1, 2, 3, 4, 5, 6, 7, 8]);
+    // Pairs interleaved; within pair (0, 1) the two entries for next state 2 keep their order.
+    let shuffled = build(&[8, 4, 6, 0, 2, 5, 3, 7, 1]);
+    let k = in_order.kernel();
+    assert_eq!(k.values(), shuffled.kernel().values());
+    assert_eq!(k.pattern().cols(), shuffled.kernel().pattern().cols());
+    assert_eq!(in_order.cost(), shuffled.cost());
+    let tc = in_order.transition_cost().unwrap().values().to_vec();
+    assert_eq!(tc, shuffled.transition_cost().unwrap().values());
+    // Pair (0, 1): next 0 with 0.5 (no cost), next 2 with 0.25 + 0.25 and cost
+    // (0.25·2 + 0.25·6)/0.5 = 4; pair (2, 1) is an unavailable self-loop.
+    assert_eq!(k.pattern().cols()[k.pattern().row(0, 1)], [0, 2]);
+    assert_eq!(k.values()[k.pattern().row(0, 1)], [0.5, 0.5]);
+    assert_eq!(tc[k.pattern().row(0, 1)], [0.0, 4.0]);
+    assert_eq!(in_order.cost()[1], 0.5 * 4.0);
+    assert_eq!(in_order.cost()[0], 0.5 * 1.0 + 0.5 * 3.0);
+    assert_eq!(k.pattern().cols()[k.pattern().row(2, 1)], [2]);
+}
+
 #[test]
 fn craam_errors_name_the_line_and_field() {
     let e = craam::parse(

@@ -56,7 +56,9 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
     let n_states = rows.iter().map(|r| r.0.max(r.2)).max().unwrap_or(0) + 1;
     let n_actions = rows.iter().map(|r| r.1).max().unwrap_or(0) + 1;
     let mut b = MdpBuilder::new(n_states, n_actions, Sense::Reward).gamma(gamma);
-    for &(s, a, t, p, r) in &rows {
+    b.reserve(rows.len());
+    // By value: the parsed rows are freed before the model is built.
+    for (s, a, t, p, r) in rows {
         b.add_transition_with_cost(s, a, t, p, r);
     }
     Ok(b.build()?)

@@ -4,13 +4,17 @@ use std::sync::Arc;
 
 use super::{check_gamma, check_initial, Kernel, Mdp, ModelError, Pattern, Sense, TransitionCost};
 
-/// One transition as given to the builder.
+/// One transition as given to the builder (24 bytes: a 100,000-state model's 4 million
+/// transitions take 96 MB until it is built). Whether it came with a cost is kept apart, in
+/// [`MdpBuilder::with_cost`].
 #[derive(Clone, Copy, Debug)]
 struct Added {
+    /// Its pair `s·A + a`.
+    row: u32,
     next: u32,
     p: f64,
-    /// Its cost, where the source gave one.
-    cost: Option<f64>,
+    /// Its cost, where the source gave one (else 0).
+    cost: f64,
 }
 
 /// A next state of a row with its transitions as given merged: the summed probability, and
@@ -40,10 +44,12 @@ pub struct MdpBuilder {
     gamma: f64,
     initial: Option<Vec<f64>>,
     row_tolerance: f64,
-    /// Per row, the transitions as given; a next state given several times gets the sum of
-    /// its probabilities and, from `Σ p · c`, `Σ c` and the count, its cost (a transition given
-    /// once keeps its cost exactly; repeats average by probability).
-    rows: Vec<Vec<Added>>,
+    /// The transitions as given, in the order given; a next state given several times in a
+    /// row gets the sum of its probabilities and, from `Σ p · c`, `Σ c` and the count, its cost
+    /// (a transition given once keeps its cost exactly; repeats average by probability).
+    added: Vec<Added>,
+    /// Bit `i` set: transition `i` of `added` came with a cost.
+    with_cost: Vec<u64>,
     cost: Vec<f64>,
     /// Whether some transition carries a nonzero cost of its own.
     has_transition_cost: bool,
@@ -55,6 +61,7 @@ pub struct MdpBuilder {
 
 impl MdpBuilder {
     pub fn new(n_states: usize, n_actions: usize, sense: Sense) -> Self {
+        let pairs = n_states.saturating_mul(n_actions);
         MdpBuilder {
             n_states,
             n_actions,
@@ -62,13 +69,47 @@ impl MdpBuilder {
             gamma: 0.95,
             initial: None,
             row_tolerance: 1e-9,
-            rows: vec![Vec::new(); n_states * n_actions],
+            added: Vec::new(),
+            with_cost: Vec::new(),
             cost: vec![0.0; n_states * n_actions],
             has_transition_cost: false,
             declared: vec![false; n_states * n_actions],
             masked: vec![false; n_states * n_actions],
-            index_error: None,
+            index_error: (pairs > u32::MAX as usize).then_some(ModelError::Dimension {
+                what: "state-action pairs",
+                expected: u32::MAX as usize,
+                got: pairs,
+            }),
         }
+    }
+
+    /// Room for `additional` more transitions (a source that knows its size avoids regrowing
+    /// the list while it adds them).
+    pub fn reserve(&mut self, additional: usize) -> &mut Self {
+        self.added.reserve_exact(additional);
+        self
+    }
+
+    fn push(&mut self, r: usize, next: usize, p: f64, cost: Option<f64>) {
+        let i = self.added.len();
+        if cost.is_some() {
+            if self.with_cost.len() <= i / 64 {
+                self.with_cost.resize(i / 64 + 1, 0);
+            }
+            self.with_cost[i / 64] |= 1 << (i % 64);
+        }
+        self.added.push(Added {
+            row: r as u32,
+            next: next as u32,
+            p,
+            cost: cost.unwrap_or(0.0),
+        });
+    }
+
+    fn has_cost(&self, i: usize) -> bool {
+        self.with_cost
+            .get(i / 64)
+            .is_some_and(|w| w & (1 << (i % 64)) != 0)
     }
 
     /// Discount factor (default 0.95).
@@ -115,11 +156,7 @@ impl MdpBuilder {
     /// Adds probability `p` to the transition `(s, a) -> next`.
     pub fn add_transition(&mut self, s: usize, a: usize, next: usize, p: f64) -> &mut Self {
         if let Some(r) = self.slot(s, a, next) {
-            self.rows[r].push(Added {
-                next: next as u32,
-                p,
-                cost: None,
-            });
+            self.push(r, next, p, None);
         }
         self
     }
@@ -134,11 +171,7 @@ impl MdpBuilder {
         c: f64,
     ) -> &mut Self {
         if let Some(r) = self.slot(s, a, next) {
-            self.rows[r].push(Added {
-                next: next as u32,
-                p,
-                cost: Some(c),
-            });
+            self.push(r, next, p, Some(c));
             if c != 0.0 {
                 self.has_transition_cost = true;
             }
@@ -198,11 +231,37 @@ impl MdpBuilder {
             .unwrap_or_else(|| vec![1.0 / ns as f64; ns]);
         check_initial(&initial, ns)?;
 
-        let mut row_ptr = Vec::with_capacity(ns * na + 1);
+        // Each pair's transitions: their offsets by counting, and their order in `added`
+        // where the source did not give them pair by pair (a stable order: repeats add up in
+        // the order given).
+        let pairs = ns * na;
+        let mut first = vec![0usize; pairs + 1];
+        for e in &self.added {
+            first[e.row as usize + 1] += 1;
+        }
+        for r in 0..pairs {
+            first[r + 1] += first[r];
+        }
+        let order: Option<Vec<usize>> = if self.added.is_sorted_by_key(|e| e.row) {
+            None
+        } else {
+            let mut fill = first.clone();
+            let mut o = vec![0; self.added.len()];
+            for (i, e) in self.added.iter().enumerate() {
+                let r = e.row as usize;
+                o[fill[r]] = i;
+                fill[r] += 1;
+            }
+            Some(o)
+        };
+        // At most one entry per transition given, or one self-loop for a pair without any.
+        let room: usize = (0..pairs).map(|r| (first[r + 1] - first[r]).max(1)).sum();
+        let mut row_ptr = Vec::with_capacity(pairs + 1);
         row_ptr.push(0);
-        let mut cols = Vec::new();
-        let mut values = Vec::new();
-        let mut entry_cost = Vec::new();
+        let mut cols = Vec::with_capacity(room);
+        let mut values = Vec::with_capacity(room);
+        let mut entry_cost = Vec::with_capacity(if self.has_transition_cost { room } else { 0 });
+        let mut given: Vec<(Added, bool)> = Vec::new();
         let mut cost = vec![0.0; ns * na];
         let mut available = vec![true; ns * na];
         let mut partial = false;
@@ -210,7 +269,7 @@ impl MdpBuilder {
         for s in 0..ns {
             for a in 0..na {
                 let r = s * na + a;
-                if self.masked[r] && !self.rows[r].is_empty() {
+                if self.masked[r] && first[r + 1] > first[r] {
                     return Err(ModelError::MaskedAction {
                         state: s,
                         action: a,
@@ -232,7 +291,9 @@ impl MdpBuilder {
                     }
                     cols.push(s as u32);
                     values.push(1.0);
-                    entry_cost.push(0.0);
+                    if self.has_transition_cost {
+                        entry_cost.push(0.0);
+                    }
                     row_ptr.push(cols.len());
                     continue;
                 }
@@ -247,16 +308,16 @@ impl MdpBuilder {
                 let mut sum = 0.0;
                 let mut tsum = 0.0;
                 // Repeated next states add up in the order given (a stable sort keeps it).
-                let given = &self.rows[r];
-                let added: std::borrow::Cow<'_, [Added]> = if given.is_sorted_by_key(|e| e.next) {
-                    given.into()
-                } else {
-                    let mut v = given.clone();
-                    v.sort_by_key(|e| e.next);
-                    v.into()
-                };
-                let mut merged: Vec<Merged> = Vec::with_capacity(added.len());
-                for e in added.iter() {
+                given.clear();
+                given.extend((first[r]..first[r + 1]).map(|j| {
+                    let i = order.as_ref().map_or(j, |o| o[j]);
+                    (self.added[i], self.has_cost(i))
+                }));
+                if !given.is_sorted_by_key(|e| e.0.next) {
+                    given.sort_by_key(|e| e.0.next);
+                }
+                let mut merged: Vec<Merged> = Vec::with_capacity(given.len());
+                for &(e, with_cost) in &given {
                     let next = e.next as usize;
                     if merged.last().is_none_or(|m| m.next != next) {
                         merged.push(Merged {
@@ -269,9 +330,9 @@ impl MdpBuilder {
                     }
                     let m = merged.last_mut().expect("pushed");
                     m.p += e.p;
-                    if let Some(c) = e.cost {
-                        m.pc += e.p * c;
-                        m.c_sum += c;
+                    if with_cost {
+                        m.pc += e.p * e.cost;
+                        m.c_sum += e.cost;
                         m.n += 1;
                     }
                 }
@@ -310,7 +371,9 @@ impl MdpBuilder {
                             value: c,
                         });
                     }
-                    entry_cost.push(sign * c);
+                    if self.has_transition_cost {
+                        entry_cost.push(sign * c);
+                    }
                 }
                 let within = (sum - 1.0).abs() <= self.row_tolerance; // false for NaN
                 if !within {

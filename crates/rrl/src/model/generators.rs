@@ -52,6 +52,7 @@ pub fn garnet(n_states: usize, n_actions: usize, branching: usize, gamma: f64, s
     );
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut b = MdpBuilder::new(n_states, n_actions, Sense::Cost).gamma(gamma);
+    b.reserve(n_states * n_actions * branching);
     let mut chosen = Vec::with_capacity(branching);
     for s in 0..n_states {
         for a in 0..n_actions {

@@ -200,11 +200,12 @@ impl Pattern {
     }
 }
 
-/// A transition kernel: probabilities over a shared [`Pattern`].
+/// A transition kernel: probabilities over a shared [`Pattern`]. Clones share the values (a
+/// set's nominal kernel is the model's own); [`Self::values_mut`] copies them first if shared.
 #[derive(Clone, Debug)]
 pub struct Kernel {
     pattern: Arc<Pattern>,
-    values: Vec<f64>,
+    values: Arc<Vec<f64>>,
 }
 
 impl Kernel {
@@ -214,7 +215,10 @@ impl Kernel {
             values.len(),
             "kernel values must match the pattern"
         );
-        Kernel { pattern, values }
+        Kernel {
+            pattern,
+            values: Arc::new(values),
+        }
     }
     pub fn pattern(&self) -> &Arc<Pattern> {
         &self.pattern
@@ -223,7 +227,7 @@ impl Kernel {
         &self.values
     }
     pub fn values_mut(&mut self) -> &mut [f64] {
-        &mut self.values
+        Arc::make_mut(&mut self.values).as_mut_slice()
     }
     /// `p(next | s, a)`, zero off the pattern.
     pub fn prob(&self, s: usize, a: usize, next: usize) -> f64 {
@@ -258,7 +262,7 @@ impl Kernel {
                 }
             }
         }
-        Kernel { pattern, values }
+        Kernel::new(pattern, values)
     }
 }
 

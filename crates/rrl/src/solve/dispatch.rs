@@ -174,7 +174,10 @@ fn solve_unguarded(
         s.method = method;
         let rm = linear_rmdp(lp, s.nature);
         let settings_json = serde_json::to_value(&s).expect("settings serialize");
-        let r = run(RobustDp::new(rm, s.clone())?, observers, limits)?;
+        let mut r = run(RobustDp::new(rm, s.clone())?, observers, limits)?;
+        // The solver's kernel buffer goes before the evaluation makes its own (the nominal
+        // kernel shares the model's values).
+        r.kernel = lp.set.nominal().clone();
         // The worst case of the returned policy, by robust policy evaluation.
         let (v, xi, _) = policy_worst_case(lp, s.nature, &r.policy, s.tolerance)?;
         let kernel = Kernel::new(lp.set.pattern().clone(), xi);
