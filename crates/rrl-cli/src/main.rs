@@ -159,7 +159,21 @@ enum Command {
     },
 }
 
+/// Large buffers (a kernel-length array is 32 MB at 100,000 states) go straight to the
+/// system and back when freed. glibc otherwise raises its mmap threshold to the size of the
+/// largest block freed (up to 32 MiB), after which such buffers come from the heap and their
+/// pages stay resident after use: the peak memory a user sees grows by whatever was freed.
+fn keep_large_buffers_out_of_the_heap() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes a tuning parameter of the allocator, before any thread
+    // starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 20);
+    }
+}
+
 fn main() -> ExitCode {
+    keep_large_buffers_out_of_the_heap();
     let cli = Cli::parse();
     match real_main(cli) {
         Ok(code) => code,

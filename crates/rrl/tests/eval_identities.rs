@@ -123,6 +123,19 @@ fn three_solvers_agree_on_a_sparse_garnet() {
             e.report
         );
         outs.push((e.occupancy.clone(), e.q.clone()));
+        // The occupancy alone (one transposed solve, no weights for A) is the same, bit for
+        // bit, from a fresh evaluator and from this one.
+        let alone = Evaluator::new(
+            Shape::new(300, 4),
+            settings(solver, OccupancyMode::Unnormalized),
+        )
+        .occupancy(0.95, mdp.initial(), mdp.kernel(), &pi)
+        .unwrap();
+        assert_eq!(alone, outs.last().unwrap().0, "{solver:?}");
+        let again = ev
+            .occupancy(0.95, mdp.initial(), mdp.kernel(), &pi)
+            .unwrap();
+        assert_eq!(again, alone, "{solver:?}");
     }
     for o in &outs[1..] {
         assert!(rel_err(&o.0, &outs[0].0) < 1e-10);

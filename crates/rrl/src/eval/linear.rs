@@ -136,43 +136,60 @@ impl PolicyMatrix<'_> {
         self.pattern.n_states()
     }
 
-    /// Fills `weights` and `weights_t` for the sparse methods.
+    /// Fills the weights `π(a|s) ξ_k` for the sparse methods: `weights` (pattern order) where
+    /// solves with `A` follow, `weights_t` (the transposed order of [`Pattern::transpose`])
+    /// where solves with `Aᵀ` do. An order not asked for is left alone: a kernel-length array
+    /// that the solves do not need.
     pub fn fill_weights(
         pattern: &Pattern,
         kernel: &[f64],
         pi: &[f64],
-        weights: &mut Vec<f64>,
-        weights_t: &mut Vec<f64>,
+        weights: Option<&mut Vec<f64>>,
+        weights_t: Option<&mut Vec<f64>>,
     ) {
         let na = pattern.n_actions();
-        weights.resize(pattern.nnz(), 0.0);
         let ptr = pattern.row_ptr();
-        let pieces = row_pieces(weights, ptr, n_rows(pattern), ROW_CHUNK * na);
-        pieces.into_par_iter().for_each(|(r0, r1, out)| {
-            let base = ptr[r0];
-            for r in r0..r1 {
-                let w = pi[r];
-                for k in ptr[r]..ptr[r + 1] {
-                    out[k - base] = w * kernel[k];
+        if let Some(weights) = weights {
+            weights.resize(pattern.nnz(), 0.0);
+            let pieces = row_pieces(weights, ptr, n_rows(pattern), ROW_CHUNK * na);
+            pieces.into_par_iter().for_each(|(r0, r1, out)| {
+                let base = ptr[r0];
+                for r in r0..r1 {
+                    let w = pi[r];
+                    for k in ptr[r]..ptr[r + 1] {
+                        out[k - base] = w * kernel[k];
+                    }
                 }
-            }
-        });
+            });
+        }
+        let Some(weights_t) = weights_t else { return };
         let t = pattern.transpose();
         weights_t.resize(pattern.nnz(), 0.0);
-        let w = &*weights;
         weights_t
             .par_chunks_mut(ROW_CHUNK * 8)
             .enumerate()
             .for_each(|(c, out)| {
                 let j0 = c * ROW_CHUNK * 8;
                 for (i, o) in out.iter_mut().enumerate() {
-                    *o = w[t.entry[j0 + i] as usize];
+                    // Entry k's pair: the row of its source state that holds it.
+                    let k = t.entry[j0 + i] as usize;
+                    let s = t.source[j0 + i] as usize;
+                    let mut r = s * na;
+                    while ptr[r + 1] <= k {
+                        r += 1;
+                    }
+                    *o = pi[r] * kernel[k];
                 }
             });
     }
 
-    /// `y = x − γ P_π x` (sparse methods).
+    /// `y = x − γ P_π x` (sparse methods; needs `weights`).
     pub fn apply(&self, x: &[f64], y: &mut [f64]) {
+        assert_eq!(
+            self.weights.len(),
+            self.pattern.nnz(),
+            "weights filled for solves with A"
+        );
         let (ptr, cols, w, g) = (
             self.pattern.row_ptr(),
             self.pattern.cols(),
@@ -192,8 +209,13 @@ impl PolicyMatrix<'_> {
         });
     }
 
-    /// `y = x − γ P_πᵀ x` (sparse methods).
+    /// `y = x − γ P_πᵀ x` (sparse methods; needs `weights_t`).
     pub fn apply_transpose(&self, x: &[f64], y: &mut [f64]) {
+        assert_eq!(
+            self.weights_t.len(),
+            self.pattern.nnz(),
+            "weights_t filled for transposed solves"
+        );
         let t = self.pattern.transpose();
         let (w, g) = (self.weights_t, self.gamma);
         for_row_chunks(y, |s0, out| {
@@ -461,11 +483,15 @@ impl LinearWorkspace {
         use faer::sparse::{SparseColMat, Triplet};
         let n = m.n();
         let (ptr, cols, na) = (m.pattern.row_ptr(), m.pattern.cols(), m.pattern.n_actions());
-        let mut trip = Vec::with_capacity(m.weights.len() + n);
+        let mut trip = Vec::with_capacity(m.pattern.nnz() + n);
         for s in 0..n {
             trip.push(Triplet::new(s, s, 1.0));
-            for k in ptr[s * na]..ptr[(s + 1) * na] {
-                trip.push(Triplet::new(s, cols[k] as usize, -m.gamma * m.weights[k]));
+            for r in s * na..(s + 1) * na {
+                for k in ptr[r]..ptr[r + 1] {
+                    // The weight π(a|s) ξ_k, as `fill_weights` computes it.
+                    let w = m.pi[r] * m.kernel[k];
+                    trip.push(Triplet::new(s, cols[k] as usize, -m.gamma * w));
+                }
             }
         }
         let fail = |message: String| LinearError::Failed {

@@ -207,22 +207,58 @@ impl Evaluator {
         )
     }
 
-    /// [`Self::evaluate`] for kernel values over a pattern (no copy into a [`Kernel`]).
-    pub fn evaluate_on(
+    /// The occupancy `λ(s,a)` of `pi` under `kernel` alone (one solve with `Aᵀ`; the
+    /// weights for solves with `A` are not built): what [`Self::evaluate`] reports as
+    /// `occupancy`, bit for bit.
+    pub fn occupancy(
         &mut self,
         gamma: f64,
         initial: &[f64],
-        p: &Pattern,
-        vals: &[f64],
+        kernel: &Kernel,
         pi: &[f64],
-        utility: &dyn Utility,
-    ) -> Result<&Evaluation, EvalError> {
+    ) -> Result<Vec<f64>, EvalError> {
+        let (p, vals) = (kernel.pattern(), kernel.values());
         let shape = self.eval.shape;
         let (ns, na) = (shape.n_states, shape.n_actions);
+        self.check(p, vals, initial, pi)?;
+        if LinearWorkspace::needs_weights(&self.settings.linear, p) {
+            PolicyMatrix::fill_weights(p, vals, pi, None, Some(&mut self.weights_t));
+        }
+        self.weights.clear();
+        let m = PolicyMatrix {
+            pattern: p,
+            kernel: vals,
+            pi,
+            gamma,
+            weights: &self.weights,
+            weights_t: &self.weights_t,
+        };
+        let scale = self.settings.occupancy.scale(gamma);
+        self.linear.prepare(&m, &self.settings.linear)?;
+        self.linear
+            .solve(&m, &self.settings.linear, true, initial, &mut self.d)?;
+        let mut occ = vec![0.0; shape.len()];
+        for s in 0..ns {
+            let d = scale * self.d[s];
+            for a in 0..na {
+                occ[s * na + a] = d * pi[s * na + a];
+            }
+        }
+        Ok(occ)
+    }
+
+    fn check(
+        &self,
+        p: &Pattern,
+        vals: &[f64],
+        initial: &[f64],
+        pi: &[f64],
+    ) -> Result<(), EvalError> {
+        let shape = self.eval.shape;
         let dims = [
-            ("kernel states", ns, p.n_states()),
-            ("kernel actions", na, p.n_actions()),
-            ("initial distribution", ns, initial.len()),
+            ("kernel states", shape.n_states, p.n_states()),
+            ("kernel actions", shape.n_actions, p.n_actions()),
+            ("initial distribution", shape.n_states, initial.len()),
             ("policy", shape.len(), pi.len()),
             ("kernel values", p.nnz(), vals.len()),
         ];
@@ -235,8 +271,30 @@ impl Evaluator {
                 });
             }
         }
+        Ok(())
+    }
+
+    /// [`Self::evaluate`] for kernel values over a pattern (no copy into a [`Kernel`]).
+    pub fn evaluate_on(
+        &mut self,
+        gamma: f64,
+        initial: &[f64],
+        p: &Pattern,
+        vals: &[f64],
+        pi: &[f64],
+        utility: &dyn Utility,
+    ) -> Result<&Evaluation, EvalError> {
+        let shape = self.eval.shape;
+        let (ns, na) = (shape.n_states, shape.n_actions);
+        self.check(p, vals, initial, pi)?;
         if LinearWorkspace::needs_weights(&self.settings.linear, p) {
-            PolicyMatrix::fill_weights(p, vals, pi, &mut self.weights, &mut self.weights_t);
+            PolicyMatrix::fill_weights(
+                p,
+                vals,
+                pi,
+                Some(&mut self.weights),
+                Some(&mut self.weights_t),
+            );
         }
         let m = PolicyMatrix {
             pattern: p,

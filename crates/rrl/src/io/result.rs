@@ -55,7 +55,9 @@ pub const DENSE_KERNEL_LIMIT: usize = 50_000_000;
 
 /// A kernel in a result file: sparse (per `(s, a)` the next states with positive
 /// probability and their probabilities: `next[s][a]`, `p[s][a]`), or dense `p[s][a][s']` on
-/// request. The sparse form grows with the model, the dense one with `S²A`.
+/// request. The sparse form grows with the model, the dense one with `S²A`. A kernel this run
+/// computed is kept as it is ([`ResultKernel::Computed`]) and written in the sparse form
+/// straight from its pattern, without a copy in nested lists.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum ResultKernel {
@@ -66,30 +68,90 @@ pub enum ResultKernel {
         p: Vec<Vec<Vec<f64>>>,
     },
     Dense(Vec<Vec<Vec<f64>>>),
+    #[serde(skip_deserializing)]
+    Computed(SparseKernel),
+}
+
+/// A computed kernel, serialized as the sparse form (entries with positive probability).
+#[derive(Clone, Debug)]
+pub struct SparseKernel(pub Kernel);
+
+impl PartialEq for SparseKernel {
+    fn eq(&self, other: &Self) -> bool {
+        let (a, b) = (self.0.pattern(), other.0.pattern());
+        a.n_states() == b.n_states()
+            && a.n_actions() == b.n_actions()
+            && a.row_ptr() == b.row_ptr()
+            && a.cols() == b.cols()
+            && self.0.values() == other.0.values()
+    }
+}
+
+/// The lists `next[s][a]` (`true`) or `p[s][a]` of a kernel's positive entries.
+struct Lists<'a> {
+    k: &'a Kernel,
+    cols: bool,
+}
+
+impl Serialize for Lists<'_> {
+    fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeSeq;
+        struct Row<'a>(&'a Kernel, usize, bool);
+        impl Serialize for Row<'_> {
+            fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
+                let (pat, v) = (self.0.pattern(), self.0.values());
+                let r = pat.row_ptr()[self.1]..pat.row_ptr()[self.1 + 1];
+                let keep = r.filter(|&j| v[j] > 0.0);
+                if self.2 {
+                    ser.collect_seq(keep.map(|j| pat.cols()[j]))
+                } else {
+                    ser.collect_seq(keep.map(|j| v[j]))
+                }
+            }
+        }
+        struct State<'a>(&'a Kernel, usize, bool);
+        impl Serialize for State<'_> {
+            fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
+                let na = self.0.pattern().n_actions();
+                ser.collect_seq((0..na).map(|a| Row(self.0, self.1 * na + a, self.2)))
+            }
+        }
+        let ns = self.k.pattern().n_states();
+        let mut seq = ser.serialize_seq(Some(ns))?;
+        for s in 0..ns {
+            seq.serialize_element(&State(self.k, s, self.cols))?;
+        }
+        seq.end()
+    }
+}
+
+impl Serialize for SparseKernel {
+    fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeStruct;
+        let mut st = ser.serialize_struct("Sparse", 3)?;
+        st.serialize_field("format", "sparse")?;
+        st.serialize_field(
+            "next",
+            &Lists {
+                k: &self.0,
+                cols: true,
+            },
+        )?;
+        st.serialize_field(
+            "p",
+            &Lists {
+                k: &self.0,
+                cols: false,
+            },
+        )?;
+        st.end()
+    }
 }
 
 impl ResultKernel {
-    /// The sparse form of `k` (entries with positive probability).
+    /// `k` for a result file (written in the sparse form: entries with positive probability).
     pub fn sparse(k: &Kernel) -> Self {
-        let pat = k.pattern();
-        let (ns, na) = (pat.n_states(), pat.n_actions());
-        let (mut next, mut p) = (Vec::with_capacity(ns), Vec::with_capacity(ns));
-        for s in 0..ns {
-            let (mut ns_row, mut p_row) = (Vec::with_capacity(na), Vec::with_capacity(na));
-            for a in 0..na {
-                let r = pat.row(s, a);
-                let keep: Vec<usize> = r.filter(|&j| k.values()[j] > 0.0).collect();
-                ns_row.push(keep.iter().map(|&j| pat.cols()[j]).collect());
-                p_row.push(keep.iter().map(|&j| k.values()[j]).collect());
-            }
-            next.push(ns_row);
-            p.push(p_row);
-        }
-        ResultKernel::Sparse {
-            format: "sparse".into(),
-            next,
-            p,
-        }
+        ResultKernel::Computed(SparseKernel(k.clone()))
     }
     /// The kernel's values over pattern `p` (0 where the result has no entry).
     pub fn on_pattern(&self, pat: &crate::model::Pattern) -> Vec<f64> {
@@ -108,6 +170,16 @@ impl ResultKernel {
                     ResultKernel::Dense(d) => {
                         for j in pat.row(s, a) {
                             out[j] = d[s][a][pat.cols()[j] as usize];
+                        }
+                    }
+                    ResultKernel::Computed(SparseKernel(k)) => {
+                        let (kp, v) = (k.pattern(), k.values());
+                        for i in kp.row(s, a) {
+                            if v[i] > 0.0 {
+                                if let Some(j) = pat.find(s, a, kp.cols()[i] as usize) {
+                                    out[j] = v[i];
+                                }
+                            }
                         }
                     }
                 }
@@ -131,6 +203,10 @@ impl ResultKernel {
                     }
                 }
                 Ok(ResultKernel::Dense(d))
+            }
+            ResultKernel::Computed(SparseKernel(k)) => {
+                check_dense_size(n_states, k.pattern().n_actions())?;
+                Ok(ResultKernel::Dense(dense_kernel(k)))
             }
         }
     }

@@ -553,7 +553,8 @@ impl<'a> RobustMdp<'a> {
                 .sum();
         }
         if LinearWorkspace::needs_weights(&lin.settings, p) {
-            PolicyMatrix::fill_weights(p, xi, pi, &mut lin.weights, &mut lin.weights_t);
+            // Values only: no solve with the transpose follows.
+            PolicyMatrix::fill_weights(p, xi, pi, Some(&mut lin.weights), None);
         }
         let m = PolicyMatrix {
             pattern: p,
@@ -561,7 +562,7 @@ impl<'a> RobustMdp<'a> {
             pi,
             gamma: self.gamma(),
             weights: &lin.weights,
-            weights_t: &lin.weights_t,
+            weights_t: &[],
         };
         lin.workspace.prepare(&m, &lin.settings)?;
         lin.workspace.solve(&m, &lin.settings, false, &lin.rhs, v)?;
@@ -649,7 +650,6 @@ pub struct LinearEval {
     pub settings: LinearSettings,
     workspace: LinearWorkspace,
     weights: Vec<f64>,
-    weights_t: Vec<f64>,
     rhs: Vec<f64>,
 }
 

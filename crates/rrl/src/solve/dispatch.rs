@@ -379,9 +379,7 @@ fn occupancy(lp: &LoadedProblem, kernel: &Kernel, pi: &[f64]) -> Result<Vec<f64>
     let shape = Shape::new(lp.mdp.n_states(), lp.mdp.n_actions());
     let mut ev = Evaluator::new(shape, lp.eval.clone());
     // The occupancy does not depend on the utility (which may be undefined at `pi`).
-    let zero = crate::utility::Linear::new(vec![0.0; shape.len()]);
-    let e = ev.evaluate(lp.mdp.gamma(), lp.mdp.initial(), kernel, pi, &zero)?;
-    Ok(e.occupancy.clone())
+    Ok(ev.occupancy(lp.mdp.gamma(), lp.mdp.initial(), kernel, pi)?)
 }
 
 /// A start `θ` with a note on how it was found, or the solution to report when there is none.
