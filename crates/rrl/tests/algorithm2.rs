@@ -97,7 +97,7 @@ fn linear_problems_reach_the_robust_optimum() {
                 u.as_ref(),
                 &EvalSettings::default(),
                 &r.policy,
-                &r.candidates,
+                &r.candidates.iter().map(Vec::as_slice).collect::<Vec<_>>(),
             )
             .unwrap();
             // Valid bounds: the worst case never below the optimum, the lower bound never above.
@@ -160,7 +160,7 @@ fn convex_utility_improves_on_the_start() {
             u.as_ref(),
             &EvalSettings::default(),
             &r.policy,
-            &r.candidates,
+            &r.candidates.iter().map(Vec::as_slice).collect::<Vec<_>>(),
         )
         .unwrap();
         assert!(

@@ -538,7 +538,7 @@ pub fn certify(
     utility: &dyn Utility,
     eval: &EvalSettings,
     pi: &[f64],
-    extra: &[Vec<f64>],
+    extra: &[&[f64]],
 ) -> Result<Certificate, CertifyError> {
     let ev = robust_evaluate(
         mdp,
@@ -551,10 +551,20 @@ pub fn certify(
         },
     )?;
     let pattern = set.pattern().clone();
-    let mut kernels: Vec<(String, Vec<f64>)> = vec![
-        ("nominal".into(), set.nominal().values().to_vec()),
-        ("worst-for-policy".into(), ev.kernel.values().to_vec()),
-    ];
+    // Candidate kernels one at a time (a kernel-length array each): the best bound so far is
+    // kept, the others go once their bound is known.
+    let mut best: Option<(f64, Kernel, Vec<f64>)> = None;
+    let mut bounds = Vec::new();
+    let mut consider = |name: &str, k: Kernel| -> Result<(), CertifyError> {
+        let lb = lower_bound(mdp, &k, utility, eval)?;
+        bounds.push((format!("{name}: {}", lb.method), lb.value));
+        if best.as_ref().is_none_or(|b| lb.value > b.0) {
+            best = Some((lb.value, k, lb.policy));
+        }
+        Ok(())
+    };
+    consider("nominal", set.nominal().clone())?;
+    consider("worst-for-policy", ev.kernel.clone())?;
     if let Some(c) = utility.linear_cost() {
         // Saddle kernel at the robust values of π: each state's robust choice against v^π.
         let m = mdp;
@@ -562,7 +572,7 @@ pub fn certify(
         let rm = RobustMdp::with_costs(m, set, Nature::Adversarial, c.to_vec(), tc);
         let top = |c: &[f64]| c.iter().fold(1.0f64, |a, x| a.max(x.abs()));
         let scale = (top(c) + tc.map_or(0.0, |t| top(t.values()))) / (1.0 - m.gamma());
-        let (v, xi, _) = rm.policy_values(
+        let (v, mut saddle, _) = rm.policy_values(
             pi,
             1e-13 * scale,
             10_000,
@@ -572,7 +582,7 @@ pub fn certify(
         let (ns, na) = (m.n_states(), m.n_actions());
         let mut tv = vec![0.0; ns];
         let mut pol = vec![0.0; ns * na];
-        let mut saddle = xi.clone();
+        // The sweep writes every state's rows: the policy's worst kernel is only its start.
         rm.bellman_optimal(
             &v,
             &mut tv,
@@ -580,20 +590,16 @@ pub fn certify(
             &mut saddle,
             &mut BellmanWorkspace::default(),
         );
-        kernels.push(("saddle-at-policy-values".into(), saddle));
+        consider(
+            "saddle-at-policy-values",
+            Kernel::new(pattern.clone(), saddle),
+        )?;
     }
     for (i, x) in extra.iter().enumerate() {
-        kernels.push((format!("extra-{i}"), x.clone()));
-    }
-    let mut best: Option<(f64, Kernel, Vec<f64>)> = None;
-    let mut bounds = Vec::new();
-    for (name, values) in kernels {
-        let k = Kernel::new(pattern.clone(), values);
-        let lb = lower_bound(mdp, &k, utility, eval)?;
-        bounds.push((format!("{name}: {}", lb.method), lb.value));
-        if best.as_ref().is_none_or(|b| lb.value > b.0) {
-            best = Some((lb.value, k, lb.policy));
-        }
+        consider(
+            &format!("extra-{i}"),
+            Kernel::new(pattern.clone(), x.to_vec()),
+        )?;
     }
     let (lower, bound_kernel, bound_policy) = best.expect("at least the nominal kernel");
     let gap = ev.value - lower;

@@ -10,7 +10,7 @@ use super::robust_dp::{DpSettings, RobustDp};
 use super::{run, Limits, Observer, SolveError, Status};
 use crate::eval::{Evaluator, Problem};
 use crate::io::problem::LoadedProblem;
-use crate::io::result::{rows, ResultKernel, Solution};
+use crate::io::result::{rows, ResultKernel, Solution, SparseKernel};
 use crate::kernel::DirectKernel;
 use crate::model::{Kernel, Sense};
 use crate::robust::{
@@ -575,7 +575,7 @@ pub fn add_certificate(lp: &LoadedProblem, sol: &mut Solution) -> Result<(), Dis
         lp.utility.as_ref(),
         &lp.eval,
         &pi,
-        &[on_pattern],
+        &[on_pattern.values()],
     )
     .map_err(|e| lp.error("(certificate)", e.to_string()))?;
     let (upper, _) = report(lp, c.upper);
@@ -594,16 +594,20 @@ pub fn add_certificate(lp: &LoadedProblem, sol: &mut Solution) -> Result<(), Dis
     Ok(())
 }
 
-/// The solution's kernel on the set's pattern.
-fn kernel_on_set(lp: &LoadedProblem, sol: &Solution) -> Vec<f64> {
-    sol.kernel.on_pattern(lp.set.pattern())
+/// The solution's kernel on the set's pattern (shared, not copied, when it is already there).
+fn kernel_on_set(lp: &LoadedProblem, sol: &Solution) -> Kernel {
+    let pattern = lp.set.pattern();
+    match &sol.kernel {
+        ResultKernel::Computed(SparseKernel(k)) if Arc::ptr_eq(k.pattern(), pattern) => k.clone(),
+        other => Kernel::new(pattern.clone(), other.on_pattern(pattern)),
+    }
 }
 
 /// Marks a solution failed when its kernel is not a member of the set (SPEC §3: every set
 /// stays exact; a defect is a failure, never an answer).
 fn guard_kernel(lp: &LoadedProblem, mut sol: Solution) -> Solution {
     let xi = kernel_on_set(lp, &sol);
-    if let Some(t) = crate::ambiguity::kernel_trouble(lp.set.as_ref(), &xi, 1e-9) {
+    if let Some(t) = crate::ambiguity::kernel_trouble(lp.set.as_ref(), xi.values(), 1e-9) {
         sol.status = Status::Failed;
         sol.message = format!(
             "{}; failed: the reported kernel is invalid: {t}",
