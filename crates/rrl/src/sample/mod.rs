@@ -209,10 +209,9 @@ impl<'a> LazyTables<'a> {
         }
     }
 
-    /// Draws from row `r`, building its table first if it is stale.
+    /// Draws from row `r` (entries `lo..hi`), building its table first if it is stale.
     #[inline(always)]
-    fn draw(&mut self, r: usize, u: u64) -> usize {
-        let (lo, hi) = (self.ptr[r], self.ptr[r + 1]);
+    fn draw(&mut self, r: usize, lo: usize, hi: usize, u: u64) -> usize {
         if self.stamp[r] != self.generation {
             let (small, large, p) = &mut self.scratch;
             fill_table(
@@ -237,12 +236,11 @@ impl<'a> LazyTables<'a> {
         self.stamp.iter_mut().for_each(|t| *t = self.generation);
     }
 
-    /// Draws from row `r` once [`Self::build_all`] has run.
+    /// Draws from row `r` (entries `lo..hi`) once [`Self::build_all`] has run.
     #[inline(always)]
-    fn draw_built(&self, r: usize, u: u64) -> usize {
+    fn draw_built(&self, r: usize, lo: usize, hi: usize, u: u64) -> usize {
         debug_assert_eq!(self.stamp[r], self.generation);
-        let lo = self.ptr[r];
-        self.tables.draw(lo, self.ptr[r + 1] - lo, u)
+        self.tables.draw(lo, hi - lo, u)
     }
 }
 
@@ -304,12 +302,13 @@ impl<'a> Sampler<'a> {
         out.clear();
         let ns = self.pattern.n_states();
         let mut s = self.initial.draw(0, ns, rng.next_u64());
-        let cols = self.pattern.cols();
+        let (cols, ptr) = (self.pattern.cols(), self.pattern.row_ptr());
         let na = self.n_actions;
         for _ in 0..len {
-            let a = self.policy.draw(s, rng.next_u64());
+            let a = self.policy.draw(s, s * na, (s + 1) * na, rng.next_u64());
             let r = s * na + a;
-            let k = self.pattern.row_ptr()[r] + self.kernel.draw(r, rng.next_u64());
+            let (lo, hi) = (ptr[r], ptr[r + 1]);
+            let k = lo + self.kernel.draw(r, lo, hi, rng.next_u64());
             out.push(Step {
                 state: s as u32,
                 action: a as u32,
@@ -325,12 +324,15 @@ impl<'a> Sampler<'a> {
         out.clear();
         let ns = self.pattern.n_states();
         let mut s = self.initial.draw(0, ns, rng.next_u64());
-        let cols = self.pattern.cols();
+        let (cols, ptr) = (self.pattern.cols(), self.pattern.row_ptr());
         let na = self.n_actions;
         for _ in 0..len {
-            let a = self.policy.draw_built(s, rng.next_u64());
+            let a = self
+                .policy
+                .draw_built(s, s * na, (s + 1) * na, rng.next_u64());
             let r = s * na + a;
-            let k = self.pattern.row_ptr()[r] + self.kernel.draw_built(r, rng.next_u64());
+            let (lo, hi) = (ptr[r], ptr[r + 1]);
+            let k = lo + self.kernel.draw_built(r, lo, hi, rng.next_u64());
             out.push(Step {
                 state: s as u32,
                 action: a as u32,
