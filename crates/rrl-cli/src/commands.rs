@@ -160,9 +160,12 @@ pub fn policy_command(
     quiet: bool,
 ) -> Result<ExitCode> {
     let lp = problem::load(file)?;
-    let text = output::read_input(policy)?;
-    let pi = rrl::io::result::read_policy(&text, &lp.mdp, &policy.display().to_string())
-        .map_err(anyhow::Error::msg)?;
+    // The file's text (a result file may be 100 MB) goes before the evaluation starts.
+    let pi = {
+        let text = output::read_input(policy)?;
+        rrl::io::result::read_policy(&text, &lp.mdp, &policy.display().to_string())
+            .map_err(anyhow::Error::msg)?
+    };
     let mut solution = dispatch::evaluate(&lp, &pi)?;
     if certify {
         solution.command = "certify".into();

@@ -8,7 +8,7 @@ mod common;
 
 use std::process::Command;
 
-use common::{floats, max_diff, read_json};
+use common::{max_diff, read_json};
 
 /// Runs the binary, returns (exit code, peak resident MiB of that process).
 // The child is reaped by `wait4` (which also gives its peak memory), not `Child::wait`.
@@ -31,6 +31,24 @@ fn run(args: &[&str]) -> (i32, f64) {
     (libc::WEXITSTATUS(status), usage.ru_maxrss as f64 / 1024.0)
 }
 
+/// The fields of a result file this test checks.
+#[derive(serde::Deserialize)]
+struct Head {
+    status: String,
+    #[serde(default)]
+    values: Vec<f64>,
+    kernel: KernelHead,
+}
+
+#[derive(serde::Deserialize)]
+struct KernelHead {
+    format: String,
+}
+
+fn head(p: &std::path::Path) -> Head {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
 #[test]
 #[ignore = "about a minute: the README's test command runs it (--include-ignored)"]
 fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
@@ -49,13 +67,20 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
         dir.path().join("evaluate.json"),
         dir.path().join("certify.json"),
     );
-    let limit = 2048.0;
+    // The bound, and a guard on what the commands reach today (the model itself takes
+    // about 52 MiB: 4 million transitions at 12 bytes, 400,000 pairs at 16).
+    let limit: f64 = 2048.0;
+    let (small, certify_small) = (320.0, 640.0);
     let (code, peak) = run(&["--quiet", "solve", p, "--out", solved.to_str().unwrap()]);
     assert_eq!(code, 0, "solve");
-    assert!(peak < limit, "solve peaked at {peak:.0} MiB");
-    let s = read_json(&solved);
-    assert_eq!(s["status"], "converged");
-    assert_eq!(s["kernel"]["format"], "sparse");
+    assert!(peak < limit.min(small), "solve peaked at {peak:.0} MiB");
+    // Only the fields checked are read: a child's peak resident set starts from this
+    // process's (it is spawned from it), so the whole result (hundreds of MB as JSON values)
+    // is never built here.
+    let s = head(&solved);
+    assert_eq!(s.status, "converged");
+    assert_eq!(s.kernel.format, "sparse");
+    let vs = s.values;
 
     let policy = solved.to_str().unwrap();
     let (code, peak) = run(&[
@@ -68,10 +93,9 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
         evaluated.to_str().unwrap(),
     ]);
     assert_eq!(code, 0, "evaluate");
-    assert!(peak < limit, "evaluate peaked at {peak:.0} MiB");
+    assert!(peak < limit.min(small), "evaluate peaked at {peak:.0} MiB");
     // The robust values of the returned policy are its own (PPI's guarantee is 1e-6).
-    let e = read_json(&evaluated);
-    let (vs, ve) = (floats(&s["values"]), floats(&e["values"]));
+    let ve = head(&evaluated).values;
     let worst = max_diff(&vs, &ve);
     assert!(worst <= 2e-6, "evaluate differs from solve by {worst}");
 
@@ -85,7 +109,10 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
         certified.to_str().unwrap(),
     ]);
     assert_eq!(code, 0, "certify");
-    assert!(peak < limit, "certify peaked at {peak:.0} MiB");
+    assert!(
+        peak < limit.min(certify_small),
+        "certify peaked at {peak:.0} MiB"
+    );
     let c = read_json(&certified);
     let (upper, lower) = (
         c["worst_case"].as_f64().unwrap(),
