@@ -155,6 +155,32 @@ impl Evaluation {
     }
 }
 
+/// `A = I − γ P_π` of `(pattern, kernel values, π, γ)`, with the weights its solves need
+/// filled: those in the transposed order always (the occupancy), those for `A` itself only
+/// `for_a` (values follow).
+fn matrix<'m>(
+    settings: &LinearSettings,
+    weights: &'m mut Vec<f64>,
+    weights_t: &'m mut Vec<f64>,
+    (p, vals, pi, gamma): (&'m Pattern, &'m [f64], &'m [f64], f64),
+    for_a: bool,
+) -> PolicyMatrix<'m> {
+    if LinearWorkspace::needs_weights(settings, p) {
+        PolicyMatrix::fill_weights(p, vals, pi, for_a.then_some(&mut *weights), Some(weights_t));
+    }
+    if !for_a {
+        weights.clear();
+    }
+    PolicyMatrix {
+        pattern: p,
+        kernel: vals,
+        pi,
+        gamma,
+        weights,
+        weights_t,
+    }
+}
+
 /// Reusable workspace for exact evaluations: call it thousands of times without allocating.
 pub struct Evaluator {
     settings: EvalSettings,
@@ -221,18 +247,8 @@ impl Evaluator {
         let shape = self.eval.shape;
         let (ns, na) = (shape.n_states, shape.n_actions);
         self.check(p, vals, initial, pi)?;
-        if LinearWorkspace::needs_weights(&self.settings.linear, p) {
-            PolicyMatrix::fill_weights(p, vals, pi, None, Some(&mut self.weights_t));
-        }
-        self.weights.clear();
-        let m = PolicyMatrix {
-            pattern: p,
-            kernel: vals,
-            pi,
-            gamma,
-            weights: &self.weights,
-            weights_t: &self.weights_t,
-        };
+        let (w, wt) = (&mut self.weights, &mut self.weights_t);
+        let m = matrix(&self.settings.linear, w, wt, (p, vals, pi, gamma), false);
         let scale = self.settings.occupancy.scale(gamma);
         self.linear.prepare(&m, &self.settings.linear)?;
         self.linear
@@ -287,23 +303,8 @@ impl Evaluator {
         let shape = self.eval.shape;
         let (ns, na) = (shape.n_states, shape.n_actions);
         self.check(p, vals, initial, pi)?;
-        if LinearWorkspace::needs_weights(&self.settings.linear, p) {
-            PolicyMatrix::fill_weights(
-                p,
-                vals,
-                pi,
-                Some(&mut self.weights),
-                Some(&mut self.weights_t),
-            );
-        }
-        let m = PolicyMatrix {
-            pattern: p,
-            kernel: vals,
-            pi,
-            gamma,
-            weights: &self.weights,
-            weights_t: &self.weights_t,
-        };
+        let (w, wt) = (&mut self.weights, &mut self.weights_t);
+        let m = matrix(&self.settings.linear, w, wt, (p, vals, pi, gamma), true);
         let scale = self.settings.occupancy.scale(gamma);
         let e = &mut self.eval;
         e.gamma = gamma;

@@ -250,24 +250,24 @@ pub fn load(path: &Path) -> Result<LoadedProblem, ProblemError> {
                     .to_string(),
             );
         }
-        if let Some(sd) = t.remove("seed") {
-            let v = sd.as_integer().filter(|v| *v >= 0);
-            solver.seed = Some(v.ok_or_else(|| {
-                err(
-                    "[solver] seed",
-                    format!("{sd} is not a non-negative integer"),
-                )
-            })? as u64);
-        }
-        if let Some(le) = t.remove("log_every") {
-            let v = le.as_integer().filter(|v| *v >= 0);
-            solver.log_every = Some(v.ok_or_else(|| {
-                err(
-                    "[solver] log_every",
-                    format!("{le} is not a non-negative integer"),
-                )
-            })? as usize);
-        }
+        // `[solver] key`: a non-negative integer, when given.
+        let mut count = |key: &str| -> Result<Option<u64>, ProblemError> {
+            t.remove(key)
+                .map(|v| {
+                    v.as_integer()
+                        .filter(|n| *n >= 0)
+                        .map(|n| n as u64)
+                        .ok_or_else(|| {
+                            err(
+                                &format!("[solver] {key}"),
+                                format!("{v} is not a non-negative integer"),
+                            )
+                        })
+                })
+                .transpose()
+        };
+        solver.seed = count("seed")?;
+        solver.log_every = count("log_every")?.map(|n| n as usize);
         solver.settings = t;
     }
     let base = path.parent().unwrap_or(Path::new("."));

@@ -253,7 +253,6 @@ pub struct Sampler<'a> {
     initial: AliasTables,
     policy: LazyTables<'a>,
     kernel: LazyTables<'a>,
-    n_actions: usize,
     /// Costs on transitions over the pattern (each sampled step pays its own), if any.
     entry_cost: Option<std::sync::Arc<[f64]>>,
 }
@@ -268,7 +267,6 @@ impl<'a> Sampler<'a> {
             initial: AliasTables::build(initial, std::iter::once(0..ns)),
             policy: LazyTables::new(policy_rows.into(), pi),
             kernel: LazyTables::new(pattern.row_ptr().into(), kernel),
-            n_actions: na,
             entry_cost: None,
         }
     }
@@ -299,47 +297,66 @@ impl<'a> Sampler<'a> {
     /// drawn too, so `entry` always names the next state).
     #[inline]
     pub fn trajectory<R: Rng>(&mut self, rng: &mut R, len: usize, out: &mut Vec<Step>) {
-        out.clear();
-        let ns = self.pattern.n_states();
-        let mut s = self.initial.draw(0, ns, rng.next_u64());
-        let (cols, ptr) = (self.pattern.cols(), self.pattern.row_ptr());
-        let na = self.n_actions;
-        for _ in 0..len {
-            let a = self.policy.draw(s, s * na, (s + 1) * na, rng.next_u64());
-            let r = s * na + a;
-            let (lo, hi) = (ptr[r], ptr[r + 1]);
-            let k = lo + self.kernel.draw(r, lo, hi, rng.next_u64());
-            out.push(Step {
-                state: s as u32,
-                action: a as u32,
-                entry: k as u32,
-            });
-            s = cols[k] as usize;
-        }
+        let Sampler {
+            pattern,
+            initial,
+            policy,
+            kernel,
+            ..
+        } = self;
+        walk(
+            pattern,
+            initial,
+            rng,
+            len,
+            out,
+            |s, lo, hi, u| policy.draw(s, lo, hi, u),
+            |r, lo, hi, u| kernel.draw(r, lo, hi, u),
+        );
     }
 
     /// [`Self::trajectory`] once every table is built (shared between threads).
     #[inline]
     fn trajectory_built<R: Rng>(&self, rng: &mut R, len: usize, out: &mut Vec<Step>) {
-        out.clear();
-        let ns = self.pattern.n_states();
-        let mut s = self.initial.draw(0, ns, rng.next_u64());
-        let (cols, ptr) = (self.pattern.cols(), self.pattern.row_ptr());
-        let na = self.n_actions;
-        for _ in 0..len {
-            let a = self
-                .policy
-                .draw_built(s, s * na, (s + 1) * na, rng.next_u64());
-            let r = s * na + a;
-            let (lo, hi) = (ptr[r], ptr[r + 1]);
-            let k = lo + self.kernel.draw_built(r, lo, hi, rng.next_u64());
-            out.push(Step {
-                state: s as u32,
-                action: a as u32,
-                entry: k as u32,
-            });
-            s = cols[k] as usize;
-        }
+        walk(
+            self.pattern,
+            &self.initial,
+            rng,
+            len,
+            out,
+            |s, lo, hi, u| self.policy.draw_built(s, lo, hi, u),
+            |r, lo, hi, u| self.kernel.draw_built(r, lo, hi, u),
+        );
+    }
+}
+
+/// One trajectory: `action(s, lo, hi, u)` and `next(r, lo, hi, u)` draw from row `s` of the
+/// policy or row `r` of the kernel (entries `lo..hi`) with the 64-bit word `u`.
+#[inline(always)]
+fn walk<R: Rng>(
+    pattern: &Pattern,
+    initial: &AliasTables,
+    rng: &mut R,
+    len: usize,
+    out: &mut Vec<Step>,
+    mut action: impl FnMut(usize, usize, usize, u64) -> usize,
+    mut next: impl FnMut(usize, usize, usize, u64) -> usize,
+) {
+    out.clear();
+    let ns = pattern.n_states();
+    let mut s = initial.draw(0, ns, rng.next_u64());
+    let (cols, ptr, na) = (pattern.cols(), pattern.row_ptr(), pattern.n_actions());
+    for _ in 0..len {
+        let a = action(s, s * na, (s + 1) * na, rng.next_u64());
+        let r = s * na + a;
+        let (lo, hi) = (ptr[r], ptr[r + 1]);
+        let k = lo + next(r, lo, hi, rng.next_u64());
+        out.push(Step {
+            state: s as u32,
+            action: a as u32,
+            entry: k as u32,
+        });
+        s = cols[k] as usize;
     }
 }
 
