@@ -163,24 +163,20 @@ impl PolicyMatrix<'_> {
             });
         }
         let Some(weights_t) = weights_t else { return };
+        // One pass over the entries in order, each at the next free place of its column: the
+        // transposed order (the same values as `weights`, not read from it).
         let t = pattern.transpose();
         weights_t.resize(pattern.nnz(), 0.0);
-        weights_t
-            .par_chunks_mut(ROW_CHUNK * 8)
-            .enumerate()
-            .for_each(|(c, out)| {
-                let j0 = c * ROW_CHUNK * 8;
-                for (i, o) in out.iter_mut().enumerate() {
-                    // Entry k's pair: the row of its source state that holds it.
-                    let k = t.entry[j0 + i] as usize;
-                    let s = t.source[j0 + i] as usize;
-                    let mut r = s * na;
-                    while ptr[r + 1] <= k {
-                        r += 1;
-                    }
-                    *o = pi[r] * kernel[k];
-                }
-            });
+        let mut fill = t.ptr.clone();
+        let cols = pattern.cols();
+        for r in 0..n_rows(pattern) {
+            let w = pi[r];
+            for k in ptr[r]..ptr[r + 1] {
+                let c = cols[k] as usize;
+                weights_t[fill[c]] = w * kernel[k];
+                fill[c] += 1;
+            }
+        }
     }
 
     /// `y = x − γ P_π x` (sparse methods; needs `weights`).

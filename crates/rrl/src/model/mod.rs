@@ -100,12 +100,13 @@ pub struct Pattern {
     transpose: OnceLock<Transpose>,
 }
 
-/// For each next state `s'`, the entries `k` of the pattern that lead to it, with their source
-/// state: used for products with `P_πᵀ` without a scatter.
+/// For each next state `s'`, the source states of the pattern's entries that lead to it, in
+/// the order of the entries (`ptr[s']..ptr[s' + 1]`): used for products with `P_πᵀ` without
+/// a scatter. Arrays in this order are filled by one pass over the entries, each entry at the
+/// next free place of its column.
 #[derive(Debug)]
 pub(crate) struct Transpose {
     pub ptr: Vec<usize>,
-    pub entry: Vec<u32>,
     pub source: Vec<u32>,
 }
 
@@ -185,17 +186,15 @@ impl Pattern {
                 ptr[i + 1] += ptr[i];
             }
             let mut fill = ptr.clone();
-            let mut entry = vec![0u32; self.cols.len()];
             let mut source = vec![0u32; self.cols.len()];
             for s in 0..n {
                 for k in self.state_rows(s) {
                     let c = self.cols[k] as usize;
-                    entry[fill[c]] = k as u32;
                     source[fill[c]] = s as u32;
                     fill[c] += 1;
                 }
             }
-            Transpose { ptr, entry, source }
+            Transpose { ptr, source }
         })
     }
 }
