@@ -153,6 +153,16 @@ fn radius_zero_certificates_close() {
             (c.lower - lb.value).abs() <= 1e-6 * lb.value.abs().max(1.0),
             "{name}"
         );
+        // An extra kernel equal to the worst one keeps that kernel's bound (not bounded
+        // again): the same value as bounding it afresh, and the same certificate.
+        let worst = c.worst_kernel.values().to_vec();
+        let again = certify(&mdp, set.as_ref(), u.as_ref(), &eval, &lb.policy, &[&worst]).unwrap();
+        let (label, value) = again.bounds.last().unwrap();
+        // (At radius 0 the worst kernel is the nominal one, bounded first.)
+        assert!(label.starts_with("extra-0: as nominal"), "{label}");
+        let fresh = lower_bound(&mdp, &c.worst_kernel, u.as_ref(), &eval).unwrap();
+        assert_eq!(*value, fresh.value, "{name}");
+        assert_eq!((again.lower, again.upper), (c.lower, c.upper), "{name}");
     }
 }
 

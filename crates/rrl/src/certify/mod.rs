@@ -529,6 +529,34 @@ pub struct Certificate {
 /// rather than the conic solver's accuracy.
 pub const GAP_TOLERANCE: f64 = 1e-7;
 
+/// The lower bounds at candidate kernels, each kernel bounded in turn: the best one is kept,
+/// the others go once their bound is known (a kernel-length array each).
+struct Candidates<'a> {
+    mdp: &'a Mdp,
+    utility: &'a dyn Utility,
+    eval: &'a EvalSettings,
+    best: Option<(f64, Kernel, Vec<f64>)>,
+    bounds: Vec<(String, f64)>,
+}
+
+impl Candidates<'_> {
+    fn consider(&mut self, name: &str, k: Kernel) -> Result<(), CertifyError> {
+        let lb = lower_bound(self.mdp, &k, self.utility, self.eval)?;
+        self.bounds
+            .push((format!("{name}: {}", lb.method), lb.value));
+        if self.best.as_ref().is_none_or(|b| lb.value > b.0) {
+            self.best = Some((lb.value, k, lb.policy));
+        }
+        Ok(())
+    }
+
+    /// Candidate `j`'s bound again, under another name (it cannot be a strictly better one).
+    fn repeat(&mut self, j: usize, name: &str) {
+        let (label, value) = self.bounds[j].clone();
+        self.bounds.push((format!("{name}: as {label}"), value));
+    }
+}
+
 /// Certifies `pi`: the worst case by robust evaluation, and lower bounds at the nominal kernel,
 /// the worst kernel of `pi`, the saddle kernel of one robust Bellman step at the policy's
 /// robust values (linear utility), and any `extra` kernels (e.g. an algorithm's own iterate).
@@ -551,20 +579,15 @@ pub fn certify(
         },
     )?;
     let pattern = set.pattern().clone();
-    // Candidate kernels one at a time (a kernel-length array each): the best bound so far is
-    // kept, the others go once their bound is known.
-    let mut best: Option<(f64, Kernel, Vec<f64>)> = None;
-    let mut bounds = Vec::new();
-    let mut consider = |name: &str, k: Kernel| -> Result<(), CertifyError> {
-        let lb = lower_bound(mdp, &k, utility, eval)?;
-        bounds.push((format!("{name}: {}", lb.method), lb.value));
-        if best.as_ref().is_none_or(|b| lb.value > b.0) {
-            best = Some((lb.value, k, lb.policy));
-        }
-        Ok(())
+    let mut cands = Candidates {
+        mdp,
+        utility,
+        eval,
+        best: None,
+        bounds: Vec::new(),
     };
-    consider("nominal", set.nominal().clone())?;
-    consider("worst-for-policy", ev.kernel.clone())?;
+    cands.consider("nominal", set.nominal().clone())?;
+    cands.consider("worst-for-policy", ev.kernel.clone())?;
     if let Some(c) = utility.linear_cost() {
         // Saddle kernel at the robust values of π: each state's robust choice against v^π.
         let m = mdp;
@@ -590,17 +613,26 @@ pub fn certify(
             &mut saddle,
             &mut BellmanWorkspace::default(),
         );
-        consider(
+        cands.consider(
             "saddle-at-policy-values",
             Kernel::new(pattern.clone(), saddle),
         )?;
     }
     for (i, x) in extra.iter().enumerate() {
-        consider(
-            &format!("extra-{i}"),
-            Kernel::new(pattern.clone(), x.to_vec()),
-        )?;
+        // A kernel already bounded (a result's worst kernel is often the evaluation's own)
+        // keeps its bound: the same program at the same kernel.
+        let known = [set.nominal().values(), ev.kernel.values()]
+            .iter()
+            .position(|v| *v == *x);
+        match known {
+            Some(j) => cands.repeat(j, &format!("extra-{i}")),
+            None => cands.consider(
+                &format!("extra-{i}"),
+                Kernel::new(pattern.clone(), x.to_vec()),
+            )?,
+        }
     }
+    let Candidates { best, bounds, .. } = cands;
     let (lower, bound_kernel, bound_policy) = best.expect("at least the nominal kernel");
     let gap = ev.value - lower;
     let trouble = crate::ambiguity::kernel_trouble(set, ev.kernel.values(), 1e-9)
