@@ -252,12 +252,10 @@ impl PolyhedralBall {
         }
     }
 
-    /// Projection of one block (rows `rows`, each a range of entries) with budget `kappa`;
-    /// `xi` holds the kernel's entries from `base` on.
+    /// Projection of one block (rows `rows`, each a range of entries) with budget `kappa`.
     fn project_block(
         &self,
-        xi: &mut [f64],
-        base: usize,
+        xi: &mut KernelRows<'_>,
         rows: &[std::ops::Range<usize>],
         kappa: f64,
         sc: &mut OracleScratch,
@@ -270,7 +268,7 @@ impl PolyhedralBall {
         sc.h.resize(width, 0.0);
         sc.y.clear();
         for r in rows {
-            sc.y.extend_from_slice(&xi[r.start - base..r.end - base]);
+            sc.y.extend_from_slice(&xi[r.clone()]);
         }
         let OracleScratch {
             y, f, g, h, bp, l1, ..
@@ -291,14 +289,7 @@ impl PolyhedralBall {
                     f[i] = (x0[k] - kappa).max(floor);
                     g[i] = (x0[k] + kappa).min(1.0);
                 }
-                project_box_simplex(
-                    &y[..n],
-                    &f[..n],
-                    &g[..n],
-                    1.0,
-                    &mut xi[r.start - base..r.end - base],
-                    bp,
-                );
+                project_box_simplex(&y[..n], &f[..n], &g[..n], 1.0, &mut xi[r], bp);
             }
             Norm::L1 => {
                 // dist(η) = Σ_rows ‖prox_η(y) − x0‖₁ is nonincreasing and piecewise linear in
@@ -311,17 +302,12 @@ impl PolyhedralBall {
                 for ((r, &o), p) in rows.iter().zip(&offsets).zip(l1.iter_mut()) {
                     p.prepare(&y[o..o + r.len()], &x0[r.clone()]);
                 }
-                let mut dist_at = |eta: f64, xi: &mut [f64]| -> (f64, f64) {
+                let mut dist_at = |eta: f64, xi: &mut KernelRows<'_>| -> (f64, f64) {
                     let (mut d, mut slope) = (0.0, 0.0);
                     for ((r, &o), p) in rows.iter().zip(&offsets).zip(l1.iter_mut()) {
                         let n = r.len();
-                        let m = p.apply(
-                            &y[o..o + n],
-                            &x0[r.clone()],
-                            floor,
-                            eta,
-                            &mut xi[r.start - base..r.end - base],
-                        );
+                        let m =
+                            p.apply(&y[o..o + n], &x0[r.clone()], floor, eta, &mut xi[r.clone()]);
                         d += m.dist;
                         if m.up + m.down > 0 {
                             slope -= 4.0 * (m.up * m.down) as f64 / (m.up + m.down) as f64;
@@ -353,7 +339,10 @@ impl PolyhedralBall {
                         .map(|k| (x0[k] - floor).max(1.0 - x0[k]))
                         .fold(0.0, f64::max)
                 };
-                let mut gain = |r: &std::ops::Range<usize>, o: usize, eps: f64, out: &mut [f64]| {
+                let mut gain = |r: &std::ops::Range<usize>,
+                                o: usize,
+                                eps: f64,
+                                out: &mut KernelRows<'_>| {
                     let n = r.len();
                     for (i, k) in r.clone().enumerate() {
                         f[i] = (x0[k] - eps).max(floor);
@@ -361,7 +350,7 @@ impl PolyhedralBall {
                     }
                     let mu =
                         project_box_simplex(&y[o..o + n], &f[..n], &g[..n], 1.0, &mut h[..n], bp);
-                    out[r.start - base..r.end - base].copy_from_slice(&h[..n]);
+                    out[r.clone()].copy_from_slice(&h[..n]);
                     let mut gsum = 0.0;
                     for (i, k) in r.clone().enumerate() {
                         let free = y[o + i] - mu;
@@ -377,7 +366,7 @@ impl PolyhedralBall {
                 for (r, &o) in rows.iter().zip(&offsets) {
                     hi = hi.max(gain(r, o, EPS0, xi));
                 }
-                let mut spend = |eta: f64, xi: &mut [f64]| -> f64 {
+                let mut spend = |eta: f64, xi: &mut KernelRows<'_>| -> f64 {
                     let mut total = 0.0;
                     for (r, &o) in rows.iter().zip(&offsets) {
                         let top = eps_max(r);
@@ -525,33 +514,27 @@ impl AmbiguitySet for PolyhedralBall {
         let p = self.nominal.pattern();
         // States in chunks of whole rows; chunks are independent, so the result does not
         // depend on how many threads run them. Small kernels stay on this thread.
+        let (ns, na) = (p.n_states(), p.n_actions());
         let chunk = if p.nnz() >= PARALLEL_PROJECTION_ENTRIES {
             PROJECTION_CHUNK
         } else {
-            p.n_states()
+            ns
         };
-        let mut pieces = Vec::new();
-        let mut rest = xi;
-        let mut s0 = 0;
-        while s0 < p.n_states() {
-            let s1 = (s0 + chunk).min(p.n_states());
-            let (start, end) = (p.state_rows(s0).start, p.state_rows(s1 - 1).end);
-            let (head, tail) = std::mem::take(&mut rest).split_at_mut(end - start);
-            pieces.push((s0..s1, start, head));
-            rest = tail;
-            s0 = s1;
-        }
-        let run = |(states, base, xi): (std::ops::Range<usize>, usize, &mut [f64])| {
+        let pieces: Vec<_> = crate::model::row_pieces(xi, p.row_ptr(), ns * na, chunk * na)
+            .into_iter()
+            .map(|(r0, r1, xi)| (r0 / na..r1 / na, KernelRows::window(p.row_ptr()[r0], xi)))
+            .collect();
+        let run = |(states, mut xi): (std::ops::Range<usize>, KernelRows<'_>)| {
             let mut sc = OracleScratch::default();
             let mut rows = Vec::with_capacity(p.n_actions());
             for s in states {
                 if self.by_state {
                     rows.clear();
                     rows.extend((0..p.n_actions()).map(|a| p.row(s, a)));
-                    self.project_block(xi, base, &rows, self.radius[s], &mut sc);
+                    self.project_block(&mut xi, &rows, self.radius[s], &mut sc);
                 } else {
                     for a in 0..p.n_actions() {
-                        self.project_block(xi, base, &[p.row(s, a)], self.radius(s, a), &mut sc);
+                        self.project_block(&mut xi, &[p.row(s, a)], self.radius(s, a), &mut sc);
                     }
                 }
             }

@@ -5,7 +5,7 @@ use faer::linalg::solvers::Solve;
 use faer::{MatMut, Par};
 use rayon::prelude::*;
 
-use crate::model::Pattern;
+use crate::model::{row_pieces, Pattern};
 
 /// Which linear solver evaluates occupancies and values.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -104,27 +104,6 @@ pub(crate) fn for_row_chunks(out: &mut [f64], body: impl Fn(usize, &mut [f64]) +
     } else {
         body(0, out);
     }
-}
-
-/// Splits `out` (one entry per pattern entry) into pieces of `chunk` whole rows, so that each
-/// piece can be written in parallel: `(first_row, end_row, entries)`.
-pub(crate) fn row_pieces<'o>(
-    out: &'o mut [f64],
-    ptr: &[usize],
-    rows: usize,
-    chunk: usize,
-) -> Vec<(usize, usize, &'o mut [f64])> {
-    let mut pieces = Vec::with_capacity(rows.div_ceil(chunk.max(1)));
-    let mut rest = out;
-    let mut r0 = 0;
-    while r0 < rows {
-        let r1 = (r0 + chunk.max(1)).min(rows);
-        let (head, tail) = rest.split_at_mut(ptr[r1] - ptr[r0]);
-        pieces.push((r0, r1, head));
-        rest = tail;
-        r0 = r1;
-    }
-    pieces
 }
 
 fn n_rows(p: &Pattern) -> usize {

@@ -127,7 +127,7 @@ impl Evaluation {
     pub fn direct_kernel_gradient(&self, p: &Pattern, out: &mut [f64]) {
         let (ns, ptr, cols) = (self.shape.n_states, p.row_ptr(), p.cols());
         let rows = self.shape.len();
-        let pieces = linear::row_pieces(out, ptr, rows, 64);
+        let pieces = crate::model::row_pieces(out, ptr, rows, 64);
         let (v, occ, g) = (&self.v, &self.occupancy, self.gamma);
         let ec = &self.entry_cost[..];
         use rayon::prelude::*;

@@ -199,6 +199,28 @@ impl Pattern {
     }
 }
 
+/// Splits `out` (one entry per entry of the rows `ptr[r]..ptr[r + 1]`) into pieces of `chunk`
+/// whole rows, so that each piece can be written in parallel: `(first_row, end_row, entries)`.
+/// The pieces depend only on `chunk`, never on the thread count.
+pub(crate) fn row_pieces<'o, T>(
+    out: &'o mut [T],
+    ptr: &[usize],
+    rows: usize,
+    chunk: usize,
+) -> Vec<(usize, usize, &'o mut [T])> {
+    let mut pieces = Vec::with_capacity(rows.div_ceil(chunk.max(1)));
+    let mut rest = out;
+    let mut r0 = 0;
+    while r0 < rows {
+        let r1 = (r0 + chunk.max(1)).min(rows);
+        let (head, tail) = rest.split_at_mut(ptr[r1] - ptr[r0]);
+        pieces.push((r0, r1, head));
+        rest = tail;
+        r0 = r1;
+    }
+    pieces
+}
+
 /// A transition kernel: probabilities over a shared [`Pattern`]. Clones share the values (a
 /// set's nominal kernel is the model's own); [`Self::values_mut`] copies them first if shared.
 #[derive(Clone, Debug)]

@@ -9,7 +9,7 @@ pub mod evaluate;
 pub use evaluate::{robust_evaluate, RobustEvalSettings, RobustEvaluation};
 
 use crate::ambiguity::{KernelRows, Objective, OracleScratch, RectangularSet};
-use crate::eval::linear::{LinearSettings, LinearWorkspace, PolicyMatrix};
+use crate::eval::linear::{for_row_chunks, LinearSettings, LinearWorkspace, PolicyMatrix};
 use crate::eval::EvalError;
 use crate::model::{Kernel, Mdp, TransitionCost};
 
@@ -77,10 +77,6 @@ thread_local! {
 /// States per task in a parallel sweep, and the fewest states worth splitting.
 const STATE_CHUNK: usize = 16;
 const PARALLEL_MIN_STATES: usize = 64;
-/// [`RobustMdp::sweep_fixed`] (a dot product per pair, far cheaper than an oracle) runs in
-/// parallel from this many kernel entries, in chunks of this many states.
-const FIXED_SWEEP_PARALLEL_ENTRIES: usize = 50_000;
-const FIXED_SWEEP_CHUNK: usize = 256;
 
 impl BellmanWorkspace {
     /// Sorts the states by ascending `v` (by descending `v` for an optimistic nature, which
@@ -413,25 +409,20 @@ impl<'a> RobustMdp<'a> {
             }
             return;
         }
-        // Pieces of whole state chunks: (first state, values, policy rows, kernel entries).
-        let mut pieces = Vec::with_capacity(ns.div_ceil(STATE_CHUNK));
-        let (mut o, mut q, mut x) = (out, pi, xi);
-        let mut s0 = 0;
-        while s0 < ns {
-            let s1 = (s0 + STATE_CHUNK).min(ns);
-            let entries = p.state_rows(s1 - 1).end - p.state_rows(s0).start;
-            let (oh, ot) = std::mem::take(&mut o).split_at_mut(s1 - s0);
-            let (qh, qt) = std::mem::take(&mut q).split_at_mut((s1 - s0) * na);
-            let (xh, xt) = std::mem::take(&mut x).split_at_mut(entries);
-            pieces.push((s0, oh, qh, xh));
-            (o, q, x) = (ot, qt, xt);
-            s0 = s1;
-        }
-        pieces.into_par_iter().for_each(|(s0, oc, qc, xc)| {
+        // Pieces of whole state chunks: values, policy rows and kernel entries.
+        let kernel = crate::model::row_pieces(xi, p.row_ptr(), ns * na, STATE_CHUNK * na);
+        let pieces: Vec<_> = out
+            .chunks_mut(STATE_CHUNK)
+            .zip(pi.chunks_mut(STATE_CHUNK * na))
+            .zip(kernel)
+            .map(|((oc, qc), (r0, _, xc))| {
+                (r0 / na, oc, qc, KernelRows::window(p.row_ptr()[r0], xc))
+            })
+            .collect();
+        pieces.into_par_iter().for_each(|(s0, oc, qc, mut rows)| {
             LOCAL.with(|cell| {
                 let mut lo = cell.borrow_mut();
                 let lo = &mut *lo;
-                let mut rows = KernelRows::window(p.state_rows(s0).start, xc);
                 for (i, v) in oc.iter_mut().enumerate() {
                     *v = body(s0 + i, &mut qc[i * na..(i + 1) * na], &mut rows, lo);
                 }
@@ -500,7 +491,6 @@ impl<'a> RobustMdp<'a> {
     /// One Jacobi sweep with the agent's policy and nature's kernel both fixed:
     /// `out = c_π + γ P_{π,ξ} v` (with costs on transitions where there are any).
     pub fn sweep_fixed(&self, pi: &[f64], xi: &[f64], v: &[f64], out: &mut [f64]) {
-        use rayon::prelude::*;
         let p = self.set.pattern();
         let na = self.n_actions();
         let (ptr, cols, g) = (p.row_ptr(), p.cols(), self.gamma());
@@ -518,19 +508,11 @@ impl<'a> RobustMdp<'a> {
                 })
                 .sum()
         };
-        if p.nnz() >= FIXED_SWEEP_PARALLEL_ENTRIES {
-            out.par_chunks_mut(FIXED_SWEEP_CHUNK)
-                .enumerate()
-                .for_each(|(i, o)| {
-                    for (j, x) in o.iter_mut().enumerate() {
-                        *x = state(i * FIXED_SWEEP_CHUNK + j);
-                    }
-                });
-        } else {
-            for (s, x) in out.iter_mut().enumerate() {
-                *x = state(s);
+        for_row_chunks(out, |s0, o| {
+            for (j, x) in o.iter_mut().enumerate() {
+                *x = state(s0 + j);
             }
-        }
+        });
     }
 
     /// `v = (I − γ P_{π,ξ})⁻¹ c_π`: the value of `π` under the fixed kernel `ξ` (set pattern).

@@ -66,33 +66,25 @@ impl AliasTables {
             alias: vec![0; weights.len()],
         };
         // Chunks of whole rows with their slices of the tables.
-        let mut pieces = Vec::new();
-        let (mut th, mut al) = (&mut t.threshold[..], &mut t.alias[..]);
-        let mut r0 = 0;
-        while r0 < rows {
-            let r1 = (r0 + ALIAS_CHUNK_ROWS).min(rows);
-            let len = ptr[r1] - ptr[r0];
-            let (th_head, th_tail) = std::mem::take(&mut th).split_at_mut(len);
-            let (al_head, al_tail) = std::mem::take(&mut al).split_at_mut(len);
-            pieces.push((r0..r1, th_head, al_head));
-            (th, al) = (th_tail, al_tail);
-            r0 = r1;
-        }
-        pieces.into_par_iter().for_each(|(range, th, al)| {
-            let (mut small, mut large, mut p) = (Vec::new(), Vec::new(), Vec::new());
-            let base = ptr[range.start];
-            for r in range {
-                let (lo, hi) = (ptr[r], ptr[r + 1]);
-                fill_table(
-                    &weights[lo..hi],
-                    &mut th[lo - base..hi - base],
-                    &mut al[lo - base..hi - base],
-                    &mut small,
-                    &mut large,
-                    &mut p,
-                );
-            }
-        });
+        let th = crate::model::row_pieces(&mut t.threshold, ptr, rows, ALIAS_CHUNK_ROWS);
+        let al = crate::model::row_pieces(&mut t.alias, ptr, rows, ALIAS_CHUNK_ROWS);
+        th.into_par_iter()
+            .zip(al)
+            .for_each(|((r0, r1, th), (_, _, al))| {
+                let (mut small, mut large, mut p) = (Vec::new(), Vec::new(), Vec::new());
+                let base = ptr[r0];
+                for r in r0..r1 {
+                    let (lo, hi) = (ptr[r], ptr[r + 1]);
+                    fill_table(
+                        &weights[lo..hi],
+                        &mut th[lo - base..hi - base],
+                        &mut al[lo - base..hi - base],
+                        &mut small,
+                        &mut large,
+                        &mut p,
+                    );
+                }
+            });
         t
     }
 
