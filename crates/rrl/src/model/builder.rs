@@ -262,6 +262,7 @@ impl MdpBuilder {
         let mut values = Vec::with_capacity(room);
         let mut entry_cost = Vec::with_capacity(if self.has_transition_cost { room } else { 0 });
         let mut given: Vec<(Added, bool)> = Vec::new();
+        let mut merged: Vec<Merged> = Vec::new();
         let mut cost = vec![0.0; ns * na];
         let mut available = vec![true; ns * na];
         let mut partial = false;
@@ -316,7 +317,7 @@ impl MdpBuilder {
                 if !given.is_sorted_by_key(|e| e.0.next) {
                     given.sort_by_key(|e| e.0.next);
                 }
-                let mut merged: Vec<Merged> = Vec::with_capacity(given.len());
+                merged.clear();
                 for &(e, with_cost) in &given {
                     let next = e.next as usize;
                     if merged.last().is_none_or(|m| m.next != next) {
@@ -342,7 +343,7 @@ impl MdpBuilder {
                     pc,
                     c_sum,
                     n,
-                } in merged
+                } in merged.drain(..)
                 {
                     if !(p.is_finite() && p >= 0.0) {
                         return Err(ModelError::Probability {

@@ -243,6 +243,19 @@ pub struct Algorithm1<'a> {
 /// would go below it mixes that state's row with the uniform policy just enough.
 pub const INTERIOR_FLOOR: f64 = 1e-12;
 
+/// The kernel's values at `ξ`: `ξ` itself for the direct parameterization, else written into
+/// `buf`.
+fn kernel_at<'b>(problem: &Problem, xi: &'b [f64], buf: &'b mut Vec<f64>) -> &'b [f64] {
+    match problem.kernel.direct_values(xi) {
+        Some(v) => v,
+        None => {
+            buf.resize(problem.kernel.pattern().nnz(), 0.0);
+            problem.kernel.kernel_values(xi, buf);
+            buf
+        }
+    }
+}
+
 impl<'a> Algorithm1<'a> {
     /// Starts from `θ_0 = theta0` and `ξ_0 = xi0` (projected onto Θ and Ξ).
     pub fn new(
@@ -283,14 +296,7 @@ impl<'a> Algorithm1<'a> {
         set.project(&mut xi);
         let pi = problem.policy_of(&theta);
         let mut kernel_buf = Vec::new();
-        let values = match problem.kernel.direct_values(&xi) {
-            Some(v) => v,
-            None => {
-                kernel_buf.resize(problem.kernel.pattern().nnz(), 0.0);
-                problem.kernel.kernel_values(&xi, &mut kernel_buf);
-                &kernel_buf
-            }
-        };
+        let values = kernel_at(problem, &xi, &mut kernel_buf);
         let mut sampler = Sampler::new(problem.kernel.pattern(), values, &pi, &problem.initial);
         // The utility's costs on transitions over the kernel's pattern (sampled steps pay them).
         if let Some(tc) = problem.utility.transition_cost() {
@@ -386,13 +392,8 @@ impl<'a> Algorithm1<'a> {
             self.policy_stale = false;
         }
         if self.kernel_stale {
-            match p.kernel.direct_values(&self.xi) {
-                Some(v) => self.sampler.set_kernel(v),
-                None => {
-                    p.kernel.kernel_values(&self.xi, &mut self.kernel_buf);
-                    self.sampler.set_kernel(&self.kernel_buf);
-                }
-            }
+            self.sampler
+                .set_kernel(kernel_at(p, &self.xi, &mut self.kernel_buf));
             self.kernel_stale = false;
         }
         let (sampler, pi) = (&mut self.sampler, &self.pi);
