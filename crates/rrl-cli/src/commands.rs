@@ -6,10 +6,9 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 
-use rrl::io::problem::{self, LoadedProblem};
+use rrl::io::problem;
 use rrl::io::result::Solution;
-use rrl::solve::dispatch;
-use rrl::solve::{JsonlLog, Limits, Observer, Status};
+use rrl::problem::{AlgorithmName, Built, JsonlLog, Limits, Observer, Report, Status};
 
 use crate::{output, progress};
 
@@ -20,37 +19,36 @@ fn exit_for(status: Status) -> ExitCode {
     }
 }
 
-fn print_summary(s: &Solution, lp: &LoadedProblem) {
-    println!("{}", s.message);
-    let unit = if s.objective_sense == "reward" {
+/// The summary, on stdout (on stderr when the result JSON goes to stdout).
+fn print_summary(s: &Report, to_stderr: bool) {
+    let mut lines = vec![s.message.clone()];
+    let unit = if s.objective_sense == rrl::problem::ObjectiveSense::Reward {
         " (reward)"
     } else {
         ""
     };
-    println!(
+    lines.push(format!(
         "  {}: objective {:.9}{unit}, worst case of the policy {:.9}, {} iterations, {:.3} s",
         s.algorithm, s.objective, s.worst_case, s.iterations, s.seconds
-    );
-    if let (Some(lb), Some(gap)) = (s.lower_bound, s.gap) {
-        println!("  lower bound {lb:.9}, gap {gap:.3e}");
+    ));
+    if let Some(c) = s.certificate {
+        lines.push(format!(
+            "  lower bound {:.9}, gap {:.3e}",
+            c.lower_bound, c.gap
+        ));
     }
     if let Some(v) = &s.values {
         let shown: Vec<String> = v.iter().take(8).map(|x| format!("{x:.6}")).collect();
         let more = if v.len() > 8 { ", ..." } else { "" };
-        println!("  values: [{}{more}]", shown.join(", "));
+        lines.push(format!("  values: [{}{more}]", shown.join(", ")));
     }
-    let _ = lp;
-}
-
-/// The result with its kernel in the form asked for (sparse unless `--dense-kernel`).
-fn kernel_form(mut s: Solution, lp: &LoadedProblem, dense: bool) -> Result<Solution> {
-    if dense {
-        s.kernel = s
-            .kernel
-            .to_dense(lp.mdp.n_states())
-            .map_err(anyhow::Error::msg)?;
+    for l in lines {
+        if to_stderr {
+            eprintln!("{l}");
+        } else {
+            println!("{l}");
+        }
     }
-    Ok(s)
 }
 
 /// Streams the result JSON into place (never a copy of it in memory): one line per top-level
@@ -100,24 +98,54 @@ impl serde_json::ser::Formatter for TopLevelLines {
     }
 }
 
+/// Writes the result of `report` on `built` to `out` (`-`: stdout) and prints the summary.
+fn finish(
+    report: &Report,
+    built: &Built,
+    out: Option<&Path>,
+    dense_kernel: bool,
+    quiet: bool,
+) -> Result<ExitCode> {
+    if let Some(out) = out {
+        let solution =
+            Solution::from_report(report, &built.spec, dense_kernel).map_err(anyhow::Error::msg)?;
+        write_result(out, &solution)?;
+    }
+    let to_stdout = out.is_some_and(output::is_stdout);
+    if !quiet {
+        print_summary(report, to_stdout);
+        if let Some(out) = out.filter(|o| !output::is_stdout(o)) {
+            println!("  wrote {}", out.display());
+        }
+    }
+    Ok(exit_for(report.status))
+}
+
 /// `rrl solve`.
 pub fn solve(
     file: &Path,
     out: Option<&Path>,
-    algorithm: Option<&str>,
+    algorithm: Option<AlgorithmName>,
     seed: Option<u64>,
     log: Option<&Path>,
     (certify, dense_kernel): (bool, bool),
     quiet: bool,
 ) -> Result<ExitCode> {
-    let lp = problem::load(file)?;
+    let (mut spec, note) = problem::load_for(file, algorithm)?;
+    if let (Some(note), false) = (note, quiet) {
+        eprintln!("note: {}: {note}", file.display());
+    }
+    if let Some(seed) = seed {
+        spec.solver.seed = Some(seed);
+    }
+    let built = spec.build()?;
     let mut bar = progress::Bar::new(quiet);
     let staged_log = log.map(output::Staged::new).transpose()?;
     let mut jsonl = match &staged_log {
         Some(s) => Some(JsonlLog::new(std::io::BufWriter::new(s.create()?))),
         None => None,
     };
-    let solution = {
+    let mut report = {
         let mut observers: Vec<&mut dyn Observer> = Vec::new();
         if bar.is_shown() {
             observers.push(&mut bar);
@@ -125,7 +153,7 @@ pub fn solve(
         if let Some(j) = jsonl.as_mut() {
             observers.push(j);
         }
-        dispatch::solve(&lp, algorithm, seed, &mut observers, Limits::default())?
+        rrl::problem::solve(&built, &mut observers, Limits::default())?
     };
     if let (Some(mut j), Some(staged), Some(path)) = (jsonl, staged_log, log) {
         if let Some(e) = j.error.take() {
@@ -134,21 +162,10 @@ pub fn solve(
         drop(j);
         staged.commit()?;
     }
-    let mut solution = solution;
     if certify {
-        dispatch::add_certificate(&lp, &mut solution)?;
+        rrl::problem::certify(&built, &mut report)?;
     }
-    let solution = kernel_form(solution, &lp, dense_kernel && out.is_some())?;
-    if let Some(out) = out {
-        write_result(out, &solution)?;
-    }
-    if !quiet {
-        print_summary(&solution, &lp);
-        if let Some(out) = out {
-            println!("  wrote {}", out.display());
-        }
-    }
-    Ok(exit_for(solution.status))
+    finish(&report, &built, out, dense_kernel, quiet)
 }
 
 /// `rrl evaluate` (worst case of a policy) and `rrl certify` (the same plus a lower bound).
@@ -159,29 +176,19 @@ pub fn policy_command(
     (certify, dense_kernel): (bool, bool),
     quiet: bool,
 ) -> Result<ExitCode> {
-    let lp = problem::load(file)?;
+    let built = problem::load(file)?.build()?;
     // The file's text (a result file may be 100 MB) goes before the evaluation starts.
     let pi = {
         let text = output::read_input(policy)?;
-        rrl::io::result::read_policy(&text, &lp.mdp, &policy.display().to_string())
+        rrl::problem::read_policy(&text, &built.mdp, &policy.display().to_string())
             .map_err(anyhow::Error::msg)?
     };
-    let mut solution = dispatch::evaluate(&lp, &pi)?;
+    let mut report = rrl::problem::evaluate(&built, &pi)?;
     if certify {
-        solution.command = "certify".into();
-        dispatch::add_certificate(&lp, &mut solution)?;
+        report.command = rrl::problem::Command::Certify;
+        rrl::problem::certify(&built, &mut report)?;
     }
-    let solution = kernel_form(solution, &lp, dense_kernel && out.is_some())?;
-    if let Some(out) = out {
-        write_result(out, &solution)?;
-    }
-    if !quiet {
-        print_summary(&solution, &lp);
-        if let Some(out) = out {
-            println!("  wrote {}", out.display());
-        }
-    }
-    Ok(exit_for(solution.status))
+    finish(&report, &built, out, dense_kernel, quiet)
 }
 
 /// Model formats of `rrl convert`.
@@ -210,7 +217,7 @@ pub fn convert(
     quiet: bool,
 ) -> Result<ExitCode> {
     let mdp = if input.extension().and_then(|e| e.to_str()) == Some("toml") {
-        problem::load(input)?.mdp
+        problem::load(input)?.build()?.mdp
     } else {
         let need_gamma = || {
             gamma.with_context(|| {
@@ -223,15 +230,15 @@ pub fn convert(
         match format_of(input) {
             Some(Format::Craam) => {
                 let text = output::read_input(input)?;
-                rrl::io::craam::parse(&text, need_gamma()?)
+                rrl::model::craam::parse(&text, need_gamma()?)
                     .with_context(|| input.display().to_string())?
             }
             Some(Format::Json) => {
                 let text = output::read_input(input)?;
-                rrl::io::model_json::parse(&text, gamma)
+                rrl::model::json::parse(&text, gamma)
                     .with_context(|| input.display().to_string())?
             }
-            Some(Format::Npy) => rrl::io::npy::read_dir(input, need_gamma()?)?,
+            Some(Format::Npy) => rrl::model::npy::read_dir(input, need_gamma()?)?,
             None => bail!(
                 "{}: unknown model format (use .csv for CRAAM, .json, a folder of .npy files, or a .toml problem)",
                 input.display()
@@ -245,11 +252,9 @@ pub fn convert(
         )
     })?;
     match fmt {
-        Format::Craam => output::write_text(output_path, &rrl::io::craam::write(&mdp))?,
-        Format::Json => {
-            output::write_text(output_path, &(rrl::io::model_json::write(&mdp) + "\n"))?
-        }
-        Format::Npy => output::write_dir(output_path, &rrl::io::npy::write_dir(&mdp))?,
+        Format::Craam => output::write_text(output_path, &rrl::model::craam::write(&mdp))?,
+        Format::Json => output::write_text(output_path, &(rrl::model::json::write(&mdp) + "\n"))?,
+        Format::Npy => output::write_dir(output_path, &rrl::model::npy::write_dir(&mdp))?,
     }
     if !quiet {
         println!(
@@ -264,20 +269,25 @@ pub fn convert(
 }
 
 /// `rrl bench`: built-in timings on seeded instances (no files needed).
-pub fn bench(quick: bool) -> Result<ExitCode> {
+pub fn bench(quick: bool, quiet: bool) -> Result<ExitCode> {
     use rrl::ambiguity::{build, Radius, Support};
     use rrl::model::generators::garnet;
     use rrl::robust::{Nature, RobustMdp};
     use rrl::solve::robust_dp::{self, DpMethod, DpSettings};
 
+    let say = |line: String| {
+        if !quiet {
+            println!("{line}");
+        }
+    };
     let reps = if quick { 1 } else { 5 };
     let threads = rayon::current_num_threads();
-    println!(
+    say(format!(
         "rrl {} bench: {} worker threads, {} CPUs, median of {reps} runs",
         rrl::VERSION,
         threads,
         std::thread::available_parallelism().map_or(0, |n| n.get())
-    );
+    ));
     let time = |f: &mut dyn FnMut() -> String| -> (f64, String) {
         let mut ts = Vec::new();
         let mut note = String::new();
@@ -323,11 +333,11 @@ pub fn bench(quick: bool) -> Result<ExitCode> {
                     r.status, r.iterations, r.error_bound
                 )
             });
-            println!(
+            say(format!(
                 "  garnet {ns}x{na} ({b} next), {set} 0.1, {:<11} {:>9.3} s   {note}",
                 method.name(),
                 t
-            );
+            ));
         }
     }
     let mut preset = rrl::preset::PaperAppendixA::new();
@@ -346,9 +356,9 @@ pub fn bench(quick: bool) -> Result<ExitCode> {
         let r = rrl::solve::run(alg, &mut [], Limits::default()).expect("the preset runs");
         format!("{} sampled transitions", r.samples)
     });
-    println!(
+    say(format!(
         "  paper-appendix-a algorithm1{} {t:>9.3} s   {note}",
         if quick { " (quick)" } else { "" }
-    );
+    ));
     Ok(ExitCode::SUCCESS)
 }

@@ -40,13 +40,13 @@ enum Command {
     Solve {
         /// The problem file (see docs/problem-format.md).
         problem: PathBuf,
-        /// Result JSON to write (see docs/result-format.md).
+        /// Result JSON to write (see docs/result-format.md); `-` writes it to stdout.
         #[arg(short, long)]
         out: Option<PathBuf>,
-        /// ppi, robust-vi, robust-vi-gs, robust-mpi, algorithm1, algorithm2 or double-loop
-        /// (default: [solver] algorithm).
-        #[arg(long)]
-        algorithm: Option<String>,
+        /// The algorithm (default: [solver] algorithm, else by the utility). Another
+        /// algorithm than the file's runs with its default settings.
+        #[arg(long, value_enum)]
+        algorithm: Option<rrl::problem::AlgorithmName>,
         /// Seed (overrides [solver] seed).
         #[arg(long)]
         seed: Option<u64>,
@@ -69,7 +69,7 @@ enum Command {
         /// Any JSON with a "policy" field shaped [s][a] (e.g. a result of `rrl solve`).
         #[arg(long)]
         policy: PathBuf,
-        /// Result JSON to write.
+        /// Result JSON to write; `-` writes it to stdout.
         #[arg(short, long)]
         out: Option<PathBuf>,
         /// Write the kernel as a dense p[s][a][s'] array instead of the sparse form (refused
@@ -85,7 +85,7 @@ enum Command {
         /// Any JSON with a "policy" field shaped [s][a] (e.g. a result of `rrl solve`).
         #[arg(long)]
         policy: PathBuf,
-        /// Result JSON to write.
+        /// Result JSON to write; `-` writes it to stdout.
         #[arg(short, long)]
         out: Option<PathBuf>,
         /// Write the kernel as a dense p[s][a][s'] array instead of the sparse form (refused
@@ -146,6 +146,12 @@ enum Command {
         #[arg(long, default_value = "results/paper-appendix-a")]
         out: PathBuf,
     },
+    /// Print a shell completion script (e.g. `rrl completions bash > ~/.local/share/bash-completion/completions/rrl`).
+    Completions {
+        /// The shell.
+        #[arg(value_enum)]
+        shell: clap_complete::Shell,
+    },
     /// Plot a JSONL solver log: gradient-mapping norms against samples (PNG or SVG).
     Plot {
         /// The log.jsonl written by a solve.
@@ -188,16 +194,16 @@ fn main() -> ExitCode {
 /// linear solve that failed outside any solver's iterations).
 fn error_code(e: &anyhow::Error) -> u8 {
     use rrl::eval::EvalError;
-    use rrl::solve::dispatch::DispatchError;
+    use rrl::problem::RunError;
     use rrl::solve::SolveError;
     for cause in e.chain() {
         if cause.downcast_ref::<std::io::Error>().is_some() {
             return 3;
         }
         if let Some(
-            DispatchError::Eval(EvalError::Linear(_))
-            | DispatchError::Solve(SolveError::Eval(EvalError::Linear(_))),
-        ) = cause.downcast_ref::<DispatchError>()
+            RunError::Eval(EvalError::Linear(_))
+            | RunError::Solve(SolveError::Eval(EvalError::Linear(_))),
+        ) = cause.downcast_ref::<RunError>()
         {
             return 3;
         }
@@ -233,7 +239,7 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             commands::solve(
                 &problem,
                 out.as_deref(),
-                algorithm.as_deref(),
+                algorithm,
                 seed,
                 log.as_deref(),
                 (certify, dense_kernel),
@@ -275,8 +281,14 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             limit,
             out,
             ..
-        } => scale::run(&sizes, limit, &out, pool.current_num_threads()).map(|_| ExitCode::SUCCESS),
-        Command::Bench { quick, .. } => pool.install(|| commands::bench(quick)),
+        } => scale::run(&sizes, limit, &out, pool.current_num_threads(), quiet)
+            .map(|_| ExitCode::SUCCESS),
+        Command::Bench { quick, .. } => pool.install(|| commands::bench(quick, quiet)),
+        Command::Completions { shell } => {
+            use clap::CommandFactory;
+            clap_complete::generate(shell, &mut Cli::command(), "rrl", &mut std::io::stdout());
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Plot { log, output, title } => {
             let records = plot::read_log(&log)?;
             output::write_figure(&output, |p| plot::plot_records(&records, &title, p))?;

@@ -54,11 +54,42 @@ pub fn write_text(dest: &Path, text: &str) -> Result<()> {
 }
 
 /// Writes what `write` streams into a staged file (buffered), then renames it into place.
+/// `-` is stdout; a destination that exists and is not a regular file (a device, a pipe) is
+/// written in place, never renamed over; a symbolic link to a regular file keeps the link
+/// and replaces its target.
 pub fn write_stream(
     dest: &Path,
     write: impl FnOnce(&mut dyn std::io::Write) -> std::io::Result<()>,
 ) -> Result<()> {
     use std::io::Write;
+    if is_stdout(dest) {
+        let mut w = std::io::BufWriter::new(std::io::stdout().lock());
+        return write(&mut w)
+            .and_then(|()| w.flush())
+            .context("writing the result to stdout");
+    }
+    let mut dest = dest.to_path_buf();
+    if let Ok(meta) = std::fs::symlink_metadata(&dest) {
+        if meta.file_type().is_symlink() {
+            if let Ok(target) = std::fs::canonicalize(&dest) {
+                dest = target;
+            }
+        }
+        let regular = std::fs::metadata(&dest)
+            .map(|m| m.is_file())
+            .unwrap_or(true);
+        if !regular {
+            let file = std::fs::OpenOptions::new()
+                .write(true)
+                .open(&dest)
+                .with_context(|| format!("opening {}", dest.display()))?;
+            let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
+            return write(&mut w)
+                .and_then(|()| w.flush())
+                .with_context(|| format!("writing {}", dest.display()));
+        }
+    }
+    let dest = dest.as_path();
     let s = Staged::new(dest)?;
     let mut w = std::io::BufWriter::with_capacity(1 << 20, s.create()?);
     write(&mut w)
@@ -96,4 +127,9 @@ pub fn write_dir(dest: &Path, files: &[(&str, Vec<u8>)]) -> Result<()> {
 /// becomes a message rather than a cause (which would mean exit 3, an output failure).
 pub fn read_input(path: &Path) -> Result<String> {
     std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))
+}
+
+/// Whether `path` names stdout (`-`).
+pub fn is_stdout(path: &Path) -> bool {
+    path.as_os_str() == "-"
 }

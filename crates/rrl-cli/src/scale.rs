@@ -56,17 +56,28 @@ const CASES: &[(&str, &str, &str)] = &[
 ];
 
 /// Runs every case at every size (Garnet, 4 actions, 10 next states, γ = 0.99, seed 1).
-pub fn run(sizes: &[usize], limit: f64, out: &Path, threads: usize) -> Result<Vec<Measured>> {
+pub fn run(
+    sizes: &[usize],
+    limit: f64,
+    out: &Path,
+    threads: usize,
+    quiet: bool,
+) -> Result<Vec<Measured>> {
+    let say = |line: String| {
+        if !quiet {
+            println!("{line}");
+        }
+    };
     let exe = std::env::current_exe().context("finding the rrl binary")?;
     let work = tempfile::Builder::new()
         .prefix("rrl-bench-scale-")
         .tempdir()
         .context("creating a scratch folder")?;
     let mut results = Vec::new();
-    println!(
+    say(format!(
         "rrl {} bench --scale: Garnet S x 4 actions x 10 next states, gamma 0.99; whole process, {threads} thread(s), limit {limit} s per case",
         rrl::VERSION
-    );
+    ));
     for (name, body, command) in CASES {
         let mut over = false;
         for &ns in sizes {
@@ -117,7 +128,7 @@ pub fn run(sizes: &[usize], limit: f64, out: &Path, threads: usize) -> Result<Ve
                 peak_mib: m.2,
             };
             over = row.outcome != "ok";
-            println!(
+            say(format!(
                 "  {name:<50} S = {ns:>7}  {:>10}  {:>10}  {}",
                 match (row.seconds, row.outcome.as_str()) {
                     (Some(t), _) => format!("{t:.3} s"),
@@ -130,12 +141,12 @@ pub fn run(sizes: &[usize], limit: f64, out: &Path, threads: usize) -> Result<Ve
                 } else {
                     &row.outcome
                 }
-            );
+            ));
             results.push(row);
         }
         let fit = exponent(&results, name);
         if let Some(e) = fit {
-            println!("  {name:<50} time grows like S^{e:.2}");
+            say(format!("  {name:<50} time grows like S^{e:.2}"));
         }
     }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -148,10 +159,10 @@ pub fn run(sizes: &[usize], limit: f64, out: &Path, threads: usize) -> Result<Ve
         let path = out.join(format!("scale.{ext}"));
         output::write_figure(&path, |p| plot(&results, p))?;
     }
-    println!(
+    say(format!(
         "  wrote {}/scale.md, scale.json, scale.png, scale.svg",
         out.display()
-    );
+    ));
     Ok(results)
 }
 

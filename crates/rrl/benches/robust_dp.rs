@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::sync::OnceLock;
 
 use rrl::ambiguity::{build, Radius, Support};
-use rrl::io::craam;
+use rrl::model::craam;
 use rrl::model::Mdp;
 use rrl::robust::{Nature, RobustMdp};
 use rrl::solve::robust_dp::{solve, DpMethod, DpResult, DpSettings};

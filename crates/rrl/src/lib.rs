@@ -7,7 +7,8 @@
 //! Modules, bottom to top: [`model`] and [`utility`]; [`policy`], [`kernel`], [`ambiguity`];
 //! [`eval`] (exact occupancy and Theorem-1 gradients); [`sample`] (trajectory estimators);
 //! [`robust`] (robust Bellman operators, robust policy evaluation); [`certify`] (conic lower
-//! bounds, certificates); [`solve`] (the driver loop and the algorithms); [`io`] (model files).
+//! bounds, certificates); [`solve`] (the driver loop and the algorithms); [`problem`] (the typed whole-problem API:
+//! spec → built objects → report); [`io`] (problem files and result JSON, on top).
 
 // Numeric kernels index several arrays in step; explicit ranges read clearer there.
 #![allow(clippy::needless_range_loop)]
@@ -20,6 +21,7 @@ pub mod kernel;
 pub mod model;
 pub mod policy;
 pub mod preset;
+pub mod problem;
 pub mod robust;
 pub mod sample;
 pub mod solve;

@@ -9,7 +9,7 @@ use common::*;
 use rrl::ambiguity::{build, Radius, Support};
 use rrl::certify::certify;
 use rrl::eval::EvalSettings;
-use rrl::io::model_json;
+use rrl::model::json as model_json;
 use rrl::model::Mdp;
 use rrl::policy::{Direct, PolicyParameterization};
 use rrl::robust::{Nature, RobustMdp};

@@ -12,7 +12,7 @@ use common::*;
 use rrl::ambiguity::{build, Radius, Support};
 use rrl::certify::{certify, frank_wolfe, lower_bound};
 use rrl::eval::{EvalSettings, Evaluator, OccupancyMode};
-use rrl::io::model_json;
+use rrl::model::json as model_json;
 use rrl::model::Mdp;
 use rrl::robust::{robust_evaluate, Nature, RobustEvalSettings, RobustMdp};
 use rrl::solve::robust_dp::{solve, DpSettings};

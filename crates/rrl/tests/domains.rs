@@ -9,7 +9,7 @@ mod common;
 
 use rrl::ambiguity::{build, Radius, Support};
 use rrl::eval::{EvalSettings, Evaluator};
-use rrl::io::{craam, model_json, npy};
+use rrl::model::{craam, json as model_json, npy};
 use rrl::model::{domains, Mdp, Sense};
 use rrl::robust::{Nature, RobustMdp};
 use rrl::solve::robust_dp::{solve, DpSettings};

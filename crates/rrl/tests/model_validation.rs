@@ -1,6 +1,6 @@
 //! Every validation error names the offending place (issue: core model).
 
-use rrl::io::craam;
+use rrl::model::craam;
 use rrl::model::{Mdp, MdpBuilder, ModelError, Sense};
 use rrl::utility::{Constrained, ConstraintForm, Shape, StateActionEntropy, Utility, UtilityError};
 

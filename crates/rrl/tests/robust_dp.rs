@@ -8,7 +8,7 @@ mod common;
 
 use common::*;
 use rrl::ambiguity::{build, KernelRows, Objective, OracleScratch, Radius, Support, SET_NAMES};
-use rrl::io::craam;
+use rrl::model::craam;
 use rrl::model::{Mdp, MdpBuilder, Sense};
 use rrl::robust::{Nature, RobustMdp};
 use rrl::solve::robust_dp::{solve, DpMethod, DpResult, DpSettings};

@@ -7,7 +7,7 @@ mod common;
 
 use common::METHODS;
 use rrl::ambiguity::{Support, SET_NAMES};
-use rrl::io::craam;
+use rrl::model::craam;
 use rrl::model::{Mdp, MdpBuilder, Sense};
 use rrl::robust::Nature;
 use rrl::solve::robust_dp::{DpMethod, DpResult};
@@ -135,14 +135,14 @@ fn round_trips_keep_every_rows_reward_and_the_action_sets() {
     let mdp = craam::parse(text, 0.9).unwrap();
     let written = craam::write(&mdp);
     assert_eq!(written, text, "CRAAM → CRAAM keeps every line");
-    let via_json = rrl::io::model_json::parse(&rrl::io::model_json::write(&mdp), None).unwrap();
+    let via_json = rrl::model::json::parse(&rrl::model::json::write(&mdp), None).unwrap();
     assert_eq!(craam::write(&via_json), text, "CRAAM → JSON → CRAAM");
     let dir = std::env::temp_dir().join(format!("rrl-npy-roundtrip-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    for (name, bytes) in rrl::io::npy::write_dir(&mdp) {
+    for (name, bytes) in rrl::model::npy::write_dir(&mdp) {
         std::fs::write(dir.join(name), bytes).unwrap();
     }
-    let via_npy = rrl::io::npy::read_dir(&dir, 0.9).unwrap();
+    let via_npy = rrl::model::npy::read_dir(&dir, 0.9).unwrap();
     std::fs::remove_dir_all(&dir).unwrap();
     assert_eq!(craam::write(&via_npy), text, "CRAAM → NumPy → CRAAM");
     // The robust value survives the trip (s-rect κ = 1 as above, plus the new rewards).

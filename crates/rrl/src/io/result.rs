@@ -2,28 +2,33 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::model::{Kernel, Mdp};
-use crate::solve::Status;
+use crate::model::Kernel;
+use crate::problem::{Command, ObjectiveSense, ProblemSpec, Report, Settings, Status};
 
-/// What `rrl solve`, `rrl evaluate` and `rrl certify` write.
+/// What `rrl solve`, `rrl evaluate` and `rrl certify` write: a [`Report`] with its problem.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Solution {
+    /// How the run ended.
     pub status: Status,
+    /// One line for people.
     pub message: String,
     /// `solve`, `evaluate` or `certify`.
-    pub command: String,
+    pub command: Command,
+    /// The algorithm that ran.
     pub algorithm: String,
     /// The objective the solver reports: for a linear utility `ρᵀv` in the model's sense;
     /// otherwise `f(λ)` as minimized.
     pub objective: f64,
     /// `"reward"` when the objective and bounds are rewards (linear utility, reward model),
-    /// else `"cost"`.
-    pub objective_sense: String,
+    /// `"cost"` otherwise (`"constraint"` when no feasible start was found).
+    pub objective_sense: ObjectiveSense,
     /// Upper bound: the worst case `Φ(π) = max_ξ f(λ_{π,ξ})` of the returned policy (for a
     /// reward objective: the worst-case reward, a lower bound on what the policy earns).
     pub worst_case: f64,
+    /// The certificate's lower bound, when certified.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lower_bound: Option<f64>,
+    /// The certificate's gap, when certified.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gap: Option<f64>,
     /// `π[s][a]`.
@@ -35,14 +40,70 @@ pub struct Solution {
     pub values: Option<Vec<f64>>,
     /// `λ[s][a]` under the worst-case kernel, in the problem's convention.
     pub occupancy: Vec<Vec<f64>>,
+    /// Iterations the solver ran.
     pub iterations: usize,
+    /// Transitions sampled.
     pub samples: u64,
+    /// Seconds the solver ran.
     pub seconds: f64,
+    /// The seed of the random streams, where one was used.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
-    /// The problem file's sections and the solver settings used.
+    /// The problem (as problem-file tables) and the solver or evaluation settings used.
     pub settings: serde_json::Value,
+    /// The rrl version that wrote the file.
     pub rrl_version: String,
+}
+
+impl Solution {
+    /// The result document of a report on `spec`, its kernel sparse, or dense
+    /// (`p[s][a][s']`) when `dense_kernel` (refused above [`DENSE_KERNEL_LIMIT`] entries).
+    pub fn from_report(r: &Report, spec: &ProblemSpec, dense_kernel: bool) -> Result<Self, String> {
+        let na = r.kernel.pattern().n_actions();
+        let mut settings = serde_json::json!({ "problem": super::problem::to_table(spec) });
+        match &r.settings {
+            Settings::Solver(a) => {
+                // The algorithm's own settings, without the enum's tag.
+                let v = serde_json::to_value(a).unwrap_or_default();
+                let inner = v
+                    .as_object()
+                    .and_then(|m| m.values().next().cloned())
+                    .unwrap_or(v);
+                settings["solver"] = inner;
+            }
+            Settings::Evaluation(s) => {
+                settings["evaluation"] = serde_json::to_value(s).unwrap_or_default();
+            }
+            Settings::None => {}
+        }
+        let kernel = ResultKernel::sparse(&r.kernel);
+        let kernel = if dense_kernel {
+            kernel.to_dense(r.kernel.pattern().n_states())?
+        } else {
+            kernel
+        };
+        Ok(Solution {
+            status: r.status,
+            message: r.message.clone(),
+            command: r.command,
+            algorithm: r.algorithm.clone(),
+            objective: r.objective,
+            objective_sense: r.objective_sense,
+            worst_case: r.worst_case,
+            lower_bound: r.certificate.map(|c| c.lower_bound),
+            gap: r.certificate.map(|c| c.gap),
+            policy: rows(&r.policy, na),
+            kernel,
+            values: r.values.clone(),
+            occupancy: rows(&r.occupancy, na),
+            iterations: r.iterations,
+            samples: r.samples,
+            seconds: r.seconds,
+            seed: r.seed,
+            settings,
+            rrl_version: crate::VERSION.into(),
+        })
+    }
 }
 
 /// `x[s*n + a]` as rows.
@@ -235,61 +296,4 @@ pub fn dense_kernel(k: &Kernel) -> Vec<Vec<Vec<f64>>> {
                 .collect()
         })
         .collect()
-}
-
-/// Reads the `policy` field of any JSON (a result file or `{"policy": [[...]]}`), checking its
-/// shape and that every row is a distribution.
-pub fn read_policy(text: &str, mdp: &Mdp, file: &str) -> Result<Vec<f64>, String> {
-    // Only the policy is kept: the other fields (a result's kernel may be 100 MB) are skipped
-    // as they are read, never built.
-    #[derive(serde::Deserialize)]
-    struct PolicyField {
-        policy: Option<serde_json::Value>,
-    }
-    let v: PolicyField = serde_json::from_str(text).map_err(|e| format!("{file}: {e}"))?;
-    let p = v
-        .policy
-        .ok_or_else(|| format!("{file}: no \"policy\" field"))?;
-    let rows: Vec<Vec<f64>> = serde_json::from_value(p)
-        .map_err(|e| format!("{file}: field policy: {e} (expected [s][a] numbers)"))?;
-    let (ns, na) = (mdp.n_states(), mdp.n_actions());
-    if rows.len() != ns {
-        return Err(format!(
-            "{file}: field policy: {} rows, the model has {ns} states",
-            rows.len()
-        ));
-    }
-    for (s, r) in rows.iter().enumerate() {
-        if r.len() != na {
-            return Err(format!(
-                "{file}: field policy: state {s} has {} entries, the model has {na} actions",
-                r.len()
-            ));
-        }
-        if let Some(a) = r.iter().position(|&x| !(x.is_finite() && x >= 0.0)) {
-            return Err(format!(
-                "{file}: field policy: (s={s}, a={a}) = {} is not a probability",
-                r[a]
-            ));
-        }
-        if let Some(a) = (0..na).find(|&a| r[a] > 0.0 && !mdp.is_available(s, a)) {
-            return Err(format!(
-                "{file}: field policy: (s={s}, a={a}) = {}: state {s} does not offer action {a}",
-                r[a]
-            ));
-        }
-        let sum: f64 = r.iter().sum();
-        if (sum - 1.0).abs() > 1e-6 {
-            return Err(format!(
-                "{file}: field policy: state {s} sums to {sum}, not 1"
-            ));
-        }
-    }
-    Ok(rows
-        .into_iter()
-        .flat_map(|r| {
-            let s: f64 = r.iter().sum();
-            r.into_iter().map(move |x| x / s)
-        })
-        .collect())
 }

@@ -14,8 +14,7 @@ pub const PAPER_APPENDIX_A_CSV: &str =
 /// The paper's Appendix-A model: 10 states, 5 actions, γ = 0.95, uniform ρ, zero costs, with
 /// the shipped nominal kernel.
 pub fn paper_appendix_a() -> Mdp {
-    let mdp =
-        crate::io::craam::parse(PAPER_APPENDIX_A_CSV, 0.95).expect("the shipped kernel is valid");
+    let mdp = super::craam::parse(PAPER_APPENDIX_A_CSV, 0.95).expect("the shipped kernel is valid");
     debug_assert_eq!((mdp.n_states(), mdp.n_actions()), (10, 5));
     mdp
 }

@@ -5,8 +5,11 @@
 //! kernel's *pattern*; parameterizations and ambiguity sets work on the values over a pattern.
 
 mod builder;
+pub mod craam;
 pub mod domains;
 pub mod generators;
+pub mod json;
+pub mod npy;
 
 use std::sync::{Arc, OnceLock};
 

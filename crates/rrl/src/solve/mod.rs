@@ -5,7 +5,6 @@
 
 pub mod algorithm1;
 pub mod algorithm2;
-pub mod dispatch;
 pub mod feasible;
 pub mod robust_dp;
 

@@ -1,0 +1,85 @@
+//! The whole-problem API: a typed specification ([`ProblemSpec`]), the objects built from it
+//! ([`Built`]), and runs that return a typed [`Report`].
+//!
+//! ```text
+//! ProblemSpec ──build()──▶ Built ──solve / evaluate / certify──▶ Report
+//! ```
+//!
+//! Problem files (TOML) are read into a [`ProblemSpec`] and reports written as result JSON
+//! by [`crate::io`], which sits on top of this module; nothing here reads or writes those
+//! formats.
+
+mod build;
+mod report;
+mod run;
+mod spec;
+
+pub use crate::solve::{History, IterRecord, JsonlLog, Limits, Observer, Status};
+pub use build::{source_name, Built, ProblemError};
+pub use report::{Certificate, Command, ObjectiveSense, Report, Settings};
+pub use run::{certify, evaluate, solve, RunError};
+pub use spec::{
+    Algorithm, AlgorithmName, AmbiguitySpec, ConstraintSpec, Initial, MapSpec, ModelSpec,
+    Parameterization, PolicySpec, ProblemSpec, SetKind, SolverSpec, Source, Table2, TermSpec,
+    UtilityKind, UtilitySpec,
+};
+
+use crate::model::Mdp;
+
+/// Reads the `policy` field of any JSON text (a result file or `{"policy": [[...]]}`),
+/// checking its shape against `mdp` and that every row is a distribution over the offered
+/// actions; `file` names the text in errors. Returns `π[s·A + a]`, each row renormalized.
+pub fn read_policy(text: &str, mdp: &Mdp, file: &str) -> Result<Vec<f64>, String> {
+    // Only the policy is kept: the other fields (a result's kernel may be 100 MB) are skipped
+    // as they are read, never built.
+    #[derive(serde::Deserialize)]
+    struct PolicyField {
+        policy: Option<serde_json::Value>,
+    }
+    let v: PolicyField = serde_json::from_str(text).map_err(|e| format!("{file}: {e}"))?;
+    let p = v
+        .policy
+        .ok_or_else(|| format!("{file}: no \"policy\" field"))?;
+    let rows: Vec<Vec<f64>> = serde_json::from_value(p)
+        .map_err(|e| format!("{file}: field policy: {e} (expected [s][a] numbers)"))?;
+    let (ns, na) = (mdp.n_states(), mdp.n_actions());
+    if rows.len() != ns {
+        return Err(format!(
+            "{file}: field policy: {} rows, the model has {ns} states",
+            rows.len()
+        ));
+    }
+    for (s, r) in rows.iter().enumerate() {
+        if r.len() != na {
+            return Err(format!(
+                "{file}: field policy: state {s} has {} entries, the model has {na} actions",
+                r.len()
+            ));
+        }
+        if let Some(a) = r.iter().position(|&x| !(x.is_finite() && x >= 0.0)) {
+            return Err(format!(
+                "{file}: field policy: (s={s}, a={a}) = {} is not a probability",
+                r[a]
+            ));
+        }
+        if let Some(a) = (0..na).find(|&a| r[a] > 0.0 && !mdp.is_available(s, a)) {
+            return Err(format!(
+                "{file}: field policy: (s={s}, a={a}) = {}: state {s} does not offer action {a}",
+                r[a]
+            ));
+        }
+        let sum: f64 = r.iter().sum();
+        if (sum - 1.0).abs() > 1e-6 {
+            return Err(format!(
+                "{file}: field policy: state {s} sums to {sum}, not 1"
+            ));
+        }
+    }
+    Ok(rows
+        .into_iter()
+        .flat_map(|r| {
+            let s: f64 = r.iter().sum();
+            r.into_iter().map(move |x| x / s)
+        })
+        .collect())
+}
