@@ -739,3 +739,130 @@ fn bench_scale_writes_its_table_and_figures() {
         .unwrap()
         .contains("<svg"));
 }
+
+/// The rough edges of the string layer, each through the binary with its exit code.
+#[test]
+fn typed_problem_rough_edges() {
+    let dir = tempfile::tempdir().unwrap();
+    let two_state = examples().join("two-state.toml");
+    // Every algorithm is listed (from the enum).
+    let a = rrl()
+        .args(["solve", "--algorithm", "foo"])
+        .arg(&two_state)
+        .assert()
+        .code(2);
+    let err = String::from_utf8_lossy(&a.get_output().stderr).to_string();
+    for name in [
+        "ppi",
+        "robust-vi",
+        "robust-vi-gs",
+        "robust-mpi",
+        "algorithm1",
+        "algorithm2",
+        "double-loop",
+    ] {
+        assert!(err.contains(name), "{name} missing: {err}");
+    }
+    // A key of another source, a value of the wrong type, a negative bound: exit 2, located.
+    for (text, words) in [
+        (
+            "[mdp]\nsource = \"garnet\"\ncapacity = 3\ngamma = 0.9\n",
+            vec!["bad.toml:3:1", "[mdp] capacity", "garnet"],
+        ),
+        (
+            "[mdp]\nsource = \"garnet\"\ngamma = 0.9\n[solver]\ntolerance = \"tight\"\n",
+            vec!["bad.toml:5:13", "[solver] tolerance", "expected f64"],
+        ),
+        (
+            "[mdp]\nsource = \"river-swim\"\ngamma = 0.9\n[policy]\nparameterization = \"log-linear\"\nbound = -1\nfeatures = [[[1.0],[0.0]],[[1.0],[0.0]],[[1.0],[0.0]],[[1.0],[0.0]],[[1.0],[0.0]],[[1.0],[0.0]]]\n[utility]\nkind = \"state-entropy\"\n",
+            vec!["[policy] bound", "-1"],
+        ),
+    ] {
+        let p = dir.path().join("bad.toml");
+        std::fs::write(&p, text).unwrap();
+        let a = rrl().arg("solve").arg(&p).assert().code(2);
+        let err = String::from_utf8_lossy(&a.get_output().stderr).to_string();
+        for w in words {
+            assert!(err.contains(w), "expected {w:?} in {err}");
+        }
+    }
+    // --algorithm algorithm2 on a file with Algorithm 1 keys: the new algorithm's defaults
+    // (a note says so), no error.
+    let p = dir.path().join("a1.toml");
+    std::fs::write(
+        &p,
+        "[mdp]\nsource = \"river-swim\"\ngamma = 0.9\n[ambiguity]\nset = \"s-rect-l1\"\nradius = 0.05\n[utility]\nkind = \"state-entropy\"\noccupancy = \"normalized\"\n[solver]\nalgorithm = \"algorithm1\"\nk2 = 3\n",
+    )
+    .unwrap();
+    let a = Command::cargo_bin("rrl")
+        .unwrap()
+        .args(["solve", "--algorithm", "algorithm2"])
+        .arg(&p)
+        .assert();
+    let out = a.get_output();
+    assert!(
+        matches!(out.status.code(), Some(0 | 1)),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("set aside"));
+    // `-o -` writes the result JSON to stdout, the same document as a file.
+    let file = dir.path().join("r.json");
+    rrl()
+        .arg("solve")
+        .arg(&two_state)
+        .arg("-o")
+        .arg(&file)
+        .assert()
+        .success();
+    let a = rrl()
+        .arg("solve")
+        .arg(&two_state)
+        .args(["-o", "-"])
+        .assert()
+        .success();
+    let mut on_stdout: serde_json::Value = serde_json::from_slice(&a.get_output().stdout).unwrap();
+    let mut from_file = read_json(&file);
+    for v in [&mut from_file, &mut on_stdout] {
+        v["seconds"] = serde_json::Value::Null;
+    }
+    assert_eq!(on_stdout, from_file);
+    // A destination that is not a regular file is written in place: /dev/null stays a
+    // device; a symbolic link stays a link and its target gets the result.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        rrl()
+            .arg("solve")
+            .arg(&two_state)
+            .args(["-o", "/dev/null"])
+            .assert()
+            .success();
+        assert!(std::fs::metadata("/dev/null")
+            .unwrap()
+            .file_type()
+            .is_char_device());
+        let target = dir.path().join("target.json");
+        std::fs::write(&target, "old").unwrap();
+        let link = dir.path().join("link.json");
+        std::os::unix::fs::symlink(&target, &link).unwrap();
+        rrl()
+            .arg("solve")
+            .arg(&two_state)
+            .arg("-o")
+            .arg(&link)
+            .assert()
+            .success();
+        assert!(std::fs::symlink_metadata(&link)
+            .unwrap()
+            .file_type()
+            .is_symlink());
+        assert!(read_json(&target)["objective"].is_number());
+    }
+    // --quiet silences every command, bench included.
+    let a = rrl().args(["bench", "--quick"]).assert().success();
+    assert!(a.get_output().stdout.is_empty());
+    // Shell completions.
+    let a = rrl().args(["completions", "bash"]).assert().success();
+    assert!(String::from_utf8_lossy(&a.get_output().stdout).contains("rrl"));
+}

@@ -360,8 +360,10 @@ fn flatten(t: &mut toml::Table, tag: &str) {
         if let Some((variant, inner)) = w.into_iter().next() {
             t.insert(tag.to_string(), toml::Value::String(variant));
             if let toml::Value::Table(inner) = inner {
+                // A key the section holds itself wins (`[solver] seed` over Algorithm 1's own
+                // `seed`, which the run sets from it).
                 for (k, v) in inner {
-                    t.insert(k, v);
+                    t.entry(k).or_insert(v);
                 }
             }
         }

@@ -93,6 +93,9 @@ pub struct Algorithm1Settings {
     pub output: OutputIterate,
     pub horizon: HorizonMode,
     pub mode: GradientMode,
+    /// Master seed of the trajectory streams; in problem files it is `[solver] seed` (shared
+    /// by every algorithm), so it is not one of these settings' own keys.
+    #[serde(skip)]
     pub seed: u64,
     /// Floor on `λ̂` before `∇f`, fraction of the total mass.
     pub floor: f64,
