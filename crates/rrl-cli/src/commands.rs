@@ -268,97 +268,35 @@ pub fn convert(
     Ok(ExitCode::SUCCESS)
 }
 
-/// `rrl bench`: built-in timings on seeded instances (no files needed).
+/// `rrl bench`: built-in timings on seeded instances (no files needed); the cases come from
+/// the library.
 pub fn bench(quick: bool, quiet: bool) -> Result<ExitCode> {
-    use rrl::ambiguity::{build, Radius, Support};
-    use rrl::model::generators::garnet;
-    use rrl::robust::{Nature, RobustMdp};
-    use rrl::solve::robust_dp::{self, DpMethod, DpSettings};
-
     let say = |line: String| {
         if !quiet {
             println!("{line}");
         }
     };
     let reps = if quick { 1 } else { 5 };
-    let threads = rayon::current_num_threads();
     say(format!(
         "rrl {} bench: {} worker threads, {} CPUs, median of {reps} runs",
         rrl::VERSION,
-        threads,
+        rayon::current_num_threads(),
         std::thread::available_parallelism().map_or(0, |n| n.get())
     ));
-    let time = |f: &mut dyn FnMut() -> String| -> (f64, String) {
+    for case in rrl::bench::cases(quick) {
         let mut ts = Vec::new();
         let mut note = String::new();
         for _ in 0..reps {
             let t = Instant::now();
-            note = f();
+            note = case.run();
             ts.push(t.elapsed().as_secs_f64());
         }
         ts.sort_by(f64::total_cmp);
-        (ts[ts.len() / 2], note)
-    };
-    let sizes: &[(usize, usize, usize)] = if quick {
-        &[(50, 20, 50)]
-    } else {
-        &[(100, 100, 100), (1000, 10, 10)]
-    };
-    for &(ns, na, b) in sizes {
-        let mdp = garnet(ns, na, b, 0.99, 1);
-        for (set, method) in [
-            ("s-rect-l1", DpMethod::PartialPolicyIteration),
-            ("sa-rect-l1", DpMethod::PartialPolicyIteration),
-            ("s-rect-l1", DpMethod::GaussSeidel),
-        ] {
-            let s = build(
-                set,
-                mdp.kernel(),
-                &Radius::Scalar(0.1),
-                Support::Nominal,
-                0.0,
-            )?;
-            let (t, note) = time(&mut || {
-                let r = robust_dp::solve(
-                    RobustMdp::new(&mdp, s.as_ref(), Nature::Adversarial),
-                    DpSettings {
-                        method,
-                        tolerance: 1e-6,
-                        ..DpSettings::default()
-                    },
-                )
-                .expect("valid settings");
-                format!(
-                    "{:?}, {} iterations, bound {:.1e}",
-                    r.status, r.iterations, r.error_bound
-                )
-            });
-            say(format!(
-                "  garnet {ns}x{na} ({b} next), {set} 0.1, {:<11} {:>9.3} s   {note}",
-                method.name(),
-                t
-            ));
-        }
+        say(format!(
+            "  {} {:>9.3} s   {note}",
+            case.name,
+            ts[ts.len() / 2]
+        ));
     }
-    let mut preset = rrl::preset::PaperAppendixA::new();
-    if quick {
-        preset = preset.quick();
-    }
-    let (t, note) = time(&mut || {
-        let alg = rrl::solve::Algorithm1::new(
-            &preset.problem,
-            &preset.set,
-            preset.settings.clone(),
-            preset.theta0.clone(),
-            preset.xi0.clone(),
-        )
-        .expect("the preset is valid");
-        let r = rrl::solve::run(alg, &mut [], Limits::default()).expect("the preset runs");
-        format!("{} sampled transitions", r.samples)
-    });
-    say(format!(
-        "  paper-appendix-a algorithm1{} {t:>9.3} s   {note}",
-        if quick { " (quick)" } else { "" }
-    ));
     Ok(ExitCode::SUCCESS)
 }

@@ -13,7 +13,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use rrl::preset::PaperAppendixA;
-use rrl::solve::algorithm1::{Algorithm1, GradientMode};
+use rrl::solve::algorithm1::Algorithm1;
 use rrl::solve::{run, History, JsonlLog, Limits, Observer, Status};
 
 #[derive(Parser)]
@@ -344,54 +344,22 @@ fn reproduce(
     drop(log);
     log_tmp.commit()?;
 
-    let mode = if preset.settings.mode == GradientMode::Exact {
-        "exact"
-    } else {
-        "sampled"
-    };
     let first = &history.0[0];
-    let summary = serde_json::json!({
-        "experiment": "paper-appendix-a",
-        "mode": mode,
-        "quick": quick,
-        "version": rrl::VERSION,
-        "seed": seed,
-        "status": result.status,
-        "settings": preset.settings,
-        "model": { "states": preset.mdp.n_states(), "actions": preset.mdp.n_actions(), "gamma": preset.mdp.gamma(),
-                   "ambiguity": "s-rect-l2", "radius": rrl::preset::PAPER_RADIUS, "utility": "state-entropy" },
-        "final": {
-            "objective": result.objective,
-            "grad_map_theta": result.grad_map_theta,
-            "grad_map_xi": result.grad_map_xi,
-            "grad_map_total": result.grad_map_theta.hypot(result.grad_map_xi),
-            "returned_iteration": result.returned_iteration,
-        },
-        "initial": {
-            "objective": first.objective,
-            "grad_map_total": first.grad_map_theta.hypot(first.grad_map_xi),
-        },
-        "samples": result.samples,
-        "seconds": result.seconds,
-        "policy": result.policy.chunks(preset.mdp.n_actions()).collect::<Vec<_>>(),
-    });
+    let summary = preset.summary(&result, first, quick);
     output::write_text(
         &out.join("summary.json"),
         &(serde_json::to_string_pretty(&summary)? + "\n"),
     )?;
-    let title = format!(
-        "Algorithm 1 on the paper's Appendix-A preset ({mode}{})",
-        if quick { ", quick" } else { "" }
-    );
+    let title = preset.title(quick);
     for ext in ["png", "svg"] {
         let p = out.join(format!("figure.{ext}"));
         output::write_figure(&p, |tmp| plot::plot_records(&history.0, &title, tmp))?;
     }
     if !quiet {
-        let t0 = first.grad_map_theta.hypot(first.grad_map_xi);
-        let t1 = result.grad_map_theta.hypot(result.grad_map_xi);
+        let (t0, t1) = (summary.initial.grad_map_total, summary.last.grad_map_total);
         println!(
-            "paper-appendix-a ({mode}{}): {} outer iterations, {} sampled transitions, {:.3} s",
+            "paper-appendix-a ({}{}): {} outer iterations, {} sampled transitions, {:.3} s",
+            summary.mode,
             if quick { ", quick" } else { "" },
             history.0.len() - 1,
             result.samples,

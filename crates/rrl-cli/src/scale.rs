@@ -25,36 +25,6 @@ pub struct Measured {
     pub peak_mib: Option<f64>,
 }
 
-/// The cases: a name, the problem's body after `[mdp]`, and the command (`solve`, `evaluate`
-/// or `certify`; the latter two take the uniform policy).
-const CASES: &[(&str, &str, &str)] = &[
-    (
-        "solve ppi, s-rect-l1 0.1",
-        "[ambiguity]\nset = \"s-rect-l1\"\nradius = 0.1\nsupport = \"nominal\"\n\n[solver]\nalgorithm = \"ppi\"\n",
-        "solve",
-    ),
-    (
-        "evaluate linear, set none",
-        "[ambiguity]\nset = \"none\"\n",
-        "evaluate",
-    ),
-    (
-        "certify uniform, s-rect-l1 0.1",
-        "[ambiguity]\nset = \"s-rect-l1\"\nradius = 0.1\nsupport = \"nominal\"\n",
-        "certify",
-    ),
-    (
-        "solve algorithm1 (paper defaults), state entropy",
-        "[ambiguity]\nset = \"s-rect-l1\"\nradius = 0.1\nsupport = \"nominal\"\n\n[utility]\nkind = \"state-entropy\"\noccupancy = \"normalized\"\n\n[solver]\nalgorithm = \"algorithm1\"\n",
-        "solve",
-    ),
-    (
-        "solve algorithm2 (k = 5000), state entropy",
-        "[ambiguity]\nset = \"s-rect-l1\"\nradius = 0.1\nsupport = \"nominal\"\n\n[utility]\nkind = \"state-entropy\"\noccupancy = \"normalized\"\n\n[solver]\nalgorithm = \"algorithm2\"\n",
-        "solve",
-    ),
-];
-
 /// Runs every case at every size (Garnet, 4 actions, 10 next states, γ = 0.99, seed 1).
 pub fn run(
     sizes: &[usize],
@@ -78,7 +48,9 @@ pub fn run(
         "rrl {} bench --scale: Garnet S x 4 actions x 10 next states, gamma 0.99; whole process, {threads} thread(s), limit {limit} s per case",
         rrl::VERSION
     ));
-    for (name, body, command) in CASES {
+    let cases = rrl::bench::scale_cases();
+    for case in &cases {
+        let (name, command) = (case.name, case.command.name());
         let mut over = false;
         for &ns in sizes {
             if over {
@@ -92,9 +64,7 @@ pub fn run(
                 continue;
             }
             let problem = work.path().join(format!("garnet-{ns}.toml"));
-            let text = format!(
-                "[mdp]\nsource = \"garnet\"\nstates = {ns}\nactions = 4\nbranching = 10\nseed = 1\ngamma = 0.99\n\n{body}"
-            );
+            let text = rrl::io::problem::to_toml(&case.spec(ns));
             std::fs::write(&problem, text).context("writing a bench problem")?;
             let mut args: Vec<String> = vec![
                 "--quiet".into(),
@@ -102,7 +72,7 @@ pub fn run(
                 threads.to_string(),
                 command.to_string(),
             ];
-            if *command != "solve" {
+            if command != "solve" {
                 let policy = work.path().join(format!("uniform-{ns}.json"));
                 if !policy.exists() {
                     let mut json = String::from("{\"policy\": [");
@@ -262,12 +232,12 @@ fn table(results: &[Measured], sizes: &[usize]) -> String {
         t.push_str("---|");
     }
     t.push_str("---|\n");
-    for (name, ..) in CASES {
+    for name in rrl::bench::scale_cases().iter().map(|c| c.name) {
         let _ = write!(t, "| {name} |");
         for &s in sizes {
             let cell = results
                 .iter()
-                .find(|m| m.case == *name && m.states == s)
+                .find(|m| m.case == name && m.states == s)
                 .map_or("-".to_string(), |m| match (m.outcome.as_str(), m.seconds) {
                     ("ok", Some(sec)) => {
                         format!("{sec:.2} s, {:.0} MiB", m.peak_mib.unwrap_or(f64::NAN))
@@ -348,10 +318,10 @@ where
         RGBColor(148, 103, 189),
         RGBColor(255, 127, 14),
     ];
-    for ((name, ..), c) in CASES.iter().zip(colors) {
+    for (name, c) in rrl::bench::scale_cases().iter().map(|c| c.name).zip(colors) {
         let pts: Vec<(f64, f64)> = done
             .iter()
-            .filter(|m| m.case == *name)
+            .filter(|m| m.case == name)
             .map(|m| (m.states as f64, m.seconds.unwrap_or(1.0).max(1e-3)))
             .collect();
         if pts.is_empty() {
@@ -360,7 +330,7 @@ where
         chart
             .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
             .map_err(|e| err(&e))?
-            .label(*name)
+            .label(name)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
         chart
             .draw_series(pts.into_iter().map(|p| Circle::new(p, 4, c.filled())))

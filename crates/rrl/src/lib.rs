@@ -14,6 +14,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod ambiguity;
+pub mod bench;
 pub mod certify;
 pub mod eval;
 pub mod io;

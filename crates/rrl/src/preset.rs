@@ -93,3 +93,140 @@ impl Default for PaperAppendixA {
         Self::new()
     }
 }
+
+/// What a run of the preset reports (`summary.json` of `rrl reproduce`).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Summary {
+    /// `"paper-appendix-a"`.
+    pub experiment: &'static str,
+    /// `"sampled"` or `"exact"` gradients.
+    pub mode: &'static str,
+    /// The scaled-down CI run.
+    pub quick: bool,
+    /// The rrl version.
+    pub version: &'static str,
+    /// Master seed of the trajectory streams.
+    pub seed: u64,
+    /// How the run ended.
+    pub status: crate::solve::Status,
+    /// Algorithm 1's settings.
+    pub settings: Algorithm1Settings,
+    /// The model, the set and the utility.
+    pub model: SummaryModel,
+    /// The returned iterate.
+    #[serde(rename = "final")]
+    pub last: SummaryEnd,
+    /// The starting point.
+    pub initial: SummaryStart,
+    /// Transitions sampled.
+    pub samples: u64,
+    /// Seconds the solver ran.
+    pub seconds: f64,
+    /// `π[s][a]` of the returned iterate.
+    pub policy: Vec<Vec<f64>>,
+}
+
+/// The preset's model in a summary.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SummaryModel {
+    /// States.
+    pub states: usize,
+    /// Actions.
+    pub actions: usize,
+    /// Discount factor.
+    pub gamma: f64,
+    /// The ambiguity set.
+    pub ambiguity: &'static str,
+    /// Its radius.
+    pub radius: f64,
+    /// The utility.
+    pub utility: &'static str,
+}
+
+/// The returned iterate in a summary: exact objective and gradient mappings.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SummaryEnd {
+    /// `F(θ, ξ)`.
+    pub objective: f64,
+    /// `‖G_θ‖`.
+    pub grad_map_theta: f64,
+    /// `‖G_ξ‖`.
+    pub grad_map_xi: f64,
+    /// `‖(G_θ, G_ξ)‖`, the paper's stationarity measure.
+    pub grad_map_total: f64,
+    /// Which Phase-II iteration was returned.
+    pub returned_iteration: usize,
+}
+
+/// The starting point in a summary.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SummaryStart {
+    /// `F(θ_0, ξ_0)`.
+    pub objective: f64,
+    /// `‖(G_θ, G_ξ)‖` at the start.
+    pub grad_map_total: f64,
+}
+
+impl PaperAppendixA {
+    /// `"sampled"` or `"exact"`.
+    pub fn mode(&self) -> &'static str {
+        if self.settings.mode == GradientMode::Exact {
+            "exact"
+        } else {
+            "sampled"
+        }
+    }
+
+    /// The summary of a run of this preset: its result and its first record (the start).
+    pub fn summary(
+        &self,
+        result: &crate::solve::algorithm1::Algorithm1Result,
+        first: &crate::solve::IterRecord,
+        quick: bool,
+    ) -> Summary {
+        Summary {
+            experiment: "paper-appendix-a",
+            mode: self.mode(),
+            quick,
+            version: crate::VERSION,
+            seed: self.settings.seed,
+            status: result.status,
+            settings: self.settings.clone(),
+            model: SummaryModel {
+                states: self.mdp.n_states(),
+                actions: self.mdp.n_actions(),
+                gamma: self.mdp.gamma(),
+                ambiguity: "s-rect-l2",
+                radius: PAPER_RADIUS,
+                utility: "state-entropy",
+            },
+            last: SummaryEnd {
+                objective: result.objective,
+                grad_map_theta: result.grad_map_theta,
+                grad_map_xi: result.grad_map_xi,
+                grad_map_total: result.grad_map_total(),
+                returned_iteration: result.returned_iteration,
+            },
+            initial: SummaryStart {
+                objective: first.objective,
+                grad_map_total: first.grad_map_total(),
+            },
+            samples: result.samples,
+            seconds: result.seconds,
+            policy: result
+                .policy
+                .chunks(self.mdp.n_actions())
+                .map(<[f64]>::to_vec)
+                .collect(),
+        }
+    }
+
+    /// The figure's title for a run.
+    pub fn title(&self, quick: bool) -> String {
+        format!(
+            "Algorithm 1 on the paper's Appendix-A preset ({}{})",
+            self.mode(),
+            if quick { ", quick" } else { "" }
+        )
+    }
+}

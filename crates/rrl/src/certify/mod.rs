@@ -42,6 +42,9 @@ pub struct LowerBound {
     pub occupancy: Vec<f64>,
     /// `conic (solved)`, `conic (almost solved)` or `frank-wolfe (gap ...)`.
     pub method: String,
+    /// `Converged` when the method reached its accuracy (Frank-Wolfe: its gap tolerance),
+    /// `MaxIterations` when it ran out of iterations (the bound is still valid, only weaker).
+    pub status: crate::solve::Status,
 }
 
 /// A small conic program: `min ½ Σ p_i x_i² + qᵀx + constant` s.t. `b − A x ∈ K`.
@@ -321,6 +324,7 @@ fn mdp_bound(
         policy: r.policy,
         occupancy: e.occupancy.clone(),
         method: "policy iteration (exact MDP at the kernel)".into(),
+        status: crate::solve::Status::Converged,
     }))
 }
 
@@ -405,6 +409,7 @@ fn conic_bound(
         policy,
         occupancy: e.occupancy.clone(),
         method: method.into(),
+        status: crate::solve::Status::Converged,
     })
 }
 
@@ -428,6 +433,7 @@ pub fn frank_wolfe(
     let mut best_lower = f64::NEG_INFINITY;
     let mut gap = f64::INFINITY;
     let mut f = 0.0;
+    let mut status = crate::solve::Status::MaxIterations;
     for k in 0..max_iterations {
         let e = ev.evaluate(
             mdp.gamma(),
@@ -439,7 +445,7 @@ pub fn frank_wolfe(
         f = e.objective;
         let r = e.pseudo_cost.clone();
         // Oracle: the occupancy of the optimal deterministic policy for cost r under `kernel`.
-        let vertex = best_response(mdp, kernel, &r, eval)?;
+        let (vertex, exact) = best_response(mdp, kernel, &r, eval)?;
         let lin = Linear::new(r.clone());
         let lv = ev
             .evaluate(mdp.gamma(), mdp.initial(), kernel, &vertex, &lin)?
@@ -451,8 +457,12 @@ pub fn frank_wolfe(
             .map(|(g, (a, b))| g * (a - b))
             .sum();
         gap = -dir;
-        best_lower = best_lower.max(f + dir);
+        // The bound needs the oracle's exact minimizer.
+        if exact == crate::solve::Status::Converged {
+            best_lower = best_lower.max(f + dir);
+        }
         if gap <= tolerance * f.abs().max(1.0) {
+            status = exact;
             break;
         }
         // 2/(k+3): never a full step, so the iterate keeps the uniform start's support.
@@ -469,17 +479,19 @@ pub fn frank_wolfe(
         policy: pi,
         occupancy: e.occupancy.clone(),
         method: format!("frank-wolfe (gap {gap:.2e})"),
+        status,
     })
 }
 
 /// The optimal deterministic policy for cost `r` under a fixed kernel: policy iteration with
-/// exact linear solves (finite; stops when the greedy policy repeats).
+/// exact linear solves (finite; `Converged` when the greedy policy repeats, `MaxIterations`
+/// if it did not within 10,000 steps).
 fn best_response(
     mdp: &Mdp,
     kernel: &Kernel,
     r: &[f64],
     eval: &EvalSettings,
-) -> Result<Vec<f64>, CertifyError> {
+) -> Result<(Vec<f64>, crate::solve::Status), CertifyError> {
     let m = mdp
         .with_cost(r.to_vec())
         .expect("cost has the model's shape");
@@ -496,12 +508,12 @@ fn best_response(
     for _ in 0..10_000 {
         rm.bellman_optimal(&v, &mut tv, &mut pi, &mut xi, &mut ws);
         if pi == prev {
-            break;
+            return Ok((pi, crate::solve::Status::Converged));
         }
         rm.evaluate_fixed(&pi, kernel.values(), &mut v, &mut lin)?;
         prev.copy_from_slice(&pi);
     }
-    Ok(pi)
+    Ok((pi, crate::solve::Status::MaxIterations))
 }
 
 /// Upper bound, lower bound and gap for a policy (SPEC §9).

@@ -510,11 +510,7 @@ fn evaluate_unguarded(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
         ..RobustEvalSettings::default()
     };
     let ev = robust_evaluate(&b.mdp, b.set.as_ref(), b.utility.as_ref(), pi, &s)?;
-    let status = if ev.converged {
-        Status::Converged
-    } else {
-        Status::MaxIterations
-    };
+    let status = ev.status;
     let (w, sense) = report(b, ev.value);
     Ok(Report {
         command: Command::Evaluate,
@@ -524,7 +520,7 @@ fn evaluate_unguarded(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
             1 + s.extra_starts,
             ev.value,
             ev.iterations,
-            if ev.converged {
+            if ev.status == Status::Converged {
                 ""
             } else {
                 " (some start hit the step limit)"

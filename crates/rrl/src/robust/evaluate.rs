@@ -51,8 +51,9 @@ pub struct RobustEvaluation {
     pub trace: Vec<f64>,
     /// Linearization steps over all starts.
     pub iterations: usize,
-    /// Whether every start stopped on its tolerance (not on the iteration limit).
-    pub converged: bool,
+    /// `Converged` when every start stopped on its tolerance, `MaxIterations` when some start
+    /// hit the step limit.
+    pub status: crate::solve::Status,
 }
 
 /// `Φ(π)` by successive linearization; see the module documentation.
@@ -126,13 +127,17 @@ pub fn robust_evaluate(
                 kernel: xi,
                 trace,
                 iterations: 0,
-                converged: true,
+                status: crate::solve::Status::Converged,
             });
         }
     }
     let mut best = best.expect("at least the nominal start");
     best.iterations = iterations;
-    best.converged = converged;
+    best.status = if converged {
+        crate::solve::Status::Converged
+    } else {
+        crate::solve::Status::MaxIterations
+    };
     Ok(best)
 }
 

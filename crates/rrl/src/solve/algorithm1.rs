@@ -208,6 +208,13 @@ pub struct Algorithm1Result {
     pub interior_steps: usize,
 }
 
+impl Algorithm1Result {
+    /// `‖(G_θ, G_ξ)‖`, the paper's stationarity measure, at the returned iterate.
+    pub fn grad_map_total(&self) -> f64 {
+        self.grad_map_theta.hypot(self.grad_map_xi)
+    }
+}
+
 /// Algorithm 1 as a [`Solver`] for the driver loop.
 pub struct Algorithm1<'a> {
     problem: &'a Problem,
@@ -544,6 +551,9 @@ impl Solver for Algorithm1<'_> {
         self.record(clock).map(Some)
     }
 
+    fn samples(&self) -> u64 {
+        self.samples
+    }
     fn terminate(&self) -> Option<Status> {
         let done = (self.phase == 2 && self.k >= self.s.k2)
             || (self.phase == 1 && self.s.k == 0 && self.s.k2 == 0);

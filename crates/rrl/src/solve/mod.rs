@@ -57,6 +57,13 @@ pub struct IterRecord {
     pub seconds: f64,
 }
 
+impl IterRecord {
+    /// `‖(G_θ, G_ξ)‖`, the paper's stationarity measure.
+    pub fn grad_map_total(&self) -> f64 {
+        self.grad_map_theta.hypot(self.grad_map_xi)
+    }
+}
+
 /// Receives every record as the solve runs.
 pub trait Observer {
     fn observe(&mut self, record: &IterRecord);
@@ -98,6 +105,11 @@ pub trait Solver {
     /// asks for it when the solve ends there). By default none.
     fn record_now(&mut self, _clock: &Instant) -> Result<Option<IterRecord>, SolveError> {
         Ok(None)
+    }
+    /// Transitions sampled so far (0 for exact methods); the loop stamps it, with the time,
+    /// on every record.
+    fn samples(&self) -> u64 {
+        0
     }
     /// `Some(status)` when the solver should stop.
     fn terminate(&self) -> Option<Status>;
@@ -168,7 +180,13 @@ pub fn run<S: Solver>(
     for o in observers.iter_mut() {
         o.start(limits.thinned(solver.planned_records()));
     }
-    let first = solver.init(&clock)?;
+    // Time and samples come from the loop, the same way for every solver.
+    let stamp = |rec: &mut IterRecord, samples: u64| {
+        rec.seconds = clock.elapsed().as_secs_f64();
+        rec.samples = samples;
+    };
+    let mut first = solver.init(&clock)?;
+    stamp(&mut first, solver.samples());
     for o in observers.iter_mut() {
         o.observe(&first);
     }
@@ -196,7 +214,8 @@ pub fn run<S: Solver>(
             }
         };
         (unseen, skipped) = (None, rec.is_none());
-        let Some(rec) = rec else { continue };
+        let Some(mut rec) = rec else { continue };
+        stamp(&mut rec, solver.samples());
         let bad = !finite(&rec);
         if want || bad {
             for o in observers.iter_mut() {
@@ -212,7 +231,10 @@ pub fn run<S: Solver>(
     // The last iterate's record, if observers have not seen it.
     let last = match (unseen, skipped) {
         (Some(rec), _) => Some(rec),
-        (None, true) => solver.record_now(&clock).ok().flatten(),
+        (None, true) => solver.record_now(&clock).ok().flatten().map(|mut rec| {
+            stamp(&mut rec, solver.samples());
+            rec
+        }),
         (None, false) => None,
     };
     let mut status = status;
