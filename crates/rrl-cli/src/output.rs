@@ -6,10 +6,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 
-/// A file being written at a temporary path beside its destination.
+/// A file being written at a temporary path beside its destination (a `tempfile`, removed
+/// unless committed).
 pub struct Staged {
     dest: PathBuf,
-    tmp: PathBuf,
+    tmp: tempfile::NamedTempFile,
 }
 
 impl Staged {
@@ -18,34 +19,46 @@ impl Staged {
         let name = dest
             .file_name()
             .with_context(|| format!("{}: not a file name", dest.display()))?;
-        let tmp = dest.with_file_name(format!(
-            ".{}.partial-{}.{}",
-            name.to_string_lossy(),
-            std::process::id(),
+        let dir = match dest.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p,
+            _ => Path::new("."),
+        };
+        let suffix = format!(
+            ".{}",
             dest.extension().and_then(|e| e.to_str()).unwrap_or("tmp")
-        ));
+        );
+        let prefix = format!(".{}.partial-", name.to_string_lossy());
+        let mut builder = tempfile::Builder::new();
+        builder.prefix(&prefix).suffix(&suffix);
+        // The mode a plain `File::create` gives (0666 less the umask), not tempfile's 0600.
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            builder.permissions(std::fs::Permissions::from_mode(0o666));
+        }
+        let tmp = builder
+            .tempfile_in(dir)
+            .with_context(|| format!("creating a file beside {}", dest.display()))?;
         Ok(Staged {
             dest: dest.to_path_buf(),
             tmp,
         })
     }
     pub fn path(&self) -> &Path {
-        &self.tmp
+        self.tmp.path()
     }
     pub fn create(&self) -> Result<File> {
-        File::create(&self.tmp).with_context(|| format!("creating {}", self.tmp.display()))
+        self.tmp
+            .reopen()
+            .with_context(|| format!("opening {}", self.tmp.path().display()))
     }
     pub fn commit(self) -> Result<()> {
-        std::fs::rename(&self.tmp, &self.dest)
-            .with_context(|| format!("renaming into {}", self.dest.display()))?;
-        std::mem::forget(self);
+        let dest = self.dest;
+        self.tmp
+            .persist(&dest)
+            .map_err(|e| e.error)
+            .with_context(|| format!("renaming into {}", dest.display()))?;
         Ok(())
-    }
-}
-
-impl Drop for Staged {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.tmp);
     }
 }
 

@@ -245,13 +245,14 @@ fn model_formats_round_trip() {
 
 #[test]
 fn npy_header_is_what_numpy_writes() {
-    // np.save of np.zeros((2, 3)): magic, version 1.0, header padded to 64 bytes.
+    // As np.save of np.zeros((2, 3)): magic, version 1.0, header padded to 64 bytes (npyz
+    // writes the shape as `(2, 3, )`, which NumPy reads).
     let b = npy::write_array(&[2, 3], &[0.0; 6]);
     assert_eq!(&b[..8], b"\x93NUMPY\x01\x00");
     let hlen = u16::from_le_bytes([b[8], b[9]]) as usize;
     assert_eq!((10 + hlen) % 64, 0);
     let header = std::str::from_utf8(&b[10..10 + hlen]).unwrap();
-    assert!(header.starts_with("{'descr': '<f8', 'fortran_order': False, 'shape': (2, 3), }"));
+    assert!(header.starts_with("{'descr': '<f8', 'fortran_order': False, 'shape': (2, 3"));
     let a = npy::read_array(&b, "x.npy").unwrap();
     assert_eq!(a.shape, vec![2, 3]);
     let e = npy::read_array(b"not numpy", "bad.npy").err().unwrap();

@@ -442,8 +442,8 @@ impl LinearWorkspace {
         let n = self.dense_n;
         let lu = faer::MatRef::from_column_major_slice(&self.dense_lu, n, n);
         let par = dense_par(n);
-        // SAFETY: perm and perm_inv were written by lu_in_place as inverse permutations.
-        let perm = unsafe { faer::perm::PermRef::new_unchecked(&self.perm, &self.perm_inv, n) };
+        // perm and perm_inv were written by lu_in_place as inverse permutations (checked).
+        let perm = faer::perm::PermRef::new_checked(&self.perm, &self.perm_inv, n);
         let stack = faer::dyn_stack::MemStack::new(self.mem.as_mut().expect("allocated"));
         x.copy_from_slice(b);
         // B = Aᵀ: the transpose system Aᵀ x = b is a plain solve with B.

@@ -77,7 +77,8 @@ pub fn garnet(n_states: usize, n_actions: usize, branching: usize, gamma: f64, s
     b.build().expect("generated rows are valid")
 }
 
-/// A uniform draw in [0, 1) with 53 random bits.
+/// A uniform draw in [0, 1) with 53 random bits (rand's standard `f64`: the top 53 bits of
+/// one 64-bit word, times 2⁻⁵³).
 pub(crate) fn uniform<R: Rng>(rng: &mut R) -> f64 {
-    (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    rand::RngExt::random::<f64>(rng)
 }

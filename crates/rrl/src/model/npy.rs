@@ -1,6 +1,8 @@
 //! NumPy `.npy` models: a folder with `P.npy` shaped `(S, A, S)` and `c.npy` (costs) or `r.npy`
 //! (rewards) shaped `(S, A)` or `(S, A, S)` (costs on transitions), and optionally
-//! `available.npy` shaped `(S, A)` (1 where a state offers the action, 0 where not). Little-endian `float64`, `float32`, `int64` or `int32`, C order.
+//! `available.npy` shaped `(S, A)` (1 where a state offers the action, 0 where not). Any numeric
+//! dtype of either byte order, C or Fortran order (read with npyz); written as little-endian
+//! `float64` in C order.
 
 use std::path::Path;
 
@@ -21,120 +23,161 @@ pub struct Array {
     pub data: Vec<f64>,
 }
 
-/// Parses the bytes of a `.npy` file.
+/// Parses the bytes of a `.npy` file (with npyz): any numeric dtype (floats, signed and
+/// unsigned integers, booleans) of either byte order, C or Fortran order; the values come
+/// back in C order. The declared size is checked against the bytes present before anything
+/// is allocated.
 pub fn read_array(bytes: &[u8], file: &str) -> Result<Array, NpyError> {
+    use npyz::{DType, TypeChar};
     let bad = |message: String| NpyError::File {
         file: file.to_string(),
         message,
     };
-    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
-        return Err(bad("not a .npy file (no \\x93NUMPY magic)".into()));
-    }
-    let major = bytes[6];
-    let (hlen, start) = match major {
-        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
-        2 | 3 => {
-            if bytes.len() < 12 {
-                return Err(bad("truncated header".into()));
-            }
-            (
-                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
-                12,
-            )
+    // npyz multiplies the declared dimensions unchecked: a corrupt shape is refused first.
+    if let Some(dims) = declared_shape(bytes) {
+        if dims
+            .iter()
+            .try_fold(1u64, |n, &d| n.checked_mul(d))
+            .is_none_or(|n| n > bytes.len() as u64)
+        {
+            return Err(bad(format!(
+                "shape {dims:?} is too large for a file of {} bytes",
+                bytes.len()
+            )));
         }
-        v => return Err(bad(format!("unsupported .npy version {v}"))),
-    };
-    let header = std::str::from_utf8(
-        bytes
-            .get(start..start + hlen)
-            .ok_or_else(|| bad("truncated header".into()))?,
-    )
-    .map_err(|_| bad("header is not text".into()))?;
-    let field = |key: &str| -> Option<&str> {
-        let i = header.find(&format!("'{key}'"))?;
-        let rest = header[i + key.len() + 2..]
-            .trim_start()
-            .strip_prefix(':')?
-            .trim_start();
-        Some(rest)
-    };
-    let descr = field("descr").ok_or_else(|| bad("header has no descr".into()))?;
-    let descr = descr
-        .trim_start_matches('\'')
-        .split('\'')
-        .next()
-        .unwrap_or("");
-    let width = match descr {
-        "<f8" | "<i8" => 8,
-        "<f4" | "<i4" => 4,
+    }
+    let npy = npyz::NpyFile::new(bytes).map_err(|e| bad(format!("not a valid .npy file: {e}")))?;
+    let shape: Vec<usize> = npy
+        .shape()
+        .iter()
+        .map(|&d| usize::try_from(d).map_err(|_| bad(format!("dimension {d} is too large"))))
+        .collect::<Result<_, _>>()?;
+    let ts = match npy.dtype() {
+        DType::Plain(ts) => ts,
         other => {
             return Err(bad(format!(
-                "dtype {other:?} is not supported (use little-endian float64)"
+                "dtype {} is not a plain number type",
+                other.descr()
             )))
         }
     };
-    if field("fortran_order").is_some_and(|v| v.starts_with("True")) {
-        return Err(bad(
-            "fortran_order arrays are not supported (save with C order)".into(),
-        ));
-    }
-    let shape_txt = field("shape").ok_or_else(|| bad("header has no shape".into()))?;
-    let inner = shape_txt
-        .trim_start_matches('(')
-        .split(')')
-        .next()
-        .unwrap_or("");
-    let shape: Vec<usize> = inner
-        .split(',')
-        .map(str::trim)
-        .filter(|t| !t.is_empty())
-        .map(|t| {
-            t.parse()
-                .map_err(|_| bad(format!("bad shape {shape_txt:?}")))
-        })
-        .collect::<Result<_, _>>()?;
-    let count: usize = shape.iter().product();
-    let body = &bytes[start + hlen..];
-    if body.len() < count * width {
+    let width = ts.num_bytes().unwrap_or(0);
+    let count = shape
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d))
+        .ok_or_else(|| bad(format!("shape {shape:?} is too large")))?;
+    // The header's length, from the preamble npyz has just read.
+    let header_len = match bytes.get(6) {
+        Some(1) => 10 + u16::from_le_bytes([bytes[8], bytes[9]]) as usize,
+        _ => 12 + u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+    };
+    let body = bytes.len().saturating_sub(header_len);
+    if count.checked_mul(width).is_none_or(|b| b > body) {
         return Err(bad(format!(
-            "{} values expected, file holds {}",
-            count,
-            body.len() / width
+            "shape {shape:?} needs {count} values of {width} bytes, the file holds {body} bytes"
         )));
     }
-    let data = (0..count)
-        .map(|i| {
-            let b = &body[i * width..(i + 1) * width];
-            match descr {
-                "<f8" => f64::from_le_bytes(b.try_into().unwrap()),
-                "<i8" => i64::from_le_bytes(b.try_into().unwrap()) as f64,
-                "<f4" => f32::from_le_bytes(b.try_into().unwrap()) as f64,
-                _ => i32::from_le_bytes(b.try_into().unwrap()) as f64,
-            }
-        })
-        .collect();
+    let fortran = npy.order() == npyz::Order::Fortran;
+    let read_err = |e: std::io::Error| bad(format!("reading the values: {e}"));
+    macro_rules! values {
+        ($t:ty) => {
+            npy.into_vec::<$t>()
+                .map_err(read_err)?
+                .into_iter()
+                .map(|x| x as f64)
+                .collect::<Vec<f64>>()
+        };
+    }
+    let data = match (ts.type_char(), width) {
+        (TypeChar::Float, 8) => npy.into_vec::<f64>().map_err(read_err)?,
+        (TypeChar::Float, 4) => values!(f32),
+        (TypeChar::Int, 8) => values!(i64),
+        (TypeChar::Int, 4) => values!(i32),
+        (TypeChar::Int, 2) => values!(i16),
+        (TypeChar::Int, 1) => values!(i8),
+        (TypeChar::Uint, 8) => values!(u64),
+        (TypeChar::Uint, 4) => values!(u32),
+        (TypeChar::Uint, 2) => values!(u16),
+        (TypeChar::Uint, 1) => values!(u8),
+        (TypeChar::Bool, 1) => npy
+            .into_vec::<bool>()
+            .map_err(read_err)?
+            .into_iter()
+            .map(|b| f64::from(u8::from(b)))
+            .collect(),
+        _ => {
+            return Err(bad(format!(
+                "dtype {ts} is not supported (use float64, float32, an integer type or bool)"
+            )))
+        }
+    };
+    let data = if fortran && shape.len() > 1 {
+        to_c_order(&data, &shape)
+    } else {
+        data
+    };
     Ok(Array { shape, data })
 }
 
-/// The bytes of a `float64` `.npy` file.
-pub fn write_array(shape: &[usize], data: &[f64]) -> Vec<u8> {
-    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_txt = if dims.len() == 1 {
-        format!("({},)", dims[0])
-    } else {
-        format!("({})", dims.join(", "))
+/// The dimensions a `.npy` header declares (`'shape': (a, b, ...)`), if it can be read.
+fn declared_shape(bytes: &[u8]) -> Option<Vec<u64>> {
+    let text = std::str::from_utf8(bytes.get(..bytes.len().min(65_536 + 12))?).ok();
+    let text = match text {
+        Some(t) => t,
+        // The data after the header need not be text: look at the header's bytes only.
+        None => {
+            let end = bytes.iter().position(|&b| b == b'\n')?;
+            std::str::from_utf8(bytes.get(..end)?.get(10..)?).ok()?
+        }
     };
-    let mut header = format!("{{'descr': '<f8', 'fortran_order': False, 'shape': {shape_txt}, }}");
-    while (10 + header.len() + 1) % 64 != 0 {
-        header.push(' ');
+    let rest = &text[text.find("'shape'")? + 7..];
+    let inner = rest[rest.find('(')? + 1..].split(')').next()?;
+    inner
+        .split(',')
+        .map(str::trim)
+        .filter(|t| !t.is_empty())
+        .map(|t| t.parse().ok())
+        .collect()
+}
+
+/// Values stored in Fortran order (first index fastest) rearranged into C order.
+fn to_c_order(data: &[f64], shape: &[usize]) -> Vec<f64> {
+    let n = shape.len();
+    // Fortran strides: the first axis moves by 1.
+    let mut fstride = vec![1usize; n];
+    for k in 1..n {
+        fstride[k] = fstride[k - 1] * shape[k - 1];
     }
-    header.push('\n');
-    let mut out = b"\x93NUMPY\x01\x00".to_vec();
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
-    for v in data {
-        out.extend_from_slice(&v.to_le_bytes());
+    let mut out = Vec::with_capacity(data.len());
+    let mut idx = vec![0usize; n];
+    for _ in 0..data.len() {
+        let f: usize = idx.iter().zip(&fstride).map(|(i, s)| i * s).sum();
+        out.push(data[f]);
+        // Next C-order index: the last axis fastest.
+        for k in (0..n).rev() {
+            idx[k] += 1;
+            if idx[k] < shape[k] {
+                break;
+            }
+            idx[k] = 0;
+        }
     }
+    out
+}
+
+/// The bytes of a `float64` `.npy` file (C order, little-endian), written by npyz.
+pub fn write_array(shape: &[usize], data: &[f64]) -> Vec<u8> {
+    use npyz::WriterBuilder;
+    let mut out = Vec::with_capacity(128 + 8 * data.len());
+    let dims: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(&dims)
+        .writer(&mut out)
+        .begin_nd()
+        .expect("writing to memory");
+    w.extend(data.iter().copied()).expect("writing to memory");
+    w.finish().expect("writing to memory");
     out
 }
 

@@ -6,7 +6,7 @@
 //! seeded random directions) guard against a poor stationary point; the best is returned.
 //! For a linear utility one step is exact.
 
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 
 use super::{BellmanWorkspace, LinearEval, Nature, RobustMdp};
 use crate::ambiguity::RectangularSet;
@@ -79,7 +79,7 @@ pub fn robust_evaluate(
     };
     for _ in 0..extra {
         let dir: Vec<f64> = (0..shape.len())
-            .map(|_| (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64 - 0.5)
+            .map(|_| crate::model::generators::uniform(&mut rng) - 0.5)
             .collect();
         starts.push(linear_oracle(mdp, set, pi, dir, None, &mut ws, &mut lin)?);
     }
