@@ -14,11 +14,17 @@ use crate::utility::{Shape, StateEntropy};
 /// `s-rect-l2` radius 0.01 around the shipped nominal kernel, state-entropy utility,
 /// `θ_0` uniform, `ξ_0 = ξ⁰`, and the paper's Algorithm-1 settings.
 pub struct PaperAppendixA {
+    /// The model.
     pub mdp: Mdp,
+    /// The `s-rect-l2` set.
     pub set: L2Ball,
+    /// The problem Algorithm 1 runs on (utility, policy and kernel parameterizations).
     pub problem: Problem,
+    /// Algorithm 1's settings (the paper's).
     pub settings: Algorithm1Settings,
+    /// The start `θ_0` (uniform).
     pub theta0: Vec<f64>,
+    /// The start `ξ_0` (the nominal kernel).
     pub xi0: Vec<f64>,
 }
 

@@ -31,7 +31,9 @@ pub enum Support {
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(untagged)]
 pub enum Radius {
+    /// The same radius everywhere.
     Scalar(f64),
+    /// One radius per state (s-rectangular sets) or per pair `s·A + a` (sa-rectangular).
     PerBlock(Vec<f64>),
 }
 
@@ -39,47 +41,84 @@ pub enum Radius {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum AmbiguityError {
     #[error("{set}: radius {value} for {place} is negative or not finite")]
+    /// `set`: radius `value` for `place` is negative or not finite.
     Radius {
+        /// The set's name.
         set: &'static str,
+        /// Where (the state or pair).
         place: String,
+        /// The value given.
         value: f64,
     },
     #[error("{set}: {expected} radii needed (one per {per}), got {got}")]
+    /// `set`: `expected` radii needed (one per `per`), got `got`.
     RadiusCount {
+        /// The set's name.
         set: &'static str,
+        /// What each radius is for.
         per: &'static str,
+        /// How many were expected.
         expected: usize,
+        /// How many were given.
         got: usize,
     },
     #[error("{set}: floor {floor} on row (s={state}, a={action}) with {entries} next states leaves no kernel (floor × entries > 1)")]
+    /// `set`: floor `floor` on row (s=`state`, a=`action`) with `entries` next states leaves no kernel (floor × entries > 1).
     Floor {
+        /// The set's name.
         set: &'static str,
+        /// The state.
         state: usize,
+        /// The action.
         action: usize,
+        /// The floor.
         floor: f64,
+        /// The row's number of next states.
         entries: usize,
     },
     #[error("unknown ambiguity set {name:?}; expected one of sa-rect-l1, sa-rect-l2, sa-rect-linf, sa-rect-kl, s-rect-l1, s-rect-l2, s-rect-linf, none")]
-    UnknownSet { name: String },
+    /// Unknown ambiguity set `name`; expected one of sa-rect-l1, sa-rect-l2, sa-rect-linf, sa-rect-kl, s-rect-l1, s-rect-l2, s-rect-linf, none.
+    UnknownSet {
+        /// The name given.
+        name: String,
+    },
     #[error("floor {floor} is negative or not finite")]
-    FloorValue { floor: f64 },
+    /// Floor `floor` is negative or not finite.
+    FloorValue {
+        /// The floor.
+        floor: f64,
+    },
     #[error("{set}: {reason}")]
-    Unsupported { set: &'static str, reason: String },
-    #[error("{set}: the nominal row (s={state}, a={action}) has an entry {value} below the floor {floor}, so the nominal kernel lies outside its own set")]
-    NominalOutside {
+    /// `set`: `reason`.
+    Unsupported {
+        /// The set's name.
         set: &'static str,
+        /// Why.
+        reason: String,
+    },
+    #[error("{set}: the nominal row (s={state}, a={action}) has an entry {value} below the floor {floor}, so the nominal kernel lies outside its own set")]
+    /// `set`: the nominal row (s=`state`, a=`action`) has an entry `value` below the floor `floor`, so the nominal kernel lies outside its own set.
+    NominalOutside {
+        /// The set's name.
+        set: &'static str,
+        /// The state.
         state: usize,
+        /// The action.
         action: usize,
+        /// The value given.
         value: f64,
+        /// The floor.
         floor: f64,
     },
 }
 
 /// A set `Ξ` of kernels over a fixed pattern (the support rule decides which).
 pub trait AmbiguitySet: Send + Sync {
+    /// The name used in files and messages.
     fn name(&self) -> &'static str;
     /// The nominal kernel `ξ⁰`, on the set's pattern.
     fn nominal(&self) -> &Kernel;
+    /// The pattern (next states of each pair).
     fn pattern(&self) -> &Arc<Pattern> {
         self.nominal().pattern()
     }
@@ -92,7 +131,9 @@ pub trait AmbiguitySet: Send + Sync {
 /// Whether a set couples the rows of a state (s-rectangular) or not (sa-rectangular).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Rectangularity {
+    /// Each row `(s, a)` has its own budget.
     StateAction,
+    /// The rows of a state share one budget.
     State,
 }
 
@@ -104,12 +145,16 @@ pub enum Rectangularity {
 /// on transitions need (`z = c(s,a,s') + γ v(s')`); `order` must then be `None`.
 #[derive(Clone, Copy, Debug)]
 pub struct Objective<'a> {
+    /// The values `v[s']` of next states the objective weighs.
     pub v: &'a [f64],
+    /// Entries of each row sorted by `v` of their next state, where known.
     pub order: Option<&'a [u32]>,
+    /// Next state of each entry, where known.
     pub cols: Option<&'a [u32]>,
 }
 
 impl<'a> Objective<'a> {
+    /// An objective with values `v` only (no sorted order or next states known).
     pub fn new(v: &'a [f64]) -> Self {
         Objective {
             v,
@@ -203,6 +248,7 @@ impl std::ops::IndexMut<std::ops::Range<usize>> for KernelRows<'_> {
 /// A rectangular set of direct kernels with worst-case oracles for linear objectives
 /// (SPEC §3). Internally nature maximizes a cost.
 pub trait RectangularSet: AmbiguitySet {
+    /// Whether the set is (s, a)- or s-rectangular.
     fn rectangularity(&self) -> Rectangularity;
 
     /// `max ⟨ξ(s,a,·), v⟩` over the kernels of the set whose other rows are nominal (for an
@@ -367,6 +413,7 @@ pub struct NoAmbiguity {
 }
 
 impl NoAmbiguity {
+    /// The set holding only `nominal`.
     pub fn new(nominal: Kernel) -> Self {
         NoAmbiguity { nominal }
     }
@@ -536,5 +583,6 @@ impl AmbiguitySet for MixtureSimplexSet {
 /// starting weights).
 #[derive(Clone, Debug)]
 pub struct MixtureSimplexSet {
+    /// The nominal kernel (the only member).
     pub nominal: Kernel,
 }

@@ -1,7 +1,7 @@
 //! The polyhedral sets of SPEC §3: `sa-rect-l1`, `s-rect-l1`, `sa-rect-linf`, `s-rect-linf`.
 //!
 //! Worst cases: CRAAM's greedy for an L1 row, a box greedy for an L∞ row, and for the
-//! s-rectangular sets the budget allocation / level homotopy of [`super::srect`] over the rows'
+//! s-rectangular sets the budget allocation / level homotopy of `srect` over the rows'
 //! piecewise-linear value curves. Projections: exact, by a multiplier search on the norm budget
 //! with exact per-row subproblems (soft thresholds, box-constrained simplices).
 
@@ -20,7 +20,9 @@ use crate::model::Kernel;
 /// Which norm measures the distance of a row to its nominal row.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Norm {
+    /// The L1 norm.
     L1,
+    /// The L∞ norm.
     Linf,
 }
 

@@ -25,8 +25,13 @@ use crate::utility::{ConicForm, ConstraintForm, Linear, Shape, Utility};
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CertifyError {
     #[error("the conic solver did not solve the lower-bound program: {status}")]
-    Conic { status: String },
+    /// The conic solver did not solve the lower-bound program: `status`.
+    Conic {
+        /// How it ended.
+        status: String,
+    },
     #[error(transparent)]
+    /// An exact evaluation failed.
     Eval(#[from] EvalError),
 }
 
@@ -39,6 +44,7 @@ pub struct LowerBound {
     pub primal: f64,
     /// The policy recovered from the optimal occupancy, `π(a|s) = λ(s,a)/λ(s)`.
     pub policy: Vec<f64>,
+    /// The occupancy of the recovered policy.
     pub occupancy: Vec<f64>,
     /// `conic (solved)`, `conic (almost solved)` or `frank-wolfe (gap ...)`.
     pub method: String,
@@ -523,11 +529,13 @@ pub struct Certificate {
     pub upper: f64,
     /// `max` over the kernels tried of `min_π f(λ_{π,ξ})`.
     pub lower: f64,
+    /// `upper − lower` (≥ 0).
     pub gap: f64,
     /// The worst kernel found for the policy.
     pub worst_kernel: Kernel,
     /// The kernel that gave the lower bound, and the best response to it.
     pub bound_kernel: Kernel,
+    /// The best response to the bound kernel.
     pub bound_policy: Vec<f64>,
     /// How each kernel's bound was computed, with its value.
     pub bounds: Vec<(String, f64)>,

@@ -14,8 +14,11 @@ pub enum LinearSolver {
     /// Dense LU up to [`DENSE_LIMIT`] states, GMRES above (sparse LU if GMRES fails).
     #[default]
     Auto,
+    /// Dense LU (faer), for small models.
     DenseLu,
+    /// Sparse LU (faer), reused across solves with the same pattern.
     SparseLu,
+    /// Preconditioned GMRES.
     Krylov,
 }
 
@@ -26,6 +29,7 @@ pub const DENSE_LIMIT: usize = 2000;
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LinearSettings {
+    /// Which solver.
     pub solver: LinearSolver,
     /// Relative residual that GMRES must reach (`‖b − Ax‖₂ ≤ tol ‖b‖₂`), default 1e-12.
     pub tolerance: f64,
@@ -53,24 +57,39 @@ impl Default for LinearSettings {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LinearError {
     #[error("{method} did not converge: relative residual {residual:.3e} after {iterations} iterations (tolerance {tolerance:.1e})")]
+    /// `method` did not converge: relative residual `residual` after `iterations` iterations (tolerance `tolerance`).
     NotConverged {
+        /// The method.
         method: &'static str,
+        /// Iterations run.
         iterations: usize,
+        /// The residual reached.
         residual: f64,
+        /// The tolerance asked for.
         tolerance: f64,
     },
     #[error("{method} failed: {message}")]
+    /// `method` failed: `message`.
     Failed {
+        /// The method.
         method: &'static str,
+        /// What is wrong.
         message: String,
     },
     #[error("{method}: the solution has a non-finite entry (relative residual {residual:.3e})")]
-    NonFinite { method: &'static str, residual: f64 },
+    /// `method`: the solution has a non-finite entry (relative residual `residual`).
+    NonFinite {
+        /// The method.
+        method: &'static str,
+        /// The residual reached.
+        residual: f64,
+    },
 }
 
 /// What a pair of solves did.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct SolveReport {
+    /// The solver that was used.
     pub method: &'static str,
     /// GMRES iterations over both solves (0 for direct methods).
     pub iterations: usize,

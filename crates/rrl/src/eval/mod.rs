@@ -42,7 +42,9 @@ impl OccupancyMode {
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EvalSettings {
+    /// The occupancy convention (mass `1/(1−γ)` or 1).
     pub occupancy: OccupancyMode,
+    /// Linear-solve settings.
     pub linear: LinearSettings,
 }
 
@@ -50,13 +52,19 @@ pub struct EvalSettings {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum EvalError {
     #[error(transparent)]
+    /// A linear solve failed.
     Linear(#[from] LinearError),
     #[error(transparent)]
+    /// The utility is undefined at the occupancy.
     Utility(#[from] UtilityError),
     #[error("{what}: expected {expected} entries, got {got}")]
+    /// `what`: expected `expected` entries, got `got`.
     Dimension {
+        /// What was wrong in size.
         what: &'static str,
+        /// How many were expected.
         expected: usize,
+        /// How many were given.
         got: usize,
     },
 }
@@ -64,7 +72,9 @@ pub enum EvalError {
 /// The result of one exact evaluation; vectors use the layout `[s * n_actions + a]`.
 #[derive(Clone, Debug)]
 pub struct Evaluation {
+    /// The model's shape.
     pub shape: Shape,
+    /// Discount factor γ.
     pub gamma: f64,
     /// `f(λ)`.
     pub objective: f64,
@@ -193,6 +203,7 @@ pub struct Evaluator {
 }
 
 impl Evaluator {
+    /// An evaluator for models of `shape`.
     pub fn new(shape: Shape, settings: EvalSettings) -> Self {
         Evaluator {
             settings,
@@ -205,6 +216,7 @@ impl Evaluator {
         }
     }
 
+    /// The settings.
     pub fn settings(&self) -> &EvalSettings {
         &self.settings
     }
@@ -384,16 +396,23 @@ impl Evaluator {
 /// A differentiable problem `F(θ, ξ) = f(λ_{θ,ξ})`: model data, utility and parameterizations.
 #[derive(Clone)]
 pub struct Problem {
+    /// Discount factor γ.
     pub gamma: f64,
+    /// The initial distribution ρ.
     pub initial: Vec<f64>,
+    /// The utility `f`.
     pub utility: Arc<dyn Utility>,
+    /// The policy parameterization.
     pub policy: Arc<dyn PolicyParameterization>,
+    /// The kernel parameterization.
     pub kernel: Arc<dyn KernelParameterization>,
+    /// Exact-evaluation settings.
     pub settings: EvalSettings,
 }
 
 /// Buffers for [`Problem`] evaluations.
 pub struct ProblemWorkspace {
+    /// The evaluator (exact occupancies and gradients).
     pub evaluator: Evaluator,
     pi: Vec<f64>,
     kernel_values: Vec<f64>,
@@ -419,10 +438,12 @@ impl Problem {
         }
     }
 
+    /// The shape `(S, A)`.
     pub fn shape(&self) -> Shape {
         self.policy.shape()
     }
 
+    /// Scratch space for repeated gradients.
     pub fn workspace(&self) -> ProblemWorkspace {
         let pattern = self.kernel.pattern().clone();
         let direct = self.kernel.direct_values(&[]).is_some();

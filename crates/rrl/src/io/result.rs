@@ -122,14 +122,19 @@ pub const DENSE_KERNEL_LIMIT: usize = 50_000_000;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum ResultKernel {
+    /// Per `(s, a)` the next states with positive probability and their probabilities.
     Sparse {
         /// Always `"sparse"`.
         format: String,
+        /// `next[s][a]`: the next states.
         next: Vec<Vec<Vec<u32>>>,
+        /// `p[s][a]`: their probabilities.
         p: Vec<Vec<Vec<f64>>>,
     },
+    /// `p[s][a][s']`, on request.
     Dense(Vec<Vec<Vec<f64>>>),
     #[serde(skip_deserializing)]
+    /// A kernel computed by this run, written in the sparse form.
     Computed(SparseKernel),
 }
 

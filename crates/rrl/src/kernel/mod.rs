@@ -6,7 +6,9 @@ use crate::model::{Kernel, Pattern};
 
 /// A differentiable kernel `p_ξ(s'|s,a)` over a fixed pattern.
 pub trait KernelParameterization: Send + Sync {
+    /// The name used in files and messages.
     fn name(&self) -> &'static str;
+    /// The pattern (next states of each pair).
     fn pattern(&self) -> &Arc<Pattern>;
     /// Length of `ξ`.
     fn n_params(&self) -> usize;
@@ -36,6 +38,7 @@ pub struct DirectKernel {
 }
 
 impl DirectKernel {
+    /// Direct parameters `ξ = p` over `pattern`.
     pub fn new(pattern: Arc<Pattern>) -> Self {
         DirectKernel { pattern }
     }

@@ -60,6 +60,7 @@ pub struct MdpBuilder {
 }
 
 impl MdpBuilder {
+    /// An empty model of `n_states × n_actions` in the given sense.
     pub fn new(n_states: usize, n_actions: usize, sense: Sense) -> Self {
         let pairs = n_states.saturating_mul(n_actions);
         MdpBuilder {
@@ -213,6 +214,7 @@ impl MdpBuilder {
         self
     }
 
+    /// Checks and builds the model.
     pub fn build(&self) -> Result<Mdp, ModelError> {
         let (ns, na) = (self.n_states, self.n_actions);
         if ns == 0 {

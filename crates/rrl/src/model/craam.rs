@@ -7,10 +7,18 @@ use crate::model::{Mdp, MdpBuilder, ModelError, Sense};
 #[derive(Debug, thiserror::Error)]
 pub enum CraamError {
     #[error("line {line}: {message}")]
-    Parse { line: usize, message: String },
+    /// Line `line`: `message`.
+    Parse {
+        /// The line (1-based).
+        line: usize,
+        /// What is wrong.
+        message: String,
+    },
     #[error("the file has no transitions")]
+    /// The file has no transitions.
     Empty,
     #[error(transparent)]
+    /// The rows do not make a valid model.
     Model(#[from] ModelError),
 }
 

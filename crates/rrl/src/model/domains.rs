@@ -73,6 +73,7 @@ pub fn machine_replacement(gamma: f64) -> Result<Mdp, ModelError> {
 
 /// gymnasium's FrozenLake maps.
 pub const FROZEN_LAKE_4X4: [&str; 4] = ["SFFF", "FHFH", "FFFH", "HFFG"];
+/// gymnasium's 8×8 FrozenLake map.
 pub const FROZEN_LAKE_8X8: [&str; 8] = [
     "SFFFFFFF", "FFFFFFFF", "FFFHFFFF", "FFFFFHFF", "FFFHFFFF", "FHHFFFHF", "FHFFHFHF", "FFFHFFFG",
 ];
@@ -81,11 +82,15 @@ pub const FROZEN_LAKE_8X8: [&str; 8] = [
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DomainError {
     #[error("{domain}: {message}")]
+    /// `domain`: `message`.
     Parameter {
+        /// The domain.
         domain: &'static str,
+        /// What is wrong.
         message: String,
     },
     #[error(transparent)]
+    /// The generated rows do not make a valid model.
     Model(#[from] ModelError),
 }
 

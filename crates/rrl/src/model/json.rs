@@ -18,13 +18,18 @@ enum JsonCost {
 #[derive(Debug, thiserror::Error)]
 pub enum JsonModelError {
     #[error("{0}")]
+    /// ….
     Syntax(String),
     #[error("field {field}: {message}")]
+    /// Field `field`: `message`.
     Field {
+        /// The field.
         field: &'static str,
+        /// What is wrong.
         message: String,
     },
     #[error(transparent)]
+    /// The arrays do not make a valid model.
     Model(#[from] crate::model::ModelError),
 }
 

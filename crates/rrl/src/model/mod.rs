@@ -22,7 +22,9 @@ pub use builder::MdpBuilder;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Sense {
+    /// Costs, minimized.
     Cost,
+    /// Rewards, maximized (kept internally as negated costs).
     Reward,
 }
 
@@ -40,57 +42,104 @@ impl Sense {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ModelError {
     #[error("gamma = {0} is outside [0, 1)")]
+    /// The discount factor is outside [0, 1).
     Gamma(f64),
     #[error("the model has no states")]
+    /// The model has no states.
     NoStates,
     #[error("the model has no actions")]
+    /// The model has no actions.
     NoActions,
     #[error("{what}: expected {expected} entries, got {got}")]
+    /// `what`: expected `expected` entries, got `got`.
     Dimension {
+        /// What was wrong in size.
         what: &'static str,
+        /// How many were expected.
         expected: usize,
+        /// How many were given.
         got: usize,
     },
     #[error("initial distribution: entry for state {state} is {value}, not a finite non-negative number")]
-    InitialEntry { state: usize, value: f64 },
-    #[error("initial distribution sums to {sum}, not 1")]
-    InitialSum { sum: f64 },
-    #[error("transition (s={state}, a={action}) -> s'={next}: probability {value} is negative or not finite")]
-    Probability {
+    /// Initial distribution: entry for state `state` is `value`, not a finite non-negative number.
+    InitialEntry {
+        /// The state.
         state: usize,
+        /// The value given.
+        value: f64,
+    },
+    #[error("initial distribution sums to {sum}, not 1")]
+    /// Initial distribution sums to `sum`, not 1.
+    InitialSum {
+        /// The sum found.
+        sum: f64,
+    },
+    #[error("transition (s={state}, a={action}) -> s'={next}: probability {value} is negative or not finite")]
+    /// Transition (s=`state`, a=`action`) -> s'=`next`: probability `value` is negative or not finite.
+    Probability {
+        /// The state.
+        state: usize,
+        /// The action.
         action: usize,
+        /// The next state.
         next: usize,
+        /// The value given.
         value: f64,
     },
     #[error("row (s={state}, a={action}) sums to {sum}, not 1")]
+    /// Row (s=`state`, a=`action`) sums to `sum`, not 1.
     RowSum {
+        /// The state.
         state: usize,
+        /// The action.
         action: usize,
+        /// The sum found.
         sum: f64,
     },
     #[error("cost of (s={state}, a={action}) is {value}, not finite")]
+    /// Cost of (s=`state`, a=`action`) is `value`, not finite.
     Cost {
+        /// The state.
         state: usize,
+        /// The action.
         action: usize,
+        /// The value given.
         value: f64,
     },
     #[error("transition (s={state}, a={action}) -> s'={next}: {what} index out of range (the model has {limit})")]
+    /// Transition (s=`state`, a=`action`) -> s'=`next`: `what` index out of range (the model has `limit`).
     Index {
+        /// The state.
         state: usize,
+        /// The action.
         action: usize,
+        /// The next state.
         next: usize,
+        /// Which index is out of range (state, action or next state).
         what: &'static str,
+        /// How many there are.
         limit: usize,
     },
     #[error("transition (s={state}, a={action}) -> s'={next}: cost {value} is not finite")]
+    /// Transition (s=`state`, a=`action`) -> s'=`next`: cost `value` is not finite.
     TransitionCost {
+        /// The state.
         state: usize,
+        /// The action.
         action: usize,
+        /// The next state.
         next: usize,
+        /// The value given.
         value: f64,
     },
     #[error("action mask: (s={state}, a={action}) is marked unavailable but has transitions")]
-    MaskedAction { state: usize, action: usize },
+    /// Action mask: (s=`state`, a=`action`) is marked unavailable but has transitions.
+    MaskedAction {
+        /// The state.
+        state: usize,
+        /// The action.
+        action: usize,
+    },
 }
 
 /// The sparsity pattern of a kernel: for every row `(s, a)`, its sorted, distinct next states.
@@ -139,9 +188,11 @@ impl Pattern {
         Pattern::new(n_states, n_actions, row_ptr, cols)
     }
 
+    /// Number of states.
     pub fn n_states(&self) -> usize {
         self.n_states
     }
+    /// Number of actions.
     pub fn n_actions(&self) -> usize {
         self.n_actions
     }
@@ -161,6 +212,7 @@ impl Pattern {
         self.row_ptr[s * self.n_actions]..self.row_ptr[(s + 1) * self.n_actions]
     }
     #[inline]
+    /// Row `r`'s entries are `row_ptr[r]..row_ptr[r + 1]`.
     pub fn row_ptr(&self) -> &[usize] {
         &self.row_ptr
     }
@@ -233,6 +285,7 @@ pub struct Kernel {
 }
 
 impl Kernel {
+    /// A kernel with `values` over `pattern` (not checked; see [`Mdp`] for validated models).
     pub fn new(pattern: Arc<Pattern>, values: Vec<f64>) -> Self {
         assert_eq!(
             pattern.nnz(),
@@ -244,12 +297,15 @@ impl Kernel {
             values: Arc::new(values),
         }
     }
+    /// The pattern (next states of each pair).
     pub fn pattern(&self) -> &Arc<Pattern> {
         &self.pattern
     }
+    /// The values over the pattern.
     pub fn values(&self) -> &[f64] {
         &self.values
     }
+    /// The values over the pattern, to change in place.
     pub fn values_mut(&mut self) -> &mut [f64] {
         Arc::make_mut(&mut self.values).as_mut_slice()
     }
@@ -295,13 +351,16 @@ impl Kernel {
 pub struct ActionMask(Arc<Vec<bool>>);
 
 impl ActionMask {
+    /// A mask from `available[s·A + a]`.
     pub fn new(available: Arc<Vec<bool>>) -> Self {
         ActionMask(available)
     }
     #[inline]
+    /// Whether entry `i` (pair `s·A + a`) is offered.
     pub fn allows(&self, i: usize) -> bool {
         self.0.is_empty() || self.0[i]
     }
+    /// Whether every action is offered in every state.
     pub fn is_full(&self) -> bool {
         self.0.is_empty()
     }
@@ -336,6 +395,7 @@ pub struct TransitionCost {
 }
 
 impl TransitionCost {
+    /// Costs `values` over the entries of `pattern`.
     pub fn new(pattern: Arc<Pattern>, values: Vec<f64>) -> Self {
         assert_eq!(pattern.nnz(), values.len(), "costs must match the pattern");
         TransitionCost {
@@ -343,6 +403,7 @@ impl TransitionCost {
             values: Arc::new(values),
         }
     }
+    /// The pattern (next states of each pair).
     pub fn pattern(&self) -> &Arc<Pattern> {
         &self.pattern
     }
@@ -527,15 +588,19 @@ impl Mdp {
         b.gamma(gamma).initial(initial).build()
     }
 
+    /// Number of states.
     pub fn n_states(&self) -> usize {
         self.kernel.pattern.n_states
     }
+    /// Number of actions.
     pub fn n_actions(&self) -> usize {
         self.kernel.pattern.n_actions
     }
+    /// Discount factor γ.
     pub fn gamma(&self) -> f64 {
         self.gamma
     }
+    /// Initial distribution ρ.
     pub fn initial(&self) -> &[f64] {
         &self.initial
     }
@@ -597,6 +662,7 @@ impl Mdp {
     pub fn action_mask(&self) -> ActionMask {
         ActionMask::new(self.available.clone())
     }
+    /// Cost or reward sense.
     pub fn sense(&self) -> Sense {
         self.sense
     }

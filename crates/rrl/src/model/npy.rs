@@ -12,14 +12,23 @@ use crate::model::{DenseCost, Mdp, Sense};
 #[derive(Debug, thiserror::Error)]
 pub enum NpyError {
     #[error("{file}: {message}")]
-    File { file: String, message: String },
+    /// `file`: `message`.
+    File {
+        /// The file.
+        file: String,
+        /// What is wrong.
+        message: String,
+    },
     #[error(transparent)]
+    /// The arrays do not make a valid model.
     Model(#[from] crate::model::ModelError),
 }
 
 /// An array read from a `.npy` file.
 pub struct Array {
+    /// The array's shape.
     pub shape: Vec<usize>,
+    /// The values, in C order.
     pub data: Vec<f64>,
 }
 

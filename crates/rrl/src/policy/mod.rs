@@ -8,7 +8,9 @@ use crate::utility::Shape;
 
 /// A differentiable policy `π_θ(a|s)` over a parameter set `Θ` with a Euclidean projection.
 pub trait PolicyParameterization: Send + Sync {
+    /// The name used in files and messages.
     fn name(&self) -> &'static str;
+    /// The shape `(S, A)`.
     fn shape(&self) -> Shape;
     /// Length of `θ`.
     fn n_params(&self) -> usize;
@@ -50,9 +52,13 @@ pub trait PolicyParameterization: Send + Sync {
 /// The pieces of an exact evaluation that policy gradients need.
 #[derive(Clone, Copy)]
 pub struct GradientInputs<'a> {
+    /// The occupancy λ[s·A + a].
     pub occupancy: &'a [f64],
+    /// State occupancy `d[s]`.
     pub state_occupancy: &'a [f64],
+    /// Action values `q[s·A + a]`.
     pub q: &'a [f64],
+    /// Values `v[s]`.
     pub v: &'a [f64],
 }
 
@@ -65,6 +71,7 @@ pub struct Direct {
 }
 
 impl Direct {
+    /// Direct policies on `shape` with every offered action at least `floor`.
     pub fn new(shape: Shape, floor: f64) -> Self {
         assert!(
             floor >= 0.0 && floor * shape.n_actions as f64 <= 1.0,
@@ -197,6 +204,7 @@ pub struct Softmax {
 }
 
 impl Softmax {
+    /// Softmax policies on `shape` with `|θ| ≤ bound`.
     pub fn new(shape: Shape, bound: f64) -> Self {
         assert!(bound > 0.0, "the softmax bound must be positive");
         Softmax {
@@ -294,6 +302,7 @@ pub struct LogLinear {
 }
 
 impl LogLinear {
+    /// Log-linear policies with features `φ[(s·A + a)·dim + d]` and `|θ| ≤ bound`.
     pub fn new(shape: Shape, dim: usize, features: Vec<f64>, bound: f64) -> Self {
         assert_eq!(
             features.len(),

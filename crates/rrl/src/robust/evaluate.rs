@@ -24,7 +24,9 @@ pub struct RobustEvalSettings {
     pub tolerance: f64,
     /// Starts besides the nominal kernel (default 3).
     pub extra_starts: usize,
+    /// Seed of the random streams.
     pub seed: u64,
+    /// Exact-evaluation settings.
     pub eval: EvalSettings,
 }
 
@@ -45,7 +47,9 @@ impl Default for RobustEvalSettings {
 pub struct RobustEvaluation {
     /// `f(λ_{π,ξ*})` (internal cost sense).
     pub value: f64,
+    /// The kernel.
     pub kernel: Kernel,
+    /// The occupancy λ[s·A + a].
     pub occupancy: Vec<f64>,
     /// `f` along the best start's iterates (nondecreasing).
     pub trace: Vec<f64>,

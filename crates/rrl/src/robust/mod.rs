@@ -31,8 +31,11 @@ pub enum Nature {
 /// with the mass, `z_{s'} = c(s,a,s') + γ v(s')`). Rows whose entries all cost the same fold
 /// into the per-pair part, so only states with rows of unequal costs pay for the entry form.
 pub struct RobustMdp<'a> {
+    /// The nominal model.
     pub mdp: &'a Mdp,
+    /// The ambiguity set.
     pub set: &'a dyn RectangularSet,
+    /// Adversarial (robust) or cooperative (optimistic) nature.
     pub nature: Nature,
     /// Whether some row of the set's pattern lists every state.
     dense_rows: bool,
@@ -226,12 +229,15 @@ impl<'a> RobustMdp<'a> {
             }
         }
     }
+    /// Number of states.
     pub fn n_states(&self) -> usize {
         self.mdp.n_states()
     }
+    /// Number of actions.
     pub fn n_actions(&self) -> usize {
         self.mdp.n_actions()
     }
+    /// Discount factor γ.
     pub fn gamma(&self) -> f64 {
         self.mdp.gamma()
     }
@@ -629,6 +635,7 @@ fn objective<'o>(
 /// Linear-solve state for [`RobustMdp::evaluate_fixed`].
 #[derive(Default)]
 pub struct LinearEval {
+    /// Linear-solve settings.
     pub settings: LinearSettings,
     workspace: LinearWorkspace,
     weights: Vec<f64>,
@@ -636,6 +643,7 @@ pub struct LinearEval {
 }
 
 impl LinearEval {
+    /// A fresh evaluator (its factorizations are built on first use).
     pub fn new(settings: LinearSettings) -> Self {
         LinearEval {
             settings,

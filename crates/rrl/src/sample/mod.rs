@@ -150,8 +150,11 @@ const ALIAS_CHUNK_ROWS: usize = 256;
 /// One step of a trajectory: state, action and the pattern entry `k` of the transition taken.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Step {
+    /// The state.
     pub state: u32,
+    /// The action.
     pub action: u32,
+    /// The pattern entry of the transition taken (it names the next state).
     pub entry: u32,
 }
 
@@ -250,6 +253,7 @@ pub struct Sampler<'a> {
 }
 
 impl<'a> Sampler<'a> {
+    /// A sampler of `pattern` with kernel values `kernel`, policy `pi[s·A + a]` and initial distribution `initial`.
     pub fn new(pattern: &'a Pattern, kernel: &[f64], pi: &[f64], initial: &[f64]) -> Self {
         let na = pattern.n_actions();
         let ns = pattern.n_states();
@@ -371,14 +375,18 @@ const PARALLEL_MIN_STEPS: usize = 50_000;
 /// Batch size and horizon of one estimator.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Batch {
+    /// Trajectories in the batch.
     pub trajectories: usize,
+    /// Steps per trajectory.
     pub horizon: usize,
 }
 
 /// Shared settings of the estimators.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct EstimatorSettings {
+    /// Discount factor γ.
     pub gamma: f64,
+    /// Truncated or random horizon.
     pub horizon_mode: HorizonMode,
     /// Occupancy convention factor (1, or `1 − γ` when normalized).
     pub scale: f64,

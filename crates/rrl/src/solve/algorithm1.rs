@@ -34,6 +34,7 @@ pub enum ProxCenter {
 #[serde(rename_all = "kebab-case")]
 pub enum OutputIterate {
     #[default]
+    /// The last Phase-II iterate.
     Last,
     /// A uniformly random Phase-II iterate, as in the theory.
     Random,
@@ -44,7 +45,9 @@ pub enum OutputIterate {
 #[serde(rename_all = "kebab-case")]
 pub enum GradientMode {
     #[default]
+    /// The paper's trajectory-sampling estimators.
     Sampled,
+    /// Exact Theorem-1 gradients.
     Exact,
 }
 
@@ -54,13 +57,16 @@ pub enum GradientMode {
 pub struct Group {
     /// Trajectories for `λ̂` (`m_λ`) and their horizon (`H_λ`).
     pub m_lambda: usize,
+    /// Horizon `H_λ` of those trajectories.
     pub h_lambda: usize,
     /// Trajectories for the gradient (`m_θ` or `m_ξ`) and their horizon.
     pub m_grad: usize,
+    /// Horizon of the gradient trajectories.
     pub h_grad: usize,
 }
 
 impl Group {
+    /// `m` trajectories of horizon `h` for both batches.
     pub fn uniform(m: usize, h: usize) -> Self {
         Group {
             m_lambda: m,
@@ -77,21 +83,33 @@ impl Group {
 pub struct Algorithm1Settings {
     /// Phase-I outer iterations `K`, inner steps `T`, steps `α` (θ) and `β` (ξ).
     pub k: usize,
+    /// Phase-I inner steps `T`.
     pub t: usize,
+    /// Phase-I step `α` on θ.
     pub alpha: f64,
+    /// Phase-I step `β` on ξ.
     pub beta: f64,
     /// Phase-II outer iterations `K'`, inner steps `T'`, steps `a` (ξ) and `b` (θ), prox weight.
     pub k2: usize,
+    /// Phase-II inner steps `T'`.
     pub t2: usize,
+    /// Phase-II step `a` on ξ.
     pub a: f64,
+    /// Phase-II step `b` on θ.
     pub b: f64,
+    /// Phase-II proximal weight `L_ξξ`.
     pub l_xixi: f64,
     /// Groups (1) θ Phase I, (2) ξ Phase I, (3) ξ Phase II, (4) θ Phase II.
     pub groups: [Group; 4],
+    /// Which player moves in the inner loop.
     pub orientation: Orientation,
+    /// Where Phase II's proximal term is centred.
     pub prox_center: ProxCenter,
+    /// Which iterate is returned.
     pub output: OutputIterate,
+    /// Steps per trajectory.
     pub horizon: HorizonMode,
+    /// Sampled or exact gradients.
     pub mode: GradientMode,
     /// Master seed of the trajectory streams; in problem files it is `[solver] seed` (shared
     /// by every algorithm), so it is not one of these settings' own keys.
@@ -189,18 +207,25 @@ impl Algorithm1Settings {
 /// What Algorithm 1 returns.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Algorithm1Result {
+    /// How the run ended.
     pub status: Status,
+    /// The policy parameters θ.
     pub theta: Vec<f64>,
+    /// The kernel parameters ξ.
     pub xi: Vec<f64>,
     /// `π(a|s)` of the returned iterate.
     pub policy: Vec<f64>,
     /// Exact `F`, `‖G_θ‖`, `‖G_ξ‖` at the returned iterate.
     pub objective: f64,
+    /// ‖G_θ‖ at the returned iterate.
     pub grad_map_theta: f64,
+    /// ‖G_ξ‖ at the returned iterate.
     pub grad_map_xi: f64,
     /// Which Phase-II iteration was returned (the last, or the random draw).
     pub returned_iteration: usize,
+    /// Transitions sampled.
     pub samples: u64,
+    /// Seconds it ran.
     pub seconds: f64,
     /// Why the run failed (status `failed`).
     pub failure: Option<String>,

@@ -52,6 +52,7 @@ pub struct Algorithm2Settings {
     pub inner_iterations: usize,
     /// Stop when an iteration moves `θ` by at most this (sup norm), default 1e-13.
     pub tolerance: f64,
+    /// Settings of the robust evaluations.
     pub evaluation: RobustEvalSettings,
 }
 
@@ -84,6 +85,7 @@ pub struct DoubleLoopSettings {
     /// fraction of its value at the start (default 1e-8): where `Φ` is smooth its error then
     /// is of the order of the square, far below what its evaluation resolves.
     pub stationarity: f64,
+    /// Settings of the robust evaluations.
     pub evaluation: RobustEvalSettings,
 }
 
@@ -102,16 +104,21 @@ impl Default for DoubleLoopSettings {
 /// What Algorithm 2 and the double loop return.
 #[derive(Clone, Debug)]
 pub struct GlobalResult {
+    /// How the run ended.
     pub status: Status,
     /// The best iterate found (by its worst case).
     pub theta: Vec<f64>,
+    /// `π[s·A + a]` of the best iterate.
     pub policy: Vec<f64>,
     /// `Φ(π)` of the returned policy and its worst kernel.
     pub worst_case: f64,
+    /// The worst kernel for the returned policy.
     pub kernel: Kernel,
     /// Every kernel robust evaluation returned (Algorithm 2's candidates).
     pub candidates: Vec<Vec<f64>>,
+    /// Outer iterations run.
     pub iterations: usize,
+    /// Seconds it ran.
     pub seconds: f64,
     /// Steps shortened to keep the iterate where the utility is defined (strictly inside the
     /// simplex where it takes logarithms).
@@ -517,6 +524,7 @@ pub struct DoubleLoop<'a> {
 }
 
 impl<'a> DoubleLoop<'a> {
+    /// The double loop on a direct policy; `utility` twice (shared and borrowed) for the evaluations.
     pub fn new(
         mdp: &'a Mdp,
         set: &'a dyn RectangularSet,

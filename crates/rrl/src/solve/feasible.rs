@@ -21,17 +21,29 @@ pub enum Start {
     /// The given start is strictly feasible (or the utility has no barrier).
     AsGiven,
     /// A strictly feasible policy found from the constraints, with what was done.
-    Found { policy: Vec<f64>, note: String },
+    Found {
+        /// The policy.
+        policy: Vec<f64>,
+        /// How it was found.
+        note: String,
+    },
     /// No policy keeps constraint `index` strict: `value = min_π g_i(π) ≥ τ_i` (internal
     /// sense, in the utility's occupancy convention), attained by `policy`.
     Infeasible {
+        /// Which constraint (0-based).
         index: usize,
+        /// The value given.
         value: f64,
+        /// Its threshold.
         threshold: f64,
+        /// The policy.
         policy: Vec<f64>,
     },
     /// Every constraint can be kept strict on its own, but no start found keeps them all.
-    NotFound { note: String },
+    NotFound {
+        /// How it was found.
+        note: String,
+    },
 }
 
 /// The barrier constraints `(c_i, τ_i)` of a utility, if it has a log barrier.

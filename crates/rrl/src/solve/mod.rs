@@ -21,9 +21,11 @@ pub enum Status {
     Converged,
     /// Ran every iteration it was asked for (no convergence criterion, e.g. Algorithm 1).
     Finished,
+    /// Hit its iteration limit before its convergence criterion.
     MaxIterations,
     /// A local method could make no further progress before meeting its criterion.
     Stalled,
+    /// Hit the time limit ([`Limits::max_seconds`]).
     TimeLimit,
     /// An iterate's record was not finite (NaN or ±∞).
     NumericalError,
@@ -66,9 +68,11 @@ impl IterRecord {
 
 /// Receives every record as the solve runs.
 pub trait Observer {
+    /// Called with each record observers are to see.
     fn observe(&mut self, record: &IterRecord);
     /// Called once before the first record with the total number of records expected.
     fn start(&mut self, _total: usize) {}
+    /// Called once after the last record.
     fn finish(&mut self) {}
 }
 
@@ -76,19 +80,26 @@ pub trait Observer {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SolveError {
     #[error(transparent)]
+    /// An exact evaluation failed.
     Eval(#[from] crate::eval::EvalError),
     #[error(transparent)]
+    /// The utility is undefined at an iterate.
     Utility(#[from] crate::utility::UtilityError),
     #[error("invalid setting {field} = {value}: {reason}")]
+    /// Invalid setting `field` = `value`: `reason`.
     Setting {
+        /// The field.
         field: &'static str,
+        /// The value given.
         value: String,
+        /// Why.
         reason: &'static str,
     },
 }
 
 /// An iterative solver driven by [`run`].
 pub trait Solver {
+    /// What the solve returns.
     type Output;
     /// Prepares the first iterate and returns its record.
     fn init(&mut self, clock: &Instant) -> Result<IterRecord, SolveError>;
@@ -125,6 +136,7 @@ pub trait Solver {
 /// Limits the driver enforces, and how often observers see a record.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Limits {
+    /// Stop after this many seconds (status `time-limit`).
     pub max_seconds: Option<f64>,
     /// Observers see the start, every `log_every`-th iteration and the last (`None`: every
     /// iteration; `Some(0)`: the start and the last only). Records nobody reads are not
@@ -265,13 +277,16 @@ impl Observer for History {
 /// Writes one JSON object per record, one per line.
 pub struct JsonlLog<W: std::io::Write> {
     out: W,
+    /// The first write error, if any (the log stops writing).
     pub error: Option<std::io::Error>,
 }
 
 impl<W: std::io::Write> JsonlLog<W> {
+    /// A log writing to `out`.
     pub fn new(out: W) -> Self {
         JsonlLog { out, error: None }
     }
+    /// The writer.
     pub fn into_inner(self) -> W {
         self.out
     }

@@ -32,6 +32,7 @@ pub enum DpMethod {
 }
 
 impl DpMethod {
+    /// The name used in files and messages.
     pub fn name(self) -> &'static str {
         match self {
             DpMethod::ValueIteration => "robust-vi",
@@ -69,6 +70,7 @@ pub enum MpiInner {
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DpSettings {
+    /// Which method (set from the algorithm's name when run from a problem).
     pub method: DpMethod,
     /// Guaranteed accuracy of the returned values, `‖v − v*‖∞ ≤ tolerance` (default 1e-6).
     pub tolerance: f64,
@@ -90,7 +92,9 @@ pub struct DpSettings {
     pub ppi_inner_fraction: f64,
     /// PPI: linear solves per inner evaluation at most (default 1,000).
     pub ppi_max_solves: usize,
+    /// Whether nature is adversarial or cooperative.
     pub nature: Nature,
+    /// Linear-solve settings.
     pub linear: LinearSettings,
 }
 
@@ -115,7 +119,9 @@ impl Default for DpSettings {
 /// What a robust DP solve returns. Values and objective are in the model's sense.
 #[derive(Clone, Debug)]
 pub struct DpResult {
+    /// How the solve ended.
     pub status: Status,
+    /// The method that ran.
     pub method: DpMethod,
     /// Robust values `v(s)`, within `error_bound` of the optimum, in the model's sense.
     pub values: Vec<f64>,
@@ -125,14 +131,19 @@ pub struct DpResult {
     pub policy: Vec<f64>,
     /// Nature's response to `policy` at the last iterate (on the set's pattern).
     pub kernel: Kernel,
+    /// Outer iterations.
     pub iterations: usize,
     /// The last residual `‖G v − v‖∞` and the guarantee `γ/(1−γ)·residual` it gives.
     pub residual: f64,
+    /// The guarantee `‖v − v*‖∞ ≤ error_bound`.
     pub error_bound: f64,
     /// Operator applications (state sweeps) and linear solves used.
     pub sweeps: usize,
+    /// Linear solves over the whole run.
     pub linear_solves: usize,
+    /// Seconds it ran.
     pub seconds: f64,
+    /// One line for people.
     pub message: String,
 }
 

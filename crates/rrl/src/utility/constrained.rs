@@ -20,6 +20,7 @@ pub struct Constrained {
 }
 
 impl Constrained {
+    /// `⟨objective, λ⟩` with the constraints `(c_i, τ_i)` entering by `form` with weight `mu`.
     pub fn new(
         objective: Vec<f64>,
         constraints: Vec<(Vec<f64>, f64)>,

@@ -7,6 +7,7 @@ pub struct Distance {
 }
 
 impl Distance {
+    /// `½‖λ − target‖²`.
     pub fn new(target: Vec<f64>) -> Self {
         Distance { target }
     }

@@ -12,6 +12,7 @@ pub struct StateActionEntropy {
 }
 
 impl StateActionEntropy {
+    /// The state-entropy utility.
     pub fn new() -> Self {
         StateActionEntropy::default()
     }

@@ -11,6 +11,7 @@ pub struct EntropyRegularized {
 }
 
 impl EntropyRegularized {
+    /// `⟨cost, λ⟩` plus `mu` times the negative policy entropy.
     pub fn new(cost: Vec<f64>, mu: f64) -> Self {
         EntropyRegularized {
             cost,

@@ -21,6 +21,7 @@ impl KlImitation {
         self.mask = mask;
         self
     }
+    /// The expert's occupancy.
     pub fn expert(&self) -> &[f64] {
         &self.expert
     }

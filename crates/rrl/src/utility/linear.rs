@@ -11,6 +11,7 @@ impl Linear {
     pub fn new(cost: Vec<f64>) -> Self {
         Linear { cost }
     }
+    /// The cost `c[s·A + a]`.
     pub fn cost(&self) -> &[f64] {
         &self.cost
     }

@@ -38,12 +38,21 @@ pub enum ConicForm {
     /// `½‖λ − λ_E‖²`.
     Distance(Vec<f64>),
     /// `Σ λ(s,a)[c(s,a) + μ log(λ(s,a)/λ(s))]`.
-    EntropyRegularized { cost: Vec<f64>, mu: f64 },
+    EntropyRegularized {
+        /// The cost `c[s·A + a]`.
+        cost: Vec<f64>,
+        /// The weight μ.
+        mu: f64,
+    },
     /// `⟨c₀, λ⟩` with a barrier or penalty on `⟨c_i, λ⟩ ≤ τ_i`.
     Constrained {
+        /// The objective cost `c₀[s·A + a]`.
         objective: Vec<f64>,
+        /// The constraints `(c_i, τ_i)`.
         constraints: Vec<(Vec<f64>, f64)>,
+        /// The weight μ.
         mu: f64,
+        /// Barrier or penalty.
         form: ConstraintForm,
     },
     /// `Σ_j w_j f_j`.
@@ -53,20 +62,25 @@ pub enum ConicForm {
 /// Sizes of the occupancy array `λ[s * n_actions + a]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Shape {
+    /// Number of states.
     pub n_states: usize,
+    /// Number of actions.
     pub n_actions: usize,
 }
 
 impl Shape {
+    /// `n_states × n_actions`.
     pub fn new(n_states: usize, n_actions: usize) -> Self {
         Shape {
             n_states,
             n_actions,
         }
     }
+    /// `S·A`.
     pub fn len(&self) -> usize {
         self.n_states * self.n_actions
     }
+    /// Whether `S·A = 0`.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -76,29 +90,47 @@ impl Shape {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum UtilityError {
     #[error("utility {utility}: λ(s={state}{}) = {value:e}: {reason}", action.map(|a| format!(", a={a}")).unwrap_or_default())]
+    /// The utility is undefined at an occupancy entry (a logarithm of 0, ...).
     Domain {
+        /// The utility's name.
         utility: &'static str,
+        /// The state.
         state: usize,
+        /// The action.
         action: Option<usize>,
+        /// The value given.
         value: f64,
+        /// Why.
         reason: &'static str,
     },
     #[error("utility {utility}: constraint {index} is violated or active (slack τ − ⟨c, λ⟩ = {slack:e}); the log barrier needs a strictly feasible point")]
+    /// Utility `utility`: constraint `index` is violated or active (slack τ − ⟨c, λ⟩ = `slack`); the log barrier needs a strictly feasible point.
     Infeasible {
+        /// The utility's name.
         utility: &'static str,
+        /// Which constraint (0-based).
         index: usize,
+        /// Its slack (≤ 0).
         slack: f64,
     },
     #[error("utility {utility}: {what} has {got} entries, the model needs {expected}")]
+    /// Utility `utility`: `what` has `got` entries, the model needs `expected`.
     Dimension {
+        /// The utility's name.
         utility: &'static str,
+        /// What was wrong in size.
         what: &'static str,
+        /// How many were expected.
         expected: usize,
+        /// How many were given.
         got: usize,
     },
     #[error("utility {utility}: {message}")]
+    /// Utility `utility`: `message`.
     Invalid {
+        /// The utility's name.
         utility: &'static str,
+        /// What is wrong.
         message: String,
     },
 }

@@ -9,6 +9,7 @@ pub struct Sum {
 }
 
 impl Sum {
+    /// `Σ_i w_i f_i` from `(w_i, f_i)`; refuses no terms or a weight that is not finite.
     pub fn new(terms: Vec<(f64, Box<dyn Utility>)>) -> Result<Self, UtilityError> {
         for (j, (w, _)) in terms.iter().enumerate() {
             if !(w.is_finite() && *w >= 0.0) {
