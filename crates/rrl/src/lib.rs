@@ -12,7 +12,7 @@
 //! [`policy`], [`kernel`], [`ambiguity`]; [`eval`] (exact occupancy and Theorem-1 gradients);
 //! [`sample`] (trajectory estimators); [`robust`] (robust Bellman operators, robust policy
 //! evaluation); [`certify`] (conic lower bounds, certificates); [`solve`] (the driver loop and
-//! the algorithms); [`preset`] and [`bench`] (built-in experiments); [`problem`] (the typed
+//! the algorithms); [`preset`] and [`bench`](mod@bench) (built-in experiments); [`problem`] (the typed
 //! whole-problem API: spec → built objects → report); [`io`] (problem files and result JSON,
 //! on top).
 //!

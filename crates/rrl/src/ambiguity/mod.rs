@@ -76,11 +76,13 @@ pub enum AmbiguityError {
         /// The row's number of next states.
         entries: usize,
     },
-    #[error("unknown ambiguity set {name:?}; expected one of sa-rect-l1, sa-rect-l2, sa-rect-linf, sa-rect-kl, s-rect-l1, s-rect-l2, s-rect-linf, none")]
-    /// Unknown ambiguity set `name`; expected one of sa-rect-l1, sa-rect-l2, sa-rect-linf, sa-rect-kl, s-rect-l1, s-rect-l2, s-rect-linf, none.
+    #[error("unknown ambiguity set {name:?}: {message}")]
+    /// Unknown ambiguity set `name` (the message lists the names [`SetKind`] has).
     UnknownSet {
         /// The name given.
         name: String,
+        /// What is wrong, with the names there are.
+        message: String,
     },
     #[error("floor {floor} is negative or not finite")]
     /// Floor `floor` is negative or not finite.
@@ -369,30 +371,77 @@ pub fn build(
     support: Support,
     floor: f64,
 ) -> Result<Box<dyn RectangularSet>, AmbiguityError> {
+    let kind: SetKind = serde_json::from_value(serde_json::Value::String(name.to_string()))
+        .map_err(|e| AmbiguityError::UnknownSet {
+            name: name.to_string(),
+            message: e.to_string(),
+        })?;
+    build_kind(kind, nominal, radius, support, floor)
+}
+
+/// [`build`] for a set named by its [`SetKind`].
+pub fn build_kind(
+    kind: SetKind,
+    nominal: &Kernel,
+    radius: &Radius,
+    support: Support,
+    floor: f64,
+) -> Result<Box<dyn RectangularSet>, AmbiguityError> {
     if !(floor.is_finite() && floor >= 0.0) {
         return Err(AmbiguityError::FloorValue { floor });
     }
-    Ok(match name {
-        "sa-rect-l1" => Box::new(PolyhedralBall::sa_rect_l1(nominal, radius, support, floor)?),
-        "s-rect-l1" => Box::new(PolyhedralBall::s_rect_l1(nominal, radius, support, floor)?),
-        "sa-rect-linf" => Box::new(PolyhedralBall::sa_rect_linf(
+    Ok(match kind {
+        SetKind::SaRectL1 => Box::new(PolyhedralBall::sa_rect_l1(nominal, radius, support, floor)?),
+        SetKind::SRectL1 => Box::new(PolyhedralBall::s_rect_l1(nominal, radius, support, floor)?),
+        SetKind::SaRectLinf => Box::new(PolyhedralBall::sa_rect_linf(
             nominal, radius, support, floor,
         )?),
-        "s-rect-linf" => Box::new(PolyhedralBall::s_rect_linf(
+        SetKind::SRectLinf => Box::new(PolyhedralBall::s_rect_linf(
             nominal, radius, support, floor,
         )?),
-        "sa-rect-l2" => Box::new(L2Ball::sa_rect(nominal, radius, support, floor)?),
-        "s-rect-l2" => Box::new(L2Ball::s_rect(nominal, radius, support, floor)?),
-        "sa-rect-kl" => Box::new(KlBall::sa_rect(nominal, radius, support, floor)?),
+        SetKind::SaRectL2 => Box::new(L2Ball::sa_rect(nominal, radius, support, floor)?),
+        SetKind::SRectL2 => Box::new(L2Ball::s_rect(nominal, radius, support, floor)?),
+        SetKind::SaRectKl => Box::new(KlBall::sa_rect(nominal, radius, support, floor)?),
         // One kernel, the nominal one: entries of probability 0 outside its pattern change
         // nothing, so `support` does not widen it (a full pattern would be S×A×S).
-        "none" => Box::new(NoAmbiguity::new(nominal.clone())),
-        other => {
-            return Err(AmbiguityError::UnknownSet {
-                name: other.to_string(),
-            })
-        }
+        SetKind::None => Box::new(NoAmbiguity::new(nominal.clone())),
     })
+}
+
+/// The ambiguity set families (SPEC §3).
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "kebab-case")]
+pub enum SetKind {
+    /// The nominal kernel only.
+    #[default]
+    None,
+    /// An L1 ball around each row `(s, a)`.
+    SaRectL1,
+    /// One L1 budget per state, shared by its actions.
+    SRectL1,
+    /// An L∞ box around each row.
+    SaRectLinf,
+    /// One L∞ budget per state.
+    SRectLinf,
+    /// An L2 ball around each row.
+    SaRectL2,
+    /// One L2 budget per state.
+    SRectL2,
+    /// A KL ball around each row.
+    SaRectKl,
+}
+
+impl SetKind {
+    /// The name problem files use (`"s-rect-l1"`, ...).
+    pub fn name(self) -> String {
+        serde_json::to_value(self)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_string))
+            .unwrap_or_default()
+    }
 }
 
 /// The nominal kernel on the pattern the support rule allows.

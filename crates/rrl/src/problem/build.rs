@@ -107,14 +107,8 @@ impl ProblemSpec {
         let err = |field: &str, message: String| self.error(field, message);
         let mdp = self.build_mdp()?;
         let amb = &self.ambiguity;
-        let set = ambiguity::build(
-            &amb.set.name(),
-            mdp.kernel(),
-            &amb.radius,
-            amb.support,
-            amb.floor,
-        )
-        .map_err(|e| err("[ambiguity]", e.to_string()))?;
+        let set = ambiguity::build_kind(amb.set, mdp.kernel(), &amb.radius, amb.support, amb.floor)
+            .map_err(|e| err("[ambiguity]", e.to_string()))?;
         if amb.set == SetKind::None
             && !matches!(amb.radius, ambiguity::Radius::Scalar(r) if r == 0.0)
         {

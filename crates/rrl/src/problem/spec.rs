@@ -14,6 +14,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::ambiguity::SetKind;
 use crate::ambiguity::{Radius, Support};
 use crate::eval::OccupancyMode;
 use crate::model::Sense;
@@ -278,37 +279,6 @@ pub enum Source {
     },
     /// The paper's Appendix-A model (cost sense; γ defaults to 0.95).
     PaperAppendixA {},
-}
-
-/// The ambiguity set families (SPEC §3).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
-#[serde(rename_all = "kebab-case")]
-pub enum SetKind {
-    /// The nominal kernel only.
-    #[default]
-    None,
-    /// An L1 ball around each row `(s, a)`.
-    SaRectL1,
-    /// One L1 budget per state, shared by its actions.
-    SRectL1,
-    /// An L∞ box around each row.
-    SaRectLinf,
-    /// One L∞ budget per state.
-    SRectLinf,
-    /// An L2 ball around each row.
-    SaRectL2,
-    /// One L2 budget per state.
-    SRectL2,
-    /// A KL ball around each row.
-    SaRectKl,
-}
-
-impl SetKind {
-    /// The name problem files use (`"s-rect-l1"`, ...).
-    pub fn name(self) -> String {
-        serde_name(&self)
-    }
 }
 
 /// `[ambiguity]`.
@@ -680,6 +650,7 @@ impl Algorithm {
 }
 
 /// The name serde gives a unit variant (`"s-rect-l1"`).
+#[cfg(test)]
 fn serde_name<T: Serialize>(v: &T) -> String {
     serde_json::to_value(v)
         .ok()
