@@ -104,8 +104,18 @@ impl ProblemSpec {
 
     /// Checks the specification against its model and builds the solvers' objects.
     pub fn build(&self) -> Result<Built, ProblemError> {
+        self.build_on(self.build_mdp()?)
+    }
+
+    /// The model the `[mdp]` section describes.
+    pub fn build_model(&self) -> Result<Mdp, ProblemError> {
+        self.build_mdp()
+    }
+
+    /// [`Self::build`] on a model given as it is (one built in code or from arrays): the
+    /// `[mdp]` section is not read.
+    pub fn build_on(&self, mdp: Mdp) -> Result<Built, ProblemError> {
         let err = |field: &str, message: String| self.error(field, message);
-        let mdp = self.build_mdp()?;
         let amb = &self.ambiguity;
         let set = ambiguity::build_kind(amb.set, mdp.kernel(), &amb.radius, amb.support, amb.floor)
             .map_err(|e| err("[ambiguity]", e.to_string()))?;

@@ -27,6 +27,8 @@ pub enum Status {
     Stalled,
     /// Hit the time limit ([`Limits::max_seconds`]).
     TimeLimit,
+    /// Asked to stop ([`Limits::cancel`]); the result is the last iterate.
+    Interrupted,
     /// An iterate's record was not finite (NaN or ±∞).
     NumericalError,
     /// A step failed numerically (a linear solve, a conic solve, a utility outside its domain
@@ -134,10 +136,13 @@ pub trait Solver {
 }
 
 /// Limits the driver enforces, and how often observers see a record.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Debug, Default)]
 pub struct Limits {
     /// Stop after this many seconds (status `time-limit`).
     pub max_seconds: Option<f64>,
+    /// Stop at the next iteration once this flag is set (status `interrupted`): another
+    /// thread (a Ctrl-C handler, a GUI) asks the solve to end.
+    pub cancel: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
     /// Observers see the start, every `log_every`-th iteration and the last (`None`: every
     /// iteration; `Some(0)`: the start and the last only). Records nobody reads are not
     /// computed where a solver can skip them (Algorithm 1's exact metrics).
@@ -215,6 +220,13 @@ pub fn run<S: Solver>(
             .is_some_and(|m| clock.elapsed().as_secs_f64() > m)
         {
             break Status::TimeLimit;
+        }
+        if limits
+            .cancel
+            .as_ref()
+            .is_some_and(|c| c.load(std::sync::atomic::Ordering::Relaxed))
+        {
+            break Status::Interrupted;
         }
         n += 1;
         let want = limits.wants(n);
