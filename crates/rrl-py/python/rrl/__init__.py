@@ -108,29 +108,32 @@ class Model:
         """A toy-text environment that exposes ``env.unwrapped.P`` (FrozenLake, Taxi,
         CliffWalking): ``P[s][a]`` lists ``(probability, next, reward, done)``.
 
-        Rewards stay on their transitions. A transition marked ``done`` ends the episode: it
-        goes to one extra absorbing state (the last, reward 0), since gymnasium's own ``P``
-        does not make terminal states absorbing. The initial distribution is the
-        environment's ``initial_state_distrib`` (its start-state rule), 0 on the extra state.
+        Rewards stay on their transitions, exactly. A transition marked ``done`` ends the
+        episode: it goes to an absorbing copy of its next state (states ``S, S + 1, ...``, one
+        per state some transition ends in, in the order of those states; reward 0 there), since
+        gymnasium's own ``P`` does not make terminal states absorbing. Distinct copies keep, say,
+        a hole and the goal apart, so nature cannot merge them. The initial distribution is the
+        environment's ``initial_state_distrib`` (its start-state rule), 0 on the copies.
         """
         u = env.unwrapped
         table = u.P
         n = len(table)
         n_actions = max(len(table[s]) for s in range(n))
+        ended = sorted({int(nxt) for s in range(n) for outs in table[s].values()
+                        for prob, nxt, rew, done in outs if done and prob != 0})
+        copy = {t: n + k for k, t in enumerate(ended)}
         rows: List[Tuple[float, float, float, float, float]] = []
-        ends = False
         for s in range(n):
             for a, outcomes in table[s].items():
                 for prob, nxt, rew, done in outcomes:
                     if prob == 0:
                         continue
-                    target = n if done else nxt
-                    ends |= bool(done)
+                    target = copy[int(nxt)] if done else nxt
                     rows.append((s, a, target, float(prob), float(rew)))
-        size = n + 1 if ends else n
-        if ends:
+        size = n + len(ended)
+        for c in copy.values():
             for a in range(n_actions):
-                rows.append((n, a, n, 1.0, 0.0))
+                rows.append((c, a, c, 1.0, 0.0))
         rho = np.zeros(size)
         start = getattr(u, "initial_state_distrib", None)
         if start is None:
