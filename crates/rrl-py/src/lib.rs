@@ -413,17 +413,22 @@ fn interruptible<T: Send>(
     work: impl FnOnce() -> T + Send,
 ) -> PyResult<T> {
     std::thread::scope(|scope| {
-        let handle = scope.spawn(work);
+        let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
+        let handle = scope.spawn(move || {
+            let out = work();
+            let _ = done_tx.send(());
+            out
+        });
+        let done_rx = std::sync::Mutex::new(done_rx);
         let mut interrupted: Option<PyErr> = None;
         loop {
+            // Wakes as soon as the worker ends, or every 50 ms to look for Ctrl-C.
             let done = py.detach(|| {
-                for _ in 0..10 {
-                    if handle.is_finished() {
-                        return true;
-                    }
-                    std::thread::sleep(Duration::from_millis(5));
-                }
-                handle.is_finished()
+                let rx = done_rx.lock().unwrap_or_else(|e| e.into_inner());
+                !matches!(
+                    rx.recv_timeout(Duration::from_millis(50)),
+                    Err(std::sync::mpsc::RecvTimeoutError::Timeout)
+                )
             });
             if done {
                 break;
@@ -443,6 +448,25 @@ fn interruptible<T: Send>(
             None => Ok(out),
         }
     })
+}
+
+/// A report kept on the Rust side for what is costly to convert (the result document).
+#[pyclass(module = "rrl._rrl", frozen)]
+pub struct ReportHandle {
+    report: Report,
+    spec: ProblemSpec,
+}
+
+#[pymethods]
+impl ReportHandle {
+    /// The result document (docs/result-format.md) as JSON text; `dense_kernel` writes the
+    /// kernel as `p[s][a][s']`.
+    #[pyo3(signature = (dense_kernel=false))]
+    fn to_json(&self, dense_kernel: bool) -> PyResult<String> {
+        let s = rrl::io::result::Solution::from_report(&self.report, &self.spec, dense_kernel)
+            .map_err(input_error)?;
+        serde_json::to_string(&s).map_err(|e| SolverError::new_err(e.to_string()))
+    }
 }
 
 fn status_name(s: Status) -> String {
@@ -495,10 +519,16 @@ fn report_dict<'py>(
     d.set_item("samples", r.samples)?;
     d.set_item("seconds", r.seconds)?;
     d.set_item("seed", r.seed)?;
-    let json = rrl::io::result::Solution::from_report(r, &b.spec, false)
-        .map_err(SolverError::new_err)
-        .and_then(|s| serde_json::to_string(&s).map_err(|e| SolverError::new_err(e.to_string())))?;
-    d.set_item("json", json)?;
+    d.set_item(
+        "handle",
+        Py::new(
+            py,
+            ReportHandle {
+                report: r.clone(),
+                spec: b.spec.clone(),
+            },
+        )?,
+    )?;
     if let Some(h) = history {
         let col = |f: &dyn Fn(&IterRecord) -> f64| -> Vec<f64> { h.0.iter().map(f).collect() };
         let hd = PyDict::new(py);
@@ -671,6 +701,17 @@ impl Problem {
         report_dict(py, &report, &built, None)
     }
 
+    /// Seconds per build and solve in Rust alone, the mean of `reps` (no Python objects made):
+    /// the baseline of the Python call-overhead benchmark (`benches/overhead.py`).
+    fn native_seconds(&self, py: Python<'_>, reps: usize) -> PyResult<f64> {
+        let clock = std::time::Instant::now();
+        for _ in 0..reps.max(1) {
+            let b = self.built(py)?;
+            rrl::problem::solve(&b, &mut [], Limits::default()).map_err(run_error)?;
+        }
+        Ok(clock.elapsed().as_secs_f64() / reps.max(1) as f64)
+    }
+
     /// The model the problem runs on.
     fn model(&self, py: Python<'_>) -> PyResult<Model> {
         Ok(Model {
@@ -748,6 +789,7 @@ fn version() -> &'static str {
 fn _rrl(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Model>()?;
     m.add_class::<Problem>()?;
+    m.add_class::<ReportHandle>()?;
     m.add_function(wrap_pyfunction!(reproduce, m)?)?;
     m.add_function(wrap_pyfunction!(version, m)?)?;
     m.add("InputError", m.py().get_type::<InputError>())?;

@@ -489,9 +489,9 @@ class Result:
         np.add.at(out, (rows, cols.astype(np.int64)), vals)
         return out.reshape(ns, na, ns)
 
-    def to_json(self) -> str:
+    def to_json(self, dense_kernel: bool = False) -> str:
         """The result document ``rrl solve --out`` writes (docs/result-format.md)."""
-        return self._d["json"]
+        return self._d["handle"].to_json(dense_kernel)
 
     def history_frame(self):
         """The history as a pandas DataFrame (needs pandas)."""
@@ -583,6 +583,11 @@ class Problem:
         ``every``-th iteration's record (a dict). A solver that does not converge returns a
         result with its status; bad input raises :class:`InputError`."""
         return Result(self._p.solve(seed, certify, callback, int(every), keep_history))
+
+    def native_seconds(self, reps: int = 10) -> float:
+        """Seconds per build and solve in Rust alone (the baseline of the call-overhead
+        benchmark)."""
+        return self._p.native_seconds(int(reps))
 
     def evaluate(self, policy) -> Result:
         """The worst case of ``policy`` (S, A) over the ambiguity set, its kernel and occupancy."""
