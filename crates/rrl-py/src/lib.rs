@@ -41,13 +41,14 @@ fn run_error(e: RunError) -> PyErr {
     }
 }
 
-/// A float64 numpy array (any layout) as a flat C-order vector with its shape; copies only
-/// what is not already contiguous and aligned.
+/// A float64 numpy array (any layout) as a flat C-order vector with its shape. numpy first
+/// makes it C-contiguous and aligned (a copy only where it is not: an unaligned view, which
+/// Dask's scatter makes, must never reach a Rust slice).
 fn array(a: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<usize>, Vec<f64>)> {
     let np = a.py().import("numpy")?;
     let arr = np
-        .getattr("ascontiguousarray")?
-        .call1((a, "float64"))
+        .getattr("require")?
+        .call1((a, "float64", ["C", "A"]))
         .map_err(|e| input_error(format!("{what}: not an array of numbers ({e})")))?;
     let arr: PyReadonlyArrayDyn<'_, f64> = arr.extract()?;
     let shape = arr.shape().to_vec();

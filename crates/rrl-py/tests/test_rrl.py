@@ -196,6 +196,21 @@ def test_a_broken_python_utility_is_a_clear_error(bad):
     assert words in message, message
 
 
+def test_unaligned_and_strided_arrays_are_read_as_they_are():
+    rng = np.random.default_rng(5)
+    P = rng.random((4, 2, 4)) + 0.1
+    P /= P.sum(axis=2, keepdims=True)
+    c = rng.random((4, 2))
+    buf = bytearray(P.nbytes + 1)
+    unaligned = np.frombuffer(buf, dtype=np.float64, count=P.size, offset=1).reshape(P.shape)
+    unaligned[...] = P
+    assert not unaligned.flags.aligned
+    strided = np.asfortranarray(c)
+    a = rrl.Problem(rrl.Model(unaligned, cost=strided, gamma=0.9)).solve()
+    b = rrl.Problem(rrl.Model(P, cost=c, gamma=0.9)).solve()
+    assert np.array_equal(a.values, b.values)
+
+
 def test_errors_are_input_errors_with_the_cli_message():
     with pytest.raises(rrl.InputError, match=r"\[mdp\] capacity"):
         rrl.Problem.from_toml('[mdp]\nsource = "garnet"\ncapacity = 3\ngamma = 0.9\n')
