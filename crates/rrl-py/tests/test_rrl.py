@@ -166,7 +166,9 @@ def test_a_python_utility_equals_the_built_in_one(solver):
     python = rrl.Problem(model, utility=PyStateEntropy(), **common).solve(seed=3)
     assert python.status == built_in.status
     assert abs(python.worst_case - built_in.worst_case) <= 1e-10
-    assert np.max(np.abs(python.policy - built_in.policy)) <= 1e-10
+    # numpy's log and Rust's differ in the last bit on some builds (numpy 1.26); over many
+    # iterations the policies then part by ~1e-8 where the worst case is flat.
+    assert np.max(np.abs(python.policy - built_in.policy)) <= 1e-6
     # Robust evaluation and a certificate (Frank-Wolfe for the Python one) accept it too.
     cert = rrl.Problem(model, utility=PyStateEntropy(), **common).certify(python.policy)
     assert cert.lower_bound <= cert.worst_case + 1e-9

@@ -578,11 +578,31 @@ class Problem:
 
     def solve(self, seed: Optional[int] = None, certify: bool = False,
               callback: Optional[Callable[[Dict[str, float]], Any]] = None, every: int = 1,
-              keep_history: bool = True) -> Result:
+              keep_history: bool = True, progress: bool = False) -> Result:
         """Runs the solver (GIL released; Ctrl-C stops it). ``callback(record)`` sees every
-        ``every``-th iteration's record (a dict). A solver that does not converge returns a
-        result with its status; bad input raises :class:`InputError`."""
-        return Result(self._p.solve(seed, certify, callback, int(every), keep_history))
+        ``every``-th iteration's record (a dict); ``progress=True`` shows a tqdm bar (when tqdm
+        is installed). A solver that does not converge returns a result with its status; bad
+        input raises :class:`InputError`."""
+        bar = None
+        if progress:
+            try:
+                from tqdm.auto import tqdm  # noqa: PLC0415 (optional dependency)
+            except ImportError:
+                tqdm = None
+            if tqdm is not None:
+                bar = tqdm(unit="it")
+                user = callback
+
+                def callback(record, _user=user):
+                    bar.update(every)
+                    bar.set_postfix(objective=f"{record['objective']:.6g}")
+                    if _user is not None:
+                        _user(record)
+        try:
+            return Result(self._p.solve(seed, certify, callback, int(every), keep_history))
+        finally:
+            if bar is not None:
+                bar.close()
 
     def native_seconds(self, reps: int = 10) -> float:
         """Seconds per build and solve in Rust alone (the baseline of the call-overhead
