@@ -6,6 +6,8 @@
 //! Python object with `value` and `gradient` to a [`rrl::utility::Utility`]. Solves run with
 //! the GIL released on a worker thread while the calling thread watches for Ctrl-C.
 
+mod plot;
+
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -793,6 +795,7 @@ fn _rrl(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<ReportHandle>()?;
     m.add_function(wrap_pyfunction!(reproduce, m)?)?;
     m.add_function(wrap_pyfunction!(version, m)?)?;
+    m.add_function(wrap_pyfunction!(plot::plot_lines, m)?)?;
     m.add("InputError", m.py().get_type::<InputError>())?;
     m.add("SolverError", m.py().get_type::<SolverError>())?;
     Ok(())
