@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import rrl
-from rrl import study, sweep
+from rrl import study, sweeps as sweep
 
 ROOT = Path(__file__).resolve().parents[3]
 EXAMPLES = ROOT / "examples"

@@ -26,11 +26,11 @@ from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tupl
 
 import numpy as np
 
-from . import _rrl
+from . import _rrl, study
 from ._rrl import InputError, SolverError
 
 __all__ = [
-    "Model", "Problem", "Result", "InputError", "SolverError", "reproduce", "domains",
+    "Model", "Problem", "Result", "InputError", "SolverError", "reproduce", "sweep", "domains",
     "NoAmbiguity", "SaRectL1", "SRectL1", "SaRectLinf", "SRectLinf", "SaRectL2", "SRectL2",
     "SaRectKl", "Linear", "StateEntropy", "StateActionEntropy", "KlImitation", "Distance",
     "Constrained", "EntropyRegularized", "Sum", "Direct", "Softmax", "LogLinear", "PPI",
@@ -622,6 +622,15 @@ def _tolist_dict(d: Any) -> Any:
     if isinstance(d, dict):
         return {k: _tolist_dict(v) for k, v in d.items()}
     return _tolist(d)
+
+
+def sweep(sweep_file, out, **options):
+    """Runs a sweep (a sweep file's path, or an :class:`rrl.sweeps.Sweep`) into the folder
+    ``out``; options as :func:`rrl.sweeps.run` (``resume``, ``engine``, ``workers``,
+    ``address``, ``quiet``). Returns the results table's rows."""
+    from . import sweeps  # noqa: PLC0415
+    s = sweep_file if isinstance(sweep_file, sweeps.Sweep) else sweeps.load(sweep_file)
+    return sweeps.run(s, out, **options)
 
 
 def reproduce(quick: bool = False, exact: bool = False, seed: int = 0,

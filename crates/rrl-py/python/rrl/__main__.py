@@ -18,7 +18,7 @@ def _floats(text):
 
 def main(argv=None) -> int:
     import rrl  # noqa: PLC0415
-    from rrl import study, sweep  # noqa: PLC0415
+    from rrl import study, sweeps as sweep  # noqa: PLC0415
 
     ap = argparse.ArgumentParser(prog="python -m rrl", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True)

@@ -176,7 +176,7 @@ def robustness(problem, radii: Sequence[float], perturbations: int = 100,
 
 
 def _run_tasks(tasks, engine, workers, out, quiet):
-    from . import sweep  # noqa: PLC0415
+    from . import sweeps as sweep  # noqa: PLC0415
     if engine == "inline":
         return [_evaluate_kernels(t) for t in tasks]
     results: Dict[str, Any] = {}
