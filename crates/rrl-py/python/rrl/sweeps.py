@@ -158,6 +158,18 @@ def run_cell(problem: Dict[str, Any]) -> Dict[str, Any]:
     return {"row": row, "result": doc}
 
 
+def run_and_write(args: Tuple[Dict[str, Any], Optional[str]]) -> Dict[str, Any]:
+    """A worker task: :func:`run_cell`, its payload written atomically to ``cells_dir`` by
+    the worker itself when one is given (the driver then only gets the row, not the result
+    document, which is large for large models)."""
+    problem, cells_dir = args
+    payload = run_cell(problem)
+    if cells_dir is None:
+        return payload
+    _write_atomic(Path(cells_dir) / f"{payload['row']['id']}.json", json.dumps(payload))
+    return {"row": payload["row"], "written": True}
+
+
 def _write_atomic(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     with os.fdopen(fd, "w") as f:
@@ -178,14 +190,15 @@ def _progress(total: int, quiet: bool):
 
 
 def run(sweep: Sweep, out, *, resume: bool = False, engine: str = "auto",
-        workers: Optional[int] = None, address: Optional[str] = None, quiet: bool = False,
-        task: Callable[[Dict[str, Any]], Dict[str, Any]] = run_cell) -> List[Dict[str, Any]]:
+        workers: Optional[int] = None, address: Optional[str] = None,
+        quiet: bool = False) -> List[Dict[str, Any]]:
     """Runs every cell not already finished in ``out`` (with ``resume``; otherwise ``out``
     must not hold another sweep's cells) and returns the table's rows in grid order.
 
     ``engine``: ``"ray"`` (tasks on Ray, retried when a worker dies), ``"local"`` (a pool of
     local processes) or ``"auto"`` (Ray when it is installed). ``workers`` defaults to the
-    machine's cores.
+    machine's cores. Workers write their cells' files themselves; with ``address`` (a
+    cluster, whose workers need not share this folder) they return them to the driver.
     """
     out = Path(out)
     cells_dir = out / "cells"
@@ -203,7 +216,8 @@ def run(sweep: Sweep, out, *, resume: bool = False, engine: str = "auto",
 
     def finished(payload: Dict[str, Any]) -> None:
         cid = payload["row"]["id"]
-        _write_atomic(cells_dir / f"{cid}.json", json.dumps(payload))
+        if not payload.get("written"):
+            _write_atomic(cells_dir / f"{cid}.json", json.dumps(payload))
         if bar is not None:
             bar.update(1)
         elif not quiet:
@@ -211,10 +225,12 @@ def run(sweep: Sweep, out, *, resume: bool = False, engine: str = "auto",
 
     if todo:
         use_ray = engine == "ray" or (engine == "auto" and _has_ray())
+        where = None if address else str(cells_dir.resolve())
+        tasks = [(i, (p, where)) for i, p in todo]
         if use_ray:
-            _run_ray(todo, workers, address, out, finished, task)
+            _run_ray(tasks, workers, address, out, finished, run_and_write)
         else:
-            _run_local(todo, workers, finished, task)
+            _run_local(tasks, workers, finished, run_and_write)
     if bar is not None:
         bar.close()
     rows = []
