@@ -280,8 +280,10 @@ def _run_ray(todo, workers, address, out: Path, finished, task) -> None:
         if address:
             ray.init(address=address, **kwargs)
         else:
-            # Ray's session files in a fresh folder (not the shared defaults), listeners on
-            # the loopback address.
+            # Ray's session files in a fresh folder (not the shared defaults), every listener
+            # on the loopback address (with this variable unset Ray's servers listen on every
+            # interface; checked with `ss -ltnp`).
+            os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
             temp = Path(tempfile.mkdtemp(prefix="rrl-ray-")).resolve()
             ray.init(num_cpus=workers, _temp_dir=str(temp),
                      _node_ip_address="127.0.0.1", **kwargs)
