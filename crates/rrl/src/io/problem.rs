@@ -18,15 +18,7 @@ use crate::problem::{AlgorithmName, ProblemError, ProblemSpec};
 
 /// Reads a problem file. Errors name the file, the key path, the line and the column.
 pub fn load(path: &Path) -> Result<ProblemSpec, ProblemError> {
-    let text = std::fs::read_to_string(path).map_err(|e| ProblemError {
-        file: path.display().to_string(),
-        field: "(file)".into(),
-        message: e.to_string(),
-        location: None,
-    })?;
-    let mut spec = from_toml(&text, &path.display().to_string())?;
-    spec.file = Some(path.to_path_buf());
-    Ok(spec)
+    load_for(path, None).map(|(spec, _)| spec)
 }
 
 /// One tagged choice of a section: the tag key, the keys every variant shares (they stay in
