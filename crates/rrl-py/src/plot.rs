@@ -42,10 +42,14 @@ where
             .chain(s.band.iter().flat_map(|(lo, hi)| lo.iter().chain(hi)))
             .copied()
     });
-    let (x0, x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+    let (x0, x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+        (a.min(v), b.max(v))
+    });
     let (y0, y1) = ys
         .filter(|v| v.is_finite())
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
     if !(x0.is_finite() && y0.is_finite()) {
         return Err("nothing to plot".into());
     }

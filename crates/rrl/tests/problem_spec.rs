@@ -23,7 +23,9 @@ fn every_example_round_trips() {
     let mut n = 0;
     for entry in std::fs::read_dir(examples()).unwrap() {
         let path = entry.unwrap().path();
-        if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+        // Problem files only (sweep files, `sweep-*.toml`, are Python's).
+        let name = path.file_name().unwrap().to_string_lossy().to_string();
+        if path.extension().and_then(|e| e.to_str()) != Some("toml") || name.starts_with("sweep-") {
             continue;
         }
         let mut spec = load(&path).unwrap_or_else(|e| panic!("{e}"));
