@@ -615,13 +615,14 @@ pub fn certify(
         let rm = RobustMdp::with_costs(m, set, Nature::Adversarial, c.to_vec(), tc);
         let top = |c: &[f64]| c.iter().fold(1.0f64, |a, x| a.max(x.abs()));
         let scale = (top(c) + tc.map_or(0.0, |t| top(t.values()))) / (1.0 - m.gamma());
-        let (v, mut saddle, _) = rm.policy_values(
+        let pv = rm.policy_values(
             pi,
             1e-13 * scale,
             10_000,
             &mut BellmanWorkspace::default(),
             &mut LinearEval::new(eval.linear.clone()),
         )?;
+        let (v, mut saddle) = (pv.values, pv.kernel);
         let (ns, na) = (m.n_states(), m.n_actions());
         let mut tv = vec![0.0; ns];
         let mut pol = vec![0.0; ns * na];

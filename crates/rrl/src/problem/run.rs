@@ -182,8 +182,8 @@ fn solve_unguarded(
         // kernel shares the model's values).
         r.kernel = b.set.nominal().clone();
         // The worst case of the returned policy, by robust policy evaluation.
-        let (v, xi, _) = policy_worst_case(b, s.nature, &r.policy, s.tolerance)?;
-        let kernel = Kernel::new(b.set.pattern().clone(), xi);
+        let pv = policy_worst_case(b, s.nature, &r.policy, s.tolerance)?;
+        let (v, kernel) = (pv.values, Kernel::new(b.set.pattern().clone(), pv.kernel));
         let occ = occupancy(b, &kernel, &r.policy)?;
         let rho = b.mdp.initial();
         let worst: f64 = rho.iter().zip(&v).map(|(a, b)| a * b).sum();
@@ -235,7 +235,7 @@ fn solve_unguarded(
                 },
             )?;
             let values = if b.is_linear() {
-                let (v, _, _) = policy_worst_case(b, Nature::Adversarial, &r.policy, 1e-9)?;
+                let v = policy_worst_case(b, Nature::Adversarial, &r.policy, 1e-9)?.values;
                 Some(v.iter().map(|&x| b.mdp.to_model_sense(x)).collect())
             } else {
                 regularized_values(b, &ev.kernel, &r.policy)?
@@ -304,7 +304,7 @@ fn solve_unguarded(
             let occ = occupancy(b, &r.kernel, &r.policy)?;
             let (w, sense) = report(b, r.worst_case);
             let values = if b.is_linear() {
-                let (v, _, _) = policy_worst_case(b, Nature::Adversarial, &r.policy, 1e-9)?;
+                let v = policy_worst_case(b, Nature::Adversarial, &r.policy, 1e-9)?.values;
                 Some(v.iter().map(|&x| b.mdp.to_model_sense(x)).collect())
             } else {
                 regularized_values(b, &r.kernel, &r.policy)?
@@ -351,7 +351,7 @@ fn policy_worst_case(
     nature: Nature,
     pi: &[f64],
     tolerance: f64,
-) -> Result<(Vec<f64>, Vec<f64>, f64), RunError> {
+) -> Result<crate::robust::PolicyValues, RunError> {
     let rm = linear_rmdp(b, nature);
     let g = b.mdp.gamma();
     let residual = tolerance * (1.0 - g) / g.max(1e-300) * 1e-3;
@@ -478,14 +478,21 @@ pub fn evaluate(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
 fn evaluate_unguarded(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
     let clock = std::time::Instant::now();
     if b.is_linear() {
-        let (v, xi, residual) = policy_worst_case(b, Nature::Adversarial, pi, 1e-9)?;
-        let kernel = Kernel::new(b.set.pattern().clone(), xi);
+        let pv = policy_worst_case(b, Nature::Adversarial, pi, 1e-9)?;
+        let (v, residual) = (pv.values, pv.residual);
+        let kernel = Kernel::new(b.set.pattern().clone(), pv.kernel);
+        // Stalled means the linear solver's accuracy was reached above the residual asked for
+        // (the values are as exact as double precision allows): still a converged evaluation.
+        let status = match pv.status {
+            Status::MaxIterations => Status::MaxIterations,
+            _ => Status::Converged,
+        };
         let occ = occupancy(b, &kernel, pi)?;
         let worst: f64 = b.mdp.initial().iter().zip(&v).map(|(a, b)| a * b).sum();
         let (w, sense) = report(b, worst);
         return Ok(Report {
             command: Command::Evaluate,
-            status: Status::Converged,
+            status,
             message: format!(
                 "robust policy evaluation: worst case {w:.9} (Bellman residual {residual:.2e})"
             ),

@@ -161,5 +161,5 @@ fn linear_oracle(
     let rm = RobustMdp::with_costs(mdp, set, Nature::Adversarial, r, tc);
     Ok(rm
         .policy_values(pi, 1e-13 * scale.max(1e-300), 1000, ws, lin)?
-        .1)
+        .kernel)
 }

@@ -558,7 +558,8 @@ impl<'a> RobustMdp<'a> {
     }
 
     /// [`Self::evaluate_policy`] from `v = 0` and the nominal kernel: the robust values of `π`,
-    /// nature's worst kernel for it (set pattern) and the last residual.
+    /// nature's worst kernel for it (set pattern), the last residual and how the evaluation
+    /// ended.
     pub fn policy_values(
         &self,
         pi: &[f64],
@@ -566,18 +567,25 @@ impl<'a> RobustMdp<'a> {
         max_solves: usize,
         ws: &mut BellmanWorkspace,
         lin: &mut LinearEval,
-    ) -> Result<(Vec<f64>, Vec<f64>, f64), EvalError> {
+    ) -> Result<PolicyValues, EvalError> {
         let mut v = vec![0.0; self.n_states()];
         let mut xi = self.set.nominal().values().to_vec();
-        let (_, r) = self.evaluate_policy(pi, &mut v, &mut xi, residual, max_solves, ws, lin)?;
-        Ok((v, xi, r))
+        let (_, r, status) =
+            self.evaluate_policy(pi, &mut v, &mut xi, residual, max_solves, ws, lin)?;
+        Ok(PolicyValues {
+            values: v,
+            kernel: xi,
+            residual: r,
+            status,
+        })
     }
 
     /// Robust evaluation of a fixed policy: the fixed point of `T_π`, by policy iteration for
     /// nature (respond to `v`, solve the linear system under that kernel, repeat), starting
     /// from `v`. Stops when `‖T_π v − v‖∞ ≤ residual`, or when two solves in a row fail to
     /// halve the residual (the linear solver's accuracy is reached: asking for more only
-    /// repeats solves); returns the number of linear solves and the last residual, with
+    /// repeats solves); returns the number of linear solves, the last residual and the status
+    /// (`Converged`, `Stalled` at that accuracy, or `MaxIterations` after `max_solves`), with
     /// `v = T_π v` and nature's response in `xi`.
     #[allow(clippy::too_many_arguments)]
     pub fn evaluate_policy(
@@ -589,7 +597,8 @@ impl<'a> RobustMdp<'a> {
         max_solves: usize,
         ws: &mut BellmanWorkspace,
         lin: &mut LinearEval,
-    ) -> Result<(usize, f64), EvalError> {
+    ) -> Result<(usize, f64, crate::solve::Status), EvalError> {
+        use crate::solve::Status;
         let ns = self.n_states();
         let mut tv = vec![0.0; ns];
         let mut solves = 0;
@@ -598,13 +607,16 @@ impl<'a> RobustMdp<'a> {
             self.bellman_policy(pi, v, &mut tv, xi, ws);
             let r = sup_dist(&tv, v);
             v.copy_from_slice(&tv);
-            if r <= residual || solves >= max_solves {
-                return Ok((solves, r));
+            if r <= residual {
+                return Ok((solves, r, Status::Converged));
+            }
+            if solves >= max_solves {
+                return Ok((solves, r, Status::MaxIterations));
             }
             if r > 0.5 * best {
                 flat += 1;
                 if flat >= 2 {
-                    return Ok((solves, r));
+                    return Ok((solves, r, Status::Stalled));
                 }
             } else {
                 flat = 0;
@@ -614,6 +626,20 @@ impl<'a> RobustMdp<'a> {
             solves += 1;
         }
     }
+}
+
+/// What [`RobustMdp::policy_values`] returns.
+#[derive(Clone, Debug)]
+pub struct PolicyValues {
+    /// Robust values `v[s]` of the policy (internal cost sense).
+    pub values: Vec<f64>,
+    /// Nature's worst kernel for the policy, on the set's pattern.
+    pub kernel: Vec<f64>,
+    /// The last residual `‖T_π v − v‖∞`.
+    pub residual: f64,
+    /// `Converged` (the residual asked for), `Stalled` (the linear solver's accuracy, above
+    /// it) or `MaxIterations`.
+    pub status: crate::solve::Status,
 }
 
 /// The objective over `v` (with the state order when there is one), or per entry.

@@ -72,13 +72,15 @@ fn robust_constraint_values(
     for (c, _) in constraints {
         let rm = RobustMdp::with_costs(mdp, set, Nature::Adversarial, c.clone(), None);
         let top = c.iter().fold(1.0f64, |a, x| a.max(x.abs())) / (1.0 - mdp.gamma());
-        let (v, _, _) = rm.policy_values(
-            pi,
-            1e-12 * top,
-            10_000,
-            &mut BellmanWorkspace::default(),
-            &mut LinearEval::new(linear.clone()),
-        )?;
+        let v = rm
+            .policy_values(
+                pi,
+                1e-12 * top,
+                10_000,
+                &mut BellmanWorkspace::default(),
+                &mut LinearEval::new(linear.clone()),
+            )?
+            .values;
         let rho_v: f64 = mdp.initial().iter().zip(&v).map(|(a, b)| a * b).sum();
         out.push(scale * rho_v);
     }

@@ -357,7 +357,7 @@ impl Solver for RobustDp<'_> {
                 let target = (self.settings.ppi_inner_fraction * (1.0 - g) * self.residual)
                     .max(f64::MIN_POSITIVE);
                 std::mem::swap(&mut self.v, &mut self.tv);
-                let (solves, _) = self.rmdp.evaluate_policy(
+                let (solves, _, _) = self.rmdp.evaluate_policy(
                     &self.pi,
                     &mut self.v,
                     &mut self.xi,
