@@ -142,6 +142,10 @@ enum Command {
         /// Trajectories per batch in every sample group (default: the paper's 15/15/10/10).
         #[arg(long)]
         batch: Option<usize>,
+        /// The sampled gradients' estimator: `score` (the paper's) or `baseline` (less a
+        /// scalar baseline; unbiased for the steps Algorithm 1 takes, far less variance).
+        #[arg(long, value_enum, default_value = "score")]
+        estimator: EstimatorArg,
         /// Output folder.
         #[arg(long, default_value = "results/paper-appendix-a")]
         out: PathBuf,
@@ -176,6 +180,13 @@ fn keep_large_buffers_out_of_the_heap() {
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 20);
     }
+}
+
+/// `reproduce --estimator`.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum EstimatorArg {
+    Score,
+    Baseline,
 }
 
 fn main() -> ExitCode {
@@ -225,8 +236,9 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             exact,
             seed,
             batch,
+            estimator,
             out,
-        } => pool.install(|| reproduce(quick, exact, seed, batch, &out, quiet)),
+        } => pool.install(|| reproduce(quick, exact, seed, batch, estimator, &out, quiet)),
         Command::Solve {
             problem,
             out,
@@ -305,6 +317,7 @@ fn reproduce(
     exact: bool,
     seed: u64,
     batch: Option<usize>,
+    estimator: EstimatorArg,
     out: &std::path::Path,
     quiet: bool,
 ) -> Result<ExitCode> {
@@ -320,6 +333,10 @@ fn reproduce(
         preset = preset.with_batch(m);
     }
     preset.settings.seed = seed;
+    preset.settings.estimator = match estimator {
+        EstimatorArg::Score => rrl::solve::algorithm1::Estimator::Score,
+        EstimatorArg::Baseline => rrl::solve::algorithm1::Estimator::Baseline,
+    };
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
 
     let log_path = out.join("log.jsonl");

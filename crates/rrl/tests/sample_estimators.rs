@@ -107,6 +107,7 @@ fn check(problem: &Problem, theta: &[f64], xi: &[f64], mode: HorizonMode, tag: &
                 theta,
                 &pi,
                 &r,
+                0.0,
             )
             .0,
         );
@@ -120,6 +121,7 @@ fn check(problem: &Problem, theta: &[f64], xi: &[f64], mode: HorizonMode, tag: &
                 problem.kernel.as_ref(),
                 xi,
                 &r,
+                0.0,
                 shape.n_actions,
             )
             .0,
@@ -230,4 +232,161 @@ fn transition_cost_estimators_are_unbiased() {
             &format!("transition costs {mode:?}"),
         );
     }
+}
+
+/// `x` less its mean on every row `ptr[r]..ptr[r + 1]`: the part tangent to the simplices
+/// (what Algorithm 1's projected steps use).
+fn tangent(x: &[f64], ptr: &[usize]) -> Vec<f64> {
+    let mut out = x.to_vec();
+    for r in 0..ptr.len() - 1 {
+        let row = &mut out[ptr[r]..ptr[r + 1]];
+        let mean = row.iter().sum::<f64>() / row.len() as f64;
+        row.iter_mut().for_each(|v| *v -= mean);
+    }
+    out
+}
+
+/// Policy (rows of A actions) and kernel (pattern rows) tangent parts.
+fn rows_of(problem: &Problem) -> (Vec<usize>, Vec<usize>) {
+    let shape = problem.shape();
+    let policy_rows = (0..=shape.n_states).map(|s| s * shape.n_actions).collect();
+    (policy_rows, problem.kernel.pattern().row_ptr().to_vec())
+}
+
+/// Estimates of the θ and ξ gradients from `reps` batches of `b` at (θ, ξ), with the exact
+/// pseudo-cost and `baseline`, projected on the tangent spaces.
+#[allow(clippy::type_complexity)]
+fn tangent_estimates(
+    problem: &Problem,
+    theta: &[f64],
+    xi: &[f64],
+    mode: HorizonMode,
+    b: Batch,
+    reps: usize,
+    baseline: Option<f64>,
+) -> (Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<f64>, Vec<f64>) {
+    let shape = problem.shape();
+    let mut ws = problem.workspace();
+    let mut gt = vec![0.0; problem.policy.n_params()];
+    let mut gx = vec![0.0; problem.kernel.n_params()];
+    problem
+        .gradients_into(&mut ws, theta, xi, &mut gt, &mut gx)
+        .unwrap();
+    let e = ws.evaluator.last().clone();
+    let pi = problem.policy_of(theta);
+    let kernel = problem.kernel.kernel(xi);
+    let mut sampler = Sampler::new(kernel.pattern(), kernel.values(), &pi, &problem.initial);
+    let r = e.pseudo_cost.clone();
+    let est = EstimatorSettings {
+        gamma: problem.gamma,
+        horizon_mode: mode,
+        scale: 1.0,
+        floor: 0.0,
+    };
+    // The baseline from the exact occupancy (the estimator's λ̂ stands in for it).
+    let bl = baseline.unwrap_or_else(|| sample::scalar_baseline(&e.occupancy, &r));
+    let (pr, kr) = rows_of(problem);
+    let (mut th, mut xs) = (Vec::new(), Vec::new());
+    for rep in 0..reps {
+        let call = 2 * rep as u64;
+        let t = sample::policy_gradient_estimate(
+            &mut sampler,
+            5,
+            call,
+            b,
+            &est,
+            problem.policy.as_ref(),
+            theta,
+            &pi,
+            &r,
+            bl,
+        )
+        .0;
+        let x = sample::kernel_gradient_estimate(
+            &mut sampler,
+            5,
+            call + 1,
+            b,
+            &est,
+            problem.kernel.as_ref(),
+            xi,
+            &r,
+            bl,
+            shape.n_actions,
+        )
+        .0;
+        th.push(tangent(&t, &pr));
+        xs.push(tangent(&x, &kr));
+    }
+    (th, xs, tangent(&gt, &pr), tangent(&gx, &kr))
+}
+
+/// The `baseline` estimators are unbiased for the tangent gradients (SPEC §6): within 4
+/// standard errors of the exact ones, in both horizon modes.
+#[test]
+fn baseline_estimators_are_unbiased_on_the_tangent_space() {
+    let p = PaperAppendixA::new();
+    let mut theta = p.theta0.clone();
+    for (i, t) in theta.iter_mut().enumerate() {
+        *t += 0.05 * ((i * 7 % 11) as f64 / 11.0 - 0.5);
+    }
+    p.problem.policy.project(&mut theta);
+    let b = Batch {
+        trajectories: 64,
+        horizon: 400,
+    };
+    for mode in [HorizonMode::Truncated, HorizonMode::Random] {
+        let (th, xs, gt, gx) = tangent_estimates(&p.problem, &theta, &p.xi0, mode, b, 300, None);
+        let (mut st, mut sx) = (Stats::new(gt.len()), Stats::new(gx.len()));
+        th.iter().for_each(|t| st.push(t));
+        xs.iter().for_each(|x| sx.push(x));
+        let (zt, zx) = (st.worst_z(&gt), sx.worst_z(&gx));
+        assert!(
+            zt < 4.0,
+            "{mode:?}: policy tangent off by {zt:.2} standard errors"
+        );
+        assert!(
+            zx < 4.0,
+            "{mode:?}: kernel tangent off by {zx:.2} standard errors"
+        );
+    }
+}
+
+/// At the preset's start with the paper's batch (m = 10, H = 100) the baseline cuts the
+/// kernel gradient's variance (tangent part, summed over entries) at least 100-fold.
+#[test]
+fn baseline_cuts_the_kernel_gradient_variance() {
+    let p = PaperAppendixA::new();
+    let b = Batch {
+        trajectories: 10,
+        horizon: 100,
+    };
+    let total_variance = |xs: &[Vec<f64>]| -> f64 {
+        let n = xs.len() as f64;
+        (0..xs[0].len())
+            .map(|k| {
+                let mean = xs.iter().map(|x| x[k]).sum::<f64>() / n;
+                xs.iter().map(|x| (x[k] - mean).powi(2)).sum::<f64>() / (n - 1.0)
+            })
+            .sum()
+    };
+    let run = |baseline| {
+        tangent_estimates(
+            &p.problem,
+            &p.theta0,
+            &p.xi0,
+            HorizonMode::Truncated,
+            b,
+            200,
+            baseline,
+        )
+        .1
+    };
+    let plain = total_variance(&run(Some(0.0)));
+    let with = total_variance(&run(None));
+    assert!(
+        plain >= 100.0 * with,
+        "variance {plain:.3e} without, {with:.3e} with the baseline: only {:.0}x",
+        plain / with
+    );
 }

@@ -516,14 +516,17 @@ pub fn pseudo_cost_estimate(
     utility.pseudo_cost(shape, &floored, out)
 }
 
-/// Discounted reward-to-go `G_j = Σ_{h ≥ j} w_h (r̂(s_h, a_h) + c(s_h, a_h, s_{h+1}))` along a
-/// trajectory, in `out` (`c` the costs on transitions, where there are any).
+/// Discounted reward-to-go `G_j = Σ_{h ≥ j} w_h (r̂(s_h, a_h) + c(s_h, a_h, s_{h+1}) − b)`
+/// along a trajectory, in `out` (`c` the costs on transitions, where there are any; `b` a
+/// scalar baseline, 0 for the plain score function: subtracting it from every step takes
+/// `b Σ_{h ≥ j} w_h` off each reward-to-go, e.g. `γ^j b (1 − γ^{H−j})/(1 − γ)` truncated).
 fn returns_to_go(
     steps: &[Step],
     r: &[f64],
     entry_cost: Option<&[f64]>,
     na: usize,
     s: &EstimatorSettings,
+    baseline: f64,
     out: &mut Vec<f64>,
 ) {
     out.clear();
@@ -531,19 +534,44 @@ fn returns_to_go(
         r[st.state as usize * na + st.action as usize]
             + entry_cost.map_or(0.0, |c| c[st.entry as usize])
     };
-    out.extend(
-        steps
-            .iter()
-            .zip(weights(s, steps.len()))
-            .map(|(st, w)| w * step_cost(st)),
-    );
+    if baseline == 0.0 {
+        out.extend(
+            steps
+                .iter()
+                .zip(weights(s, steps.len()))
+                .map(|(st, w)| w * step_cost(st)),
+        );
+    } else {
+        out.extend(
+            steps
+                .iter()
+                .zip(weights(s, steps.len()))
+                .map(|(st, w)| w * (step_cost(st) - baseline)),
+        );
+    }
     for j in (0..out.len().saturating_sub(1)).rev() {
         out[j] += out[j + 1];
     }
 }
 
+/// The scalar baseline of SPEC §6's `baseline` estimator: `r̄ = Σ λ̂ r̂ / Σ λ̂` from the
+/// occupancy batch's `λ̂` and the pseudo-cost `r̂` at it (0 when `λ̂` has no mass).
+pub fn scalar_baseline(lambda_hat: &[f64], r_hat: &[f64]) -> f64 {
+    let mass: f64 = lambda_hat.iter().sum();
+    if mass > 0.0 {
+        lambda_hat
+            .iter()
+            .zip(r_hat)
+            .map(|(l, r)| l * r)
+            .sum::<f64>()
+            / mass
+    } else {
+        0.0
+    }
+}
+
 /// A score-function batch: `add(steps, G, acc)` receives each trajectory with its discounted
-/// reward-to-go `G_j = Σ_{h ≥ j} w_h r̂(s_h, a_h)`.
+/// reward-to-go `G_j = Σ_{h ≥ j} w_h (r̂(s_h, a_h) − b)` (`b` the baseline, 0 for none).
 #[allow(clippy::too_many_arguments)]
 fn score_batch<F>(
     sampler: &mut Sampler<'_>,
@@ -553,6 +581,7 @@ fn score_batch<F>(
     s: &EstimatorSettings,
     dim: usize,
     r_hat: &[f64],
+    baseline: f64,
     na: usize,
     add: F,
 ) -> (Vec<f64>, u64)
@@ -561,12 +590,14 @@ where
 {
     let entry_cost = sampler.entry_cost.clone();
     batch(sampler, seed, call, b, s, dim, |steps, ret, acc| {
-        returns_to_go(steps, r_hat, entry_cost.as_deref(), na, s, ret);
+        returns_to_go(steps, r_hat, entry_cost.as_deref(), na, s, baseline, ret);
         add(steps, ret, acc);
     })
 }
 
-/// `ĝ_θ = (1/m) Σ_i Σ_j ∇log π(a_j|s_j) Σ_{h≥j} w_h r̂(s_h,a_h)`, scaled to the convention.
+/// `ĝ_θ = (1/m) Σ_i Σ_j ∇log π(a_j|s_j) Σ_{h≥j} w_h (r̂(s_h,a_h) − b)`, scaled to the
+/// convention; `baseline` is `b` (0: the paper's score function; [`scalar_baseline`]: the
+/// `baseline` estimator, unbiased for every direction tangent to the policy simplex).
 #[allow(clippy::too_many_arguments)]
 pub fn policy_gradient_estimate(
     sampler: &mut Sampler<'_>,
@@ -578,6 +609,7 @@ pub fn policy_gradient_estimate(
     theta: &[f64],
     pi: &[f64],
     r_hat: &[f64],
+    baseline: f64,
 ) -> (Vec<f64>, u64) {
     let na = policy.shape().n_actions;
     score_batch(
@@ -588,6 +620,7 @@ pub fn policy_gradient_estimate(
         s,
         policy.n_params(),
         r_hat,
+        baseline,
         na,
         |steps, ret, acc| {
             for (st, &gj) in steps.iter().zip(ret) {
@@ -597,9 +630,10 @@ pub fn policy_gradient_estimate(
     )
 }
 
-/// `ĝ_ξ = (1/m) Σ_i Σ_j ∇log p(s_{j+1}|s_j,a_j) Σ_{h≥j+1} w_h r̂(s_h,a_h)`, scaled to the
-/// convention. With costs on transitions the transition `j` also pays its own cost, so its
-/// score weighs `w_j c(s_j,a_j,s_{j+1})` too.
+/// `ĝ_ξ = (1/m) Σ_i Σ_j ∇log p(s_{j+1}|s_j,a_j) Σ_{h≥j+1} w_h (r̂(s_h,a_h) − b)`, scaled to
+/// the convention (`baseline` is `b`, as in [`policy_gradient_estimate`]). With costs on
+/// transitions the transition `j` also pays its own cost, so its score weighs
+/// `w_j c(s_j,a_j,s_{j+1})` too.
 #[allow(clippy::too_many_arguments)]
 pub fn kernel_gradient_estimate(
     sampler: &mut Sampler<'_>,
@@ -610,6 +644,7 @@ pub fn kernel_gradient_estimate(
     kernel: &dyn KernelParameterization,
     xi: &[f64],
     r_hat: &[f64],
+    baseline: f64,
     na: usize,
 ) -> (Vec<f64>, u64) {
     let entry_cost = sampler.entry_cost.clone();
@@ -621,6 +656,7 @@ pub fn kernel_gradient_estimate(
         s,
         kernel.n_params(),
         r_hat,
+        baseline,
         na,
         |steps, ret, acc| match entry_cost.as_deref() {
             None => {

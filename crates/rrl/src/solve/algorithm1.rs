@@ -77,6 +77,19 @@ impl Group {
     }
 }
 
+/// Which gradient estimator the sampled mode uses (SPEC §6).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Estimator {
+    /// The paper's score-function estimators (REINFORCE/GPOMDP style), no baseline.
+    #[default]
+    Score,
+    /// The score function less the scalar baseline `r̄ = Σ λ̂ r̂ / Σ λ̂` from the occupancy
+    /// batch: unbiased for every direction tangent to the simplices (all Algorithm 1 uses),
+    /// with far less variance.
+    Baseline,
+}
+
 /// Settings of Algorithm 1; defaults are the paper's Appendix-A values (SPEC §7).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -111,6 +124,8 @@ pub struct Algorithm1Settings {
     pub horizon: HorizonMode,
     /// Sampled or exact gradients.
     pub mode: GradientMode,
+    /// The sampled gradients' estimator (default `score`, the paper's).
+    pub estimator: Estimator,
     /// Master seed of the trajectory streams; in problem files it is `[solver] seed` (shared
     /// by every algorithm), so it is not one of these settings' own keys.
     #[serde(skip)]
@@ -142,6 +157,7 @@ impl Default for Algorithm1Settings {
             output: OutputIterate::Last,
             horizon: HorizonMode::Truncated,
             mode: GradientMode::Sampled,
+            estimator: Estimator::Score,
             seed: 0,
             floor: sample::DEFAULT_FLOOR,
         }
@@ -452,6 +468,10 @@ impl<'a> Algorithm1<'a> {
             trajectories: g.m_grad,
             horizon: g.h_grad,
         };
+        let baseline = match self.s.estimator {
+            Estimator::Score => 0.0,
+            Estimator::Baseline => sample::scalar_baseline(&lam, &r_hat),
+        };
         let (grad, n2) = if theta_side {
             sample::policy_gradient_estimate(
                 sampler,
@@ -463,6 +483,7 @@ impl<'a> Algorithm1<'a> {
                 &self.theta,
                 pi,
                 &r_hat,
+                baseline,
             )
         } else {
             sample::kernel_gradient_estimate(
@@ -474,6 +495,7 @@ impl<'a> Algorithm1<'a> {
                 p.kernel.as_ref(),
                 &self.xi,
                 &r_hat,
+                baseline,
                 shape.n_actions,
             )
         };
