@@ -142,15 +142,20 @@ fn check(problem: &Problem, theta: &[f64], xi: &[f64], mode: HorizonMode, tag: &
     );
 }
 
-#[test]
-fn preset_estimators_are_unbiased() {
-    let p = PaperAppendixA::new();
-    // An interior point away from the start: a random policy and a perturbed kernel.
+/// An interior point away from the preset's start: a perturbed, projected policy.
+fn interior_theta(p: &PaperAppendixA) -> Vec<f64> {
     let mut theta = p.theta0.clone();
     for (i, t) in theta.iter_mut().enumerate() {
         *t += 0.05 * ((i * 7 % 11) as f64 / 11.0 - 0.5);
     }
     p.problem.policy.project(&mut theta);
+    theta
+}
+
+#[test]
+fn preset_estimators_are_unbiased() {
+    let p = PaperAppendixA::new();
+    let theta = interior_theta(&p);
     for mode in [HorizonMode::Truncated, HorizonMode::Random] {
         check(
             &p.problem,
@@ -326,11 +331,7 @@ fn tangent_estimates(
 #[test]
 fn baseline_estimators_are_unbiased_on_the_tangent_space() {
     let p = PaperAppendixA::new();
-    let mut theta = p.theta0.clone();
-    for (i, t) in theta.iter_mut().enumerate() {
-        *t += 0.05 * ((i * 7 % 11) as f64 / 11.0 - 0.5);
-    }
-    p.problem.policy.project(&mut theta);
+    let theta = interior_theta(&p);
     let b = Batch {
         trajectories: 64,
         horizon: 400,

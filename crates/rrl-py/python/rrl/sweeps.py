@@ -249,13 +249,18 @@ def _has_ray() -> bool:
         return False
 
 
+def _single_threaded() -> None:
+    """A local worker's start: before its first solve starts the Rust thread pool."""
+    os.environ["RAYON_NUM_THREADS"] = "1"
+
+
 def _run_local(todo, workers, finished, task) -> None:
     from concurrent.futures import ProcessPoolExecutor, as_completed  # noqa: PLC0415
     import multiprocessing as mp  # noqa: PLC0415
     ctx = mp.get_context("spawn")
-    env = {"RAYON_NUM_THREADS": "1"}
-    os.environ.update(env)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    # One Rust thread per worker, set in the workers (not in the caller's own environment).
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                             initializer=_single_threaded) as pool:
         futures = {pool.submit(task, p): i for i, p in todo}
         for f in as_completed(futures):
             try:

@@ -98,7 +98,6 @@ impl Common {
     #[allow(clippy::too_many_arguments)]
     fn report(
         self,
-        b: &Built,
         status: Status,
         message: String,
         (objective, sense): (f64, ObjectiveSense),
@@ -109,7 +108,6 @@ impl Common {
         occupancy: Vec<f64>,
         (iterations, samples, seconds): (usize, u64, f64),
     ) -> Report {
-        let _ = b;
         Report {
             command: Command::Solve,
             status,
@@ -192,7 +190,6 @@ fn solve_unguarded(
             seed,
         };
         return Ok(common.report(
-            b,
             r.status,
             r.message,
             report(b, r.objective * b.mdp.sense().sign()),
@@ -257,7 +254,6 @@ fn solve_unguarded(
                 algorithm: Algorithm::Algorithm1(s),
             };
             Ok(common.report(
-                b,
                 r.status,
                 message,
                 report(b, r.objective),
@@ -320,7 +316,6 @@ fn solve_unguarded(
             );
             let common = Common { algorithm, seed };
             Ok(common.report(
-                b,
                 r.status,
                 message,
                 (w, sense),
@@ -453,7 +448,6 @@ fn early_report(
         seed: None,
     }
     .report(
-        b,
         status,
         message,
         (objective, ObjectiveSense::Constraint),
