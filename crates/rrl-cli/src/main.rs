@@ -4,6 +4,7 @@ mod commands;
 mod output;
 mod plot;
 mod progress;
+mod reproduce;
 mod scale;
 
 use std::path::PathBuf;
@@ -11,10 +12,6 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-
-use rrl::preset::PaperAppendixA;
-use rrl::solve::algorithm1::Algorithm1;
-use rrl::solve::{run, History, JsonlLog, Limits, Observer, Status};
 
 #[derive(Parser)]
 #[command(
@@ -142,10 +139,23 @@ enum Command {
         /// Trajectories per batch in every sample group (default: the paper's 15/15/10/10).
         #[arg(long)]
         batch: Option<usize>,
-        /// The sampled gradients' estimator: `score` (the paper's) or `baseline` (less a
-        /// scalar baseline; unbiased for the steps Algorithm 1 takes, far less variance).
+        /// Multiply every batch size by X (rounded, at least 1), after --batch.
+        #[arg(long, value_name = "X")]
+        budget: Option<f64>,
+        /// The sampled gradients' estimator: `score` (the paper's, unbiased), `baseline` (less
+        /// a scalar baseline; unbiased for the steps Algorithm 1 takes, far less variance) or
+        /// `model-based` (Theorem 1 at the kernel estimated from the sampled transitions, with a
+        /// jackknife; consistent but biased, far less variance still).
         #[arg(long, value_enum, default_value = "score")]
-        estimator: EstimatorArg,
+        estimator: reproduce::EstimatorArg,
+        /// Exponential moving average of each sampled gradient with weight X (e.g. 0.2);
+        /// default none (with --compare, 0.2 for model-based).
+        #[arg(long, value_name = "X")]
+        ema: Option<f64>,
+        /// Run exact, score, baseline and model-based (EMA 0.2) one after the other and draw
+        /// them in one figure, with a table in summary.json and on stdout.
+        #[arg(long, conflicts_with_all = ["exact", "estimator", "ema"])]
+        compare: bool,
         /// Output folder.
         #[arg(long, default_value = "results/paper-appendix-a")]
         out: PathBuf,
@@ -180,13 +190,6 @@ fn keep_large_buffers_out_of_the_heap() {
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 20);
     }
-}
-
-/// `reproduce --estimator`.
-#[derive(Clone, Copy, Debug, clap::ValueEnum)]
-enum EstimatorArg {
-    Score,
-    Baseline,
 }
 
 fn main() -> ExitCode {
@@ -236,9 +239,27 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             exact,
             seed,
             batch,
+            budget,
             estimator,
+            ema,
+            compare,
             out,
-        } => pool.install(|| reproduce(quick, exact, seed, batch, estimator, &out, quiet)),
+        } => pool.install(|| {
+            let options = reproduce::Options {
+                quick,
+                exact,
+                seed,
+                batch,
+                budget,
+                estimator,
+                ema,
+            };
+            if compare {
+                reproduce::compare(&options, &out, quiet)
+            } else {
+                reproduce::single(&options, &out, quiet)
+            }
+        }),
         Command::Solve {
             problem,
             out,
@@ -310,97 +331,4 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
-}
-
-fn reproduce(
-    quick: bool,
-    exact: bool,
-    seed: u64,
-    batch: Option<usize>,
-    estimator: EstimatorArg,
-    out: &std::path::Path,
-    quiet: bool,
-) -> Result<ExitCode> {
-    let mut preset = PaperAppendixA::new();
-    if quick {
-        preset = preset.quick();
-    }
-    if exact {
-        preset = preset.exact();
-    }
-    if let Some(m) = batch {
-        anyhow::ensure!(m >= 1, "--batch must be at least 1, got {m}");
-        preset = preset.with_batch(m);
-    }
-    preset.settings.seed = seed;
-    preset.settings.estimator = match estimator {
-        EstimatorArg::Score => rrl::solve::algorithm1::Estimator::Score,
-        EstimatorArg::Baseline => rrl::solve::algorithm1::Estimator::Baseline,
-    };
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-
-    let log_path = out.join("log.jsonl");
-    let log_tmp = output::Staged::new(&log_path)?;
-    let mut log = JsonlLog::new(std::io::BufWriter::new(log_tmp.create()?));
-    let mut history = History::default();
-    let mut bar = progress::Bar::new(quiet);
-    let alg = Algorithm1::new(
-        &preset.problem,
-        &preset.set,
-        preset.settings.clone(),
-        preset.theta0.clone(),
-        preset.xi0.clone(),
-    )?;
-    let result = {
-        let mut observers: Vec<&mut dyn Observer> = vec![&mut log, &mut history, &mut bar];
-        run(alg, &mut observers, Limits::default())?
-    };
-    if let Some(e) = log.error.take() {
-        return Err(e).context(format!("writing {}", log_path.display()));
-    }
-    drop(log);
-    log_tmp.commit()?;
-
-    let first = &history.0[0];
-    let summary = preset.summary(&result, first, quick);
-    output::write_text(
-        &out.join("summary.json"),
-        &(serde_json::to_string_pretty(&summary)? + "\n"),
-    )?;
-    let title = preset.title(quick);
-    for ext in ["png", "svg"] {
-        let p = out.join(format!("figure.{ext}"));
-        output::write_figure(&p, |tmp| plot::plot_records(&history.0, &title, tmp))?;
-    }
-    if !quiet {
-        let (t0, t1) = (summary.initial.grad_map_total, summary.last.grad_map_total);
-        println!(
-            "paper-appendix-a ({}{}): {} outer iterations, {} sampled transitions, {:.3} s",
-            summary.mode,
-            if quick { ", quick" } else { "" },
-            history.0.len() - 1,
-            result.samples,
-            result.seconds
-        );
-        println!(
-            "  F = {:.6} (start {:.6})",
-            result.objective, first.objective
-        );
-        println!(
-            "  exact gradient-mapping norm: {t0:.4e} -> {t1:.4e} (x{:.2})",
-            t0 / t1
-        );
-        println!(
-            "  ‖G_θ‖ = {:.4e}, ‖G_ξ‖ = {:.4e}",
-            result.grad_map_theta, result.grad_map_xi
-        );
-        println!(
-            "  wrote {}/{{log.jsonl, summary.json, figure.png, figure.svg}}",
-            out.display()
-        );
-    }
-    Ok(match result.status {
-        Status::Converged | Status::Finished => ExitCode::SUCCESS,
-        _ => ExitCode::from(1),
-    })
 }

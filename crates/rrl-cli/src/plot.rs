@@ -158,6 +158,141 @@ where
     Ok(())
 }
 
+/// Draws the runs of `rrl reproduce --compare` to `path` (`.png` or `.svg`): each run's total
+/// gradient-mapping norm against sampled transitions, log scale, one colour each. Runs that
+/// sample nothing (exact gradients) are drawn dashed at the transitions the first sampled run
+/// had used by the same record, as a reference.
+pub fn plot_compare(runs: &[(&str, &[IterRecord])], title: &str, path: &Path) -> Result<()> {
+    register_font();
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    match ext.as_str() {
+        "png" => {
+            let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
+            draw_compare(root, runs, title)
+        }
+        "svg" => {
+            let root = SVGBackend::new(path, (960, 600)).into_drawing_area();
+            draw_compare(root, runs, title)
+        }
+        other => bail!(
+            "{}: unknown figure format {other:?}; use .png or .svg",
+            path.display()
+        ),
+    }
+}
+
+const PALETTE: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(148, 103, 189),
+    RGBColor(255, 127, 14),
+    RGBColor(140, 86, 75),
+];
+
+fn draw_compare<DB: DrawingBackend>(
+    root: DrawingArea<DB, plotters::coord::Shift>,
+    runs: &[(&str, &[IterRecord])],
+    title: &str,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: &dyn std::fmt::Debug| anyhow::anyhow!("{e:?}");
+    // The x of each record: its samples, or for runs that sample nothing those of the first
+    // sampled run at the same record.
+    let reference: Option<&[IterRecord]> = runs
+        .iter()
+        .find(|(_, r)| r.iter().any(|x| x.samples > 0))
+        .map(|(_, r)| *r);
+    // (name, sampled, points) of each run.
+    type Curve<'n> = (&'n str, bool, Vec<(f64, f64)>);
+    let curves: Vec<Curve> = runs
+        .iter()
+        .map(|(name, records)| {
+            let sampled = records.iter().any(|r| r.samples > 0);
+            let pts = records
+                .iter()
+                .enumerate()
+                .map(|(i, r)| {
+                    let x = if sampled {
+                        r.samples as f64
+                    } else {
+                        reference
+                            .and_then(|f| f.get(i))
+                            .map_or(i as f64, |f| f.samples as f64)
+                    };
+                    (x, r.grad_map_total())
+                })
+                .filter(|(_, y)| *y > 0.0 && y.is_finite())
+                .collect();
+            (*name, sampled, pts)
+        })
+        .collect();
+    let ys = curves.iter().flat_map(|c| c.2.iter().map(|p| p.1));
+    let (lo, hi) = ys.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| {
+        (lo.min(v), hi.max(v))
+    });
+    if !lo.is_finite() {
+        bail!("nothing to plot: every gradient-mapping norm is zero or not finite");
+    }
+    let xmax = curves
+        .iter()
+        .flat_map(|c| c.2.iter().map(|p| p.0))
+        .fold(1.0f64, f64::max);
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(72)
+        .build_cartesian_2d(0.0..xmax, (lo / 1.5..hi * 1.5).log_scale())
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("sampled transitions")
+        .y_desc("exact gradient-mapping norm ‖(G_θ, G_ξ)‖")
+        .label_style(("sans-serif", 15))
+        .x_label_formatter(&|x| format!("{:.1}M", x / 1e6))
+        .draw()
+        .map_err(|e| err(&e))?;
+    let mut colors = PALETTE.iter().cycle();
+    for (name, sampled, pts) in curves {
+        if sampled {
+            let c = *colors.next().expect("a cycle");
+            chart
+                .draw_series(LineSeries::new(pts, c.stroke_width(2)))
+                .map_err(|e| err(&e))?
+                .label(name)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                });
+        } else {
+            let style = BLACK.stroke_width(2);
+            chart
+                .draw_series(DashedLineSeries::new(pts, 8, 5, style))
+                .map_err(|e| err(&e))?
+                .label(format!("{name} (reference, same iterations)"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+        }
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 15))
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present()
+        .map_err(|e| err(&e))
+        .context("writing the figure")?;
+    Ok(())
+}
+
 /// Reads a JSONL log of records.
 pub fn read_log(path: &Path) -> Result<Vec<IterRecord>> {
     let text = crate::output::read_input(path)?;

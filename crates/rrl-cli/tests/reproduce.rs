@@ -161,3 +161,103 @@ fn plot_redraws_a_log_and_rejects_bad_input() {
         .to_string_lossy()
         .contains("f.bmp")));
 }
+
+/// `--compare` runs exact, score, baseline and model-based on the same preset: one log each,
+/// one figure, and a table in summary.json and on stdout whose numbers are the logs'.
+#[test]
+fn reproduce_compare_writes_the_table_logs_and_figure() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("cmp");
+    let assert = rrl()
+        .args([
+            "reproduce",
+            "--quick",
+            "--compare",
+            "--budget",
+            "2",
+            "--out",
+        ])
+        .arg(&out)
+        .assert()
+        .success();
+    let stdout = String::from_utf8(assert.get_output().stdout.clone()).unwrap();
+    let summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let table = summary["table"].as_array().unwrap();
+    let names: Vec<&str> = table.iter().map(|r| r["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["exact", "score", "baseline", "model-based"]);
+    let exact_final = table[0]["final_norm"].as_f64().unwrap();
+    for row in table {
+        let name = row["name"].as_str().unwrap();
+        assert!(stdout.contains(name), "{stdout}");
+        let log =
+            strip_seconds(&std::fs::read_to_string(out.join(format!("log-{name}.jsonl"))).unwrap());
+        assert_eq!(log.len(), 51, "{name}");
+        let last = &log[50];
+        let total = last["grad_map_theta"]
+            .as_f64()
+            .unwrap()
+            .hypot(last["grad_map_xi"].as_f64().unwrap());
+        let f = row["final_norm"].as_f64().unwrap();
+        assert!((total - f).abs() <= 1e-12 * f, "{name}: {total} vs {f}");
+        let ratio = row["ratio_to_exact"].as_f64().unwrap();
+        assert!((ratio - f / exact_final).abs() < 1e-12, "{name}");
+        // Twice the paper's batches: 2 * 3,120,000 transitions for every sampled run.
+        let expected = if name == "exact" { 0 } else { 6_240_000 };
+        assert_eq!(row["samples"], expected, "{name}");
+        assert_eq!(last["samples"], expected, "{name}");
+    }
+    let runs = summary["runs"].as_array().unwrap();
+    assert_eq!(runs[3][1]["settings"]["estimator"], "model-based");
+    assert_eq!(runs[3][1]["settings"]["ema"], 0.2);
+    assert_eq!(runs[0][1]["mode"], "exact");
+    assert_eq!(runs[1][1]["settings"]["groups"][0]["m_lambda"], 30);
+    let png = std::fs::read(out.join("figure.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let svg = std::fs::read_to_string(out.join("figure.svg")).unwrap();
+    assert!(svg.contains("model-based") && svg.contains("baseline"));
+}
+
+/// The default estimator is the paper's, and the run's settings say which ran; bad
+/// estimator options are bad input (exit 2) and write nothing.
+#[test]
+fn reproduce_estimator_options_are_checked() {
+    let dir = tempfile::tempdir().unwrap();
+    for (args, needle) in [
+        (&["--budget", "0"][..], "--budget must be positive"),
+        (&["--budget", "nan"][..], "--budget must be positive"),
+        (&["--ema", "1.5"][..], "--ema must be in [0, 1]"),
+        (&["--compare", "--exact"][..], "cannot be used with"),
+        (&["--estimator", "magic"][..], "invalid value 'magic'"),
+    ] {
+        let out = dir.path().join("bad");
+        let assert = rrl()
+            .args(["reproduce", "--quick", "--quiet", "--out"])
+            .arg(&out)
+            .args(args)
+            .assert()
+            .code(2);
+        let stderr = String::from_utf8(assert.get_output().stderr.clone()).unwrap();
+        assert!(stderr.contains(needle), "{args:?}: {stderr}");
+        assert!(!out.exists(), "{args:?} wrote {}", out.display());
+    }
+    let out = dir.path().join("mb");
+    rrl()
+        .args([
+            "reproduce",
+            "--quick",
+            "--quiet",
+            "--estimator",
+            "model-based",
+            "--out",
+        ])
+        .arg(&out)
+        .assert()
+        .success();
+    let s: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["settings"]["estimator"], "model-based");
+    assert_eq!(s["settings"]["jackknife"], true);
+    assert_eq!(s["settings"]["ema"], 0.0);
+    assert_eq!(s["samples"], 3_120_000);
+}

@@ -7,7 +7,8 @@ use crate::eval::{EvalSettings, Problem};
 use crate::kernel::DirectKernel;
 use crate::model::{generators, Mdp};
 use crate::policy::{Direct, PolicyParameterization};
-use crate::solve::algorithm1::{Algorithm1Settings, GradientMode, Group};
+use crate::solve::algorithm1::{Algorithm1Settings, Estimator, GradientMode, Group};
+use crate::solve::IterRecord;
 use crate::utility::{Shape, StateEntropy};
 
 /// The paper's experiment: 10 states, 5 actions, γ = 0.95, uniform ρ, direct policy and kernel,
@@ -94,6 +95,97 @@ impl PaperAppendixA {
     }
 }
 
+fn mode_name(settings: &Algorithm1Settings) -> &'static str {
+    if settings.mode == GradientMode::Exact {
+        "exact"
+    } else {
+        "sampled"
+    }
+}
+
+/// The moving-average weight `rrl reproduce --compare` gives the `model-based` estimator.
+pub const COMPARE_EMA: f64 = 0.2;
+
+/// Records at the end of a run that the comparison table averages.
+pub const COMPARE_TAIL: usize = 50;
+
+impl PaperAppendixA {
+    /// Every batch size (`m_λ`, `m_θ`, `m_ξ` of every group) times `x`, rounded, at least 1
+    /// (`rrl reproduce --budget X`). `x` must be positive and finite.
+    pub fn with_budget(mut self, x: f64) -> Self {
+        let scaled = |m: usize| ((m as f64 * x).round() as usize).max(1);
+        for g in &mut self.settings.groups {
+            g.m_lambda = scaled(g.m_lambda);
+            g.m_grad = scaled(g.m_grad);
+        }
+        self
+    }
+
+    /// The runs of `rrl reproduce --compare`, each with a name: exact gradients, then the
+    /// `score`, `baseline` and `model-based` estimators (the last with the moving average
+    /// [`COMPARE_EMA`] and the jackknife), all on this preset's settings (seed, batch sizes).
+    pub fn compare_variants(&self) -> Vec<(&'static str, Algorithm1Settings)> {
+        let with = |mode, estimator, ema| Algorithm1Settings {
+            mode,
+            estimator,
+            ema,
+            ..self.settings.clone()
+        };
+        vec![
+            ("exact", with(GradientMode::Exact, Estimator::Score, 0.0)),
+            ("score", with(GradientMode::Sampled, Estimator::Score, 0.0)),
+            (
+                "baseline",
+                with(GradientMode::Sampled, Estimator::Baseline, 0.0),
+            ),
+            (
+                "model-based",
+                with(GradientMode::Sampled, Estimator::ModelBased, COMPARE_EMA),
+            ),
+        ]
+    }
+}
+
+/// One row of the comparison table of `rrl reproduce --compare`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct CompareRow {
+    /// The run's name (`exact`, `score`, `baseline`, `model-based`).
+    pub name: String,
+    /// `‖(G_θ, G_ξ)‖` at the returned iterate.
+    pub final_norm: f64,
+    /// Its mean over the last [`COMPARE_TAIL`] records.
+    pub mean_last_50: f64,
+    /// `final_norm` over the exact run's.
+    pub ratio_to_exact: f64,
+    /// Transitions sampled.
+    pub samples: u64,
+    /// Seconds the solver ran.
+    pub seconds: f64,
+}
+
+impl CompareRow {
+    /// The row of a run from its records and result; `exact_final` is the exact run's final
+    /// norm.
+    pub fn new(
+        name: &str,
+        records: &[IterRecord],
+        result: &crate::solve::algorithm1::Algorithm1Result,
+        exact_final: f64,
+    ) -> Self {
+        let tail = &records[records.len().saturating_sub(COMPARE_TAIL)..];
+        let mean =
+            tail.iter().map(IterRecord::grad_map_total).sum::<f64>() / tail.len().max(1) as f64;
+        CompareRow {
+            name: name.to_string(),
+            final_norm: result.grad_map_total(),
+            mean_last_50: mean,
+            ratio_to_exact: result.grad_map_total() / exact_final,
+            samples: result.samples,
+            seconds: result.seconds,
+        }
+    }
+}
+
 impl Default for PaperAppendixA {
     fn default() -> Self {
         Self::new()
@@ -176,11 +268,7 @@ pub struct SummaryStart {
 impl PaperAppendixA {
     /// `"sampled"` or `"exact"`.
     pub fn mode(&self) -> &'static str {
-        if self.settings.mode == GradientMode::Exact {
-            "exact"
-        } else {
-            "sampled"
-        }
+        mode_name(&self.settings)
     }
 
     /// The summary of a run of this preset: its result and its first record (the start).
@@ -190,14 +278,25 @@ impl PaperAppendixA {
         first: &crate::solve::IterRecord,
         quick: bool,
     ) -> Summary {
+        self.summary_with(&self.settings, result, first, quick)
+    }
+
+    /// [`Self::summary`] of a run with other settings than the preset's own (`--compare`).
+    pub fn summary_with(
+        &self,
+        settings: &Algorithm1Settings,
+        result: &crate::solve::algorithm1::Algorithm1Result,
+        first: &crate::solve::IterRecord,
+        quick: bool,
+    ) -> Summary {
         Summary {
             experiment: "paper-appendix-a",
-            mode: self.mode(),
+            mode: mode_name(settings),
             quick,
             version: crate::VERSION,
-            seed: self.settings.seed,
+            seed: settings.seed,
             status: result.status,
-            settings: self.settings.clone(),
+            settings: settings.clone(),
             model: SummaryModel {
                 states: self.mdp.n_states(),
                 actions: self.mdp.n_actions(),

@@ -182,3 +182,48 @@ fn large_batches_track_the_exact_run() {
         "larger batches should track more closely: {large:e} vs {small:e}"
     );
 }
+
+/// The estimators of issue 15 on the paper's experiment (one seed; the note reports three):
+/// `model-based` with the moving average at the paper's budget, and `baseline` at 30 times
+/// the budget (scaled-down run), end within 2.5 times the exact mode's final norm, where the
+/// paper's estimator stays above 10 times.
+#[test]
+fn model_based_and_baseline_estimators_approach_the_exact_run() {
+    use rrl::solve::algorithm1::Estimator;
+    let final_norm = |p: &PaperAppendixA| {
+        solve(
+            &p.problem,
+            &p.set,
+            p.settings.clone(),
+            p.theta0.clone(),
+            p.xi0.clone(),
+        )
+        .0
+        .grad_map_total()
+    };
+    let exact = final_norm(&PaperAppendixA::new().exact());
+    let mut mb = PaperAppendixA::new();
+    mb.settings.estimator = Estimator::ModelBased;
+    mb.settings.ema = 0.2;
+    let model_based = final_norm(&mb);
+    assert!(
+        model_based <= 2.5 * exact,
+        "model-based + EMA: {model_based:.4e} against exact {exact:.4e}"
+    );
+
+    let exact_quick = final_norm(&PaperAppendixA::new().quick().exact());
+    let mut bl = PaperAppendixA::new().quick().with_budget(30.0);
+    assert_eq!(bl.settings.groups[0].m_lambda, 450);
+    assert_eq!(bl.settings.groups[3].m_grad, 300);
+    bl.settings.estimator = Estimator::Baseline;
+    let baseline = final_norm(&bl);
+    assert!(
+        baseline <= 2.5 * exact_quick,
+        "baseline at 30x: {baseline:.4e} against exact {exact_quick:.4e}"
+    );
+    let score = final_norm(&PaperAppendixA::new().quick());
+    assert!(
+        score >= 10.0 * exact_quick,
+        "the paper's estimator at 1x: {score:.4e} against exact {exact_quick:.4e}"
+    );
+}

@@ -193,9 +193,10 @@ fn softmax_estimators_are_unbiased() {
     }
 }
 
-#[test]
-fn transition_cost_estimators_are_unbiased() {
-    // Four states, two actions, rows of two or three next states with their own costs.
+/// Four states, two actions, rows of two or three next states with their own costs; a
+/// utility of state entropy plus a linear cost on those transitions. Returns the problem, θ
+/// and ξ.
+fn transition_cost_problem() -> (Problem, Vec<f64>, Vec<f64>) {
     let mut b = MdpBuilder::new(4, 2, Sense::Cost);
     for s in 0..4 {
         for a in 0..2 {
@@ -228,6 +229,12 @@ fn transition_cost_estimators_are_unbiased() {
     );
     let theta = vec![0.3, 0.7, 0.6, 0.4, 0.5, 0.5, 0.2, 0.8];
     let xi = mdp.kernel().values().to_vec();
+    (problem, theta, xi)
+}
+
+#[test]
+fn transition_cost_estimators_are_unbiased() {
+    let (problem, theta, xi) = transition_cost_problem();
     for mode in [HorizonMode::Truncated, HorizonMode::Random] {
         check(
             &problem,
@@ -389,5 +396,203 @@ fn baseline_cuts_the_kernel_gradient_variance() {
         plain >= 100.0 * with,
         "variance {plain:.3e} without, {with:.3e} with the baseline: only {:.0}x",
         plain / with
+    );
+}
+
+/// `model-based` estimates at (θ, ξ) from `reps` calls, each with an occupancy batch and a
+/// gradient batch of `b` (SPEC §6), tangent parts, beside the exact tangent gradients.
+#[allow(clippy::type_complexity)]
+fn model_based_estimates(
+    problem: &Problem,
+    theta: &[f64],
+    xi: &[f64],
+    mode: HorizonMode,
+    b: Batch,
+    reps: usize,
+    jackknife: bool,
+) -> (Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<f64>, Vec<f64>) {
+    let mut ws = problem.workspace();
+    let mut gt = vec![0.0; problem.policy.n_params()];
+    let mut gx = vec![0.0; problem.kernel.n_params()];
+    problem
+        .gradients_into(&mut ws, theta, xi, &mut gt, &mut gx)
+        .unwrap();
+    let pi = problem.policy_of(theta);
+    let kernel = problem.kernel.kernel(xi);
+    let mut sampler = Sampler::new(kernel.pattern(), kernel.values(), &pi, &problem.initial);
+    let est = EstimatorSettings {
+        gamma: problem.gamma,
+        horizon_mode: mode,
+        scale: problem.settings.occupancy.scale(problem.gamma),
+        floor: 0.0,
+    };
+    let (pr, kr) = rows_of(problem);
+    let mut plug = sample::ModelBased::default();
+    let (mut th, mut xs) = (Vec::new(), Vec::new());
+    for rep in 0..reps {
+        let call = 2 * rep as u64;
+        let (c1, n1) = sample::transition_counts(&mut sampler, 9, call, b, &est);
+        let (c2, n2) = sample::transition_counts(&mut sampler, 9, call + 1, b, &est);
+        assert_eq!((c1.total(), c2.total()), (n1, n2), "every step is counted");
+        let (t, x) = plug
+            .estimate(problem, &mut ws, theta, xi, &c1, &c2, jackknife, 0.0)
+            .unwrap();
+        th.push(tangent(&t, &pr));
+        xs.push(tangent(&x, &kr));
+    }
+    (th, xs, tangent(&gt, &pr), tangent(&gx, &kr))
+}
+
+fn distance(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
+fn norm(a: &[f64]) -> f64 {
+    a.iter().map(|x| x * x).sum::<f64>().sqrt()
+}
+
+/// Root-mean-square relative error of the (θ, ξ) tangent estimates against the exact ones.
+fn rms_relative_error(th: &[Vec<f64>], xs: &[Vec<f64>], gt: &[f64], gx: &[f64]) -> f64 {
+    let exact = norm(gt).hypot(norm(gx));
+    let mse = th
+        .iter()
+        .zip(xs)
+        .map(|(t, x)| distance(t, gt).powi(2) + distance(x, gx).powi(2))
+        .sum::<f64>()
+        / th.len() as f64;
+    mse.sqrt() / exact
+}
+
+/// The `model-based` estimate is consistent: on the preset its relative error (tangent parts,
+/// where the signal is 10⁻⁴ of the raw gradient's size) shrinks like `1/√m`: each tenfold
+/// batch divides it by about √10 ≈ 3.2.
+#[test]
+fn model_based_converges_like_one_over_root_m() {
+    let p = PaperAppendixA::new();
+    let theta = interior_theta(&p);
+    let errors: Vec<f64> = [100, 1000, 10000]
+        .iter()
+        .map(|&m| {
+            let b = Batch {
+                trajectories: m,
+                horizon: 100,
+            };
+            let (th, xs, gt, gx) = model_based_estimates(
+                &p.problem,
+                &theta,
+                &p.xi0,
+                HorizonMode::Truncated,
+                b,
+                12,
+                true,
+            );
+            rms_relative_error(&th, &xs, &gt, &gx)
+        })
+        .collect();
+    eprintln!("relative errors at m = 100, 1000, 10000: {errors:?}");
+    for w in errors.windows(2) {
+        let ratio = w[0] / w[1];
+        assert!(
+            (2.0..5.0).contains(&ratio),
+            "errors {errors:?}: a tenfold batch divided the error by {ratio:.2}, not about 3.2"
+        );
+    }
+    assert!(errors[2] < 0.4, "errors {errors:?}");
+}
+
+/// Consistency beyond the preset, where the tangent signal is strong: costs on transitions
+/// with a direct policy, and with a softmax policy, the normalized occupancy and the random
+/// horizon: within a few percent of the exact tangent gradients at a large batch.
+#[test]
+fn model_based_is_consistent_for_other_problems() {
+    let b = Batch {
+        trajectories: 2000,
+        horizon: 100,
+    };
+    let (problem, theta, xi) = transition_cost_problem();
+    let (th, xs, gt, gx) =
+        model_based_estimates(&problem, &theta, &xi, HorizonMode::Truncated, b, 4, true);
+    let e = rms_relative_error(&th, &xs, &gt, &gx);
+    eprintln!("direct: {e}");
+    assert!(e < 0.05, "costs on transitions: error {e:.3}");
+
+    let shape = problem.shape();
+    let softmax = Problem {
+        policy: Arc::new(Softmax::new(shape, 10.0)),
+        settings: EvalSettings {
+            occupancy: rrl::eval::OccupancyMode::Normalized,
+            ..EvalSettings::default()
+        },
+        ..problem.clone()
+    };
+    let theta: Vec<f64> = (0..shape.len())
+        .map(|i| ((i * 13 % 7) as f64 - 3.0) * 0.3)
+        .collect();
+    let (th, xs, gt, gx) =
+        model_based_estimates(&softmax, &theta, &xi, HorizonMode::Random, b, 4, true);
+    let e = rms_relative_error(&th, &xs, &gt, &gx);
+    eprintln!("softmax: {e}");
+    assert!(
+        e < 0.05,
+        "softmax, normalized, random horizon: error {e:.3}"
+    );
+}
+
+/// The jackknife removes most of the plug-in's bias: at the preset's start with m = 10
+/// trajectories per batch, the mean of many estimates (the same samples with and without)
+/// is closer to the exact tangent gradient with it than without.
+#[test]
+fn jackknife_reduces_the_model_based_bias() {
+    let p = PaperAppendixA::new();
+    let problem = &p.problem;
+    let (theta, xi) = (&p.theta0, &p.xi0);
+    let b = Batch {
+        trajectories: 10,
+        horizon: 100,
+    };
+    let (np, nk) = (problem.policy.n_params(), problem.kernel.n_params());
+    let mut ws = problem.workspace();
+    let (mut gt, mut gx) = (vec![0.0; np], vec![0.0; nk]);
+    problem
+        .gradients_into(&mut ws, theta, xi, &mut gt, &mut gx)
+        .unwrap();
+    let (pr, kr) = rows_of(problem);
+    let exact = [tangent(&gt, &pr), tangent(&gx, &kr)].concat();
+    let pi = problem.policy_of(theta);
+    let mut sampler = Sampler::new(problem.kernel.pattern(), xi, &pi, &problem.initial);
+    let est = EstimatorSettings {
+        gamma: problem.gamma,
+        horizon_mode: HorizonMode::Truncated,
+        scale: 1.0,
+        floor: 0.0,
+    };
+    let mut plug = sample::ModelBased::default();
+    let calls = 60_000;
+    let (mut plain, mut jack) = (vec![0.0; exact.len()], vec![0.0; exact.len()]);
+    let (mut t, mut x) = (vec![0.0; np], vec![0.0; nk]);
+    let mut g = |c: &sample::TransitionCounts| -> Vec<f64> {
+        plug.gradients(problem, &mut ws, theta, xi, c, 0.0, &mut t, &mut x)
+            .unwrap();
+        [tangent(&t, &pr), tangent(&x, &kr)].concat()
+    };
+    for call in 0..calls {
+        let (c1, _) = sample::transition_counts(&mut sampler, 4, 2 * call, b, &est);
+        let (c2, _) = sample::transition_counts(&mut sampler, 4, 2 * call + 1, b, &est);
+        let (all, g1, g2) = (g(&c1.merged(&c2)), g(&c1), g(&c2));
+        for k in 0..exact.len() {
+            plain[k] += all[k] / calls as f64;
+            jack[k] += (2.0 * all[k] - 0.5 * (g1[k] + g2[k])) / calls as f64;
+        }
+    }
+    let bias = |m: &[f64]| distance(m, &exact) / norm(&exact);
+    let (bp, bj) = (bias(&plain), bias(&jack));
+    eprintln!("relative bias at m = 10: plain {bp:.4}, jackknife {bj:.4}");
+    assert!(
+        bj < 0.5 * bp,
+        "relative bias {bp:.4} without the jackknife, {bj:.4} with it"
     );
 }

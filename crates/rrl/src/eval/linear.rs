@@ -114,6 +114,9 @@ pub(crate) struct PolicyMatrix<'a> {
 /// Rows per rayon task in matrix-vector products; fixed so results do not depend on threads.
 pub(crate) const ROW_CHUNK: usize = 4096;
 
+/// Dense matrices with fewer entries than this are built on the calling thread.
+const DENSE_PARALLEL_ENTRIES: usize = 1 << 16;
+
 /// Runs `body(first_row, out_chunk)` over `out` in fixed chunks, in parallel when large.
 pub(crate) fn for_row_chunks(out: &mut [f64], body: impl Fn(usize, &mut [f64]) + Sync + Send) {
     if out.len() > ROW_CHUNK {
@@ -150,7 +153,7 @@ impl PolicyMatrix<'_> {
         if let Some(weights) = weights {
             weights.resize(pattern.nnz(), 0.0);
             let pieces = row_pieces(weights, ptr, n_rows(pattern), ROW_CHUNK * na);
-            pieces.into_par_iter().for_each(|(r0, r1, out)| {
+            let piece = |(r0, r1, out): (usize, usize, &mut [f64])| {
                 let base = ptr[r0];
                 for r in r0..r1 {
                     let w = pi[r];
@@ -158,7 +161,13 @@ impl PolicyMatrix<'_> {
                         out[k - base] = w * kernel[k];
                     }
                 }
-            });
+            };
+            // One piece stays on this thread: handing it to the pool costs more than the work.
+            if pieces.len() > 1 {
+                pieces.into_par_iter().for_each(piece);
+            } else {
+                pieces.into_iter().for_each(piece);
+            }
         }
         let Some(weights_t) = weights_t else { return };
         // One pass over the entries in order, each at the next free place of its column: the
@@ -402,31 +411,34 @@ impl LinearWorkspace {
         // B = Aᵀ, so that row s of A is the contiguous column s of B; columns in parallel.
         let (ptr, cols, na) = (m.pattern.row_ptr(), m.pattern.cols(), m.pattern.n_actions());
         let (kernel, pi, g) = (m.kernel, m.pi, m.gamma);
-        self.dense_a
-            .par_chunks_mut(n)
-            .enumerate()
-            .for_each(|(s, col)| {
-                col.fill(0.0);
-                for a in 0..na {
-                    let r = s * na + a;
-                    let (lo, hi) = (ptr[r], ptr[r + 1]);
-                    let w = g * pi[r];
-                    if w == 0.0 {
-                        continue;
+        let column = |(s, col): (usize, &mut [f64])| {
+            col.fill(0.0);
+            for a in 0..na {
+                let r = s * na + a;
+                let (lo, hi) = (ptr[r], ptr[r + 1]);
+                let w = g * pi[r];
+                if w == 0.0 {
+                    continue;
+                }
+                if hi - lo == n {
+                    // A dense row: next states are 0..n in order.
+                    for (c, p) in col.iter_mut().zip(&kernel[lo..hi]) {
+                        *c -= w * p;
                     }
-                    if hi - lo == n {
-                        // A dense row: next states are 0..n in order.
-                        for (c, p) in col.iter_mut().zip(&kernel[lo..hi]) {
-                            *c -= w * p;
-                        }
-                    } else {
-                        for k in lo..hi {
-                            col[cols[k] as usize] -= w * kernel[k];
-                        }
+                } else {
+                    for k in lo..hi {
+                        col[cols[k] as usize] -= w * kernel[k];
                     }
                 }
-                col[s] += 1.0;
-            });
+            }
+            col[s] += 1.0;
+        };
+        // Small matrices stay on this thread: handing them to the pool costs more than the work.
+        if n * (n + na) < DENSE_PARALLEL_ENTRIES {
+            self.dense_a.chunks_mut(n).enumerate().for_each(column);
+        } else {
+            self.dense_a.par_chunks_mut(n).enumerate().for_each(column);
+        }
     }
 
     fn factor_dense_lu(&mut self) {

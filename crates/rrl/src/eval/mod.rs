@@ -140,8 +140,7 @@ impl Evaluation {
         let pieces = crate::model::row_pieces(out, ptr, rows, 64);
         let (v, occ, g) = (&self.v, &self.occupancy, self.gamma);
         let ec = &self.entry_cost[..];
-        use rayon::prelude::*;
-        pieces.into_par_iter().for_each(|(r0, r1, o)| {
+        let piece = |(r0, r1, o): (usize, usize, &mut [f64])| {
             let base = ptr[r0];
             for r in r0..r1 {
                 let w = g * occ[r];
@@ -161,7 +160,14 @@ impl Evaluation {
                     }
                 }
             }
-        });
+        };
+        // One piece stays on this thread: handing it to the pool costs more than the work.
+        if pieces.len() > 1 {
+            use rayon::prelude::*;
+            pieces.into_par_iter().for_each(piece);
+        } else {
+            pieces.into_iter().for_each(piece);
+        }
     }
 }
 
@@ -200,6 +206,8 @@ pub struct Evaluator {
     d: Vec<f64>,
     linear: LinearWorkspace,
     eval: Evaluation,
+    /// `max(λ, δ)` for [`Self::evaluate_floored`].
+    floored: Vec<f64>,
 }
 
 impl Evaluator {
@@ -213,6 +221,7 @@ impl Evaluator {
             d: vec![0.0; shape.n_states],
             linear: LinearWorkspace::default(),
             eval: Evaluation::new(shape),
+            floored: Vec::new(),
         }
     }
 
@@ -312,6 +321,23 @@ impl Evaluator {
         pi: &[f64],
         utility: &dyn Utility,
     ) -> Result<&Evaluation, EvalError> {
+        self.evaluate_floored(gamma, initial, p, vals, pi, utility, 0.0)
+    }
+
+    /// [`Self::evaluate_on`] with `f` and `r = ∇f` taken at `max(λ, δ)`, `δ = floor ×` the
+    /// total mass (SPEC §4): for kernels estimated from samples, under which a state can be
+    /// unreachable although the model reaches it. `floor = 0` is [`Self::evaluate_on`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn evaluate_floored(
+        &mut self,
+        gamma: f64,
+        initial: &[f64],
+        p: &Pattern,
+        vals: &[f64],
+        pi: &[f64],
+        utility: &dyn Utility,
+        floor: f64,
+    ) -> Result<&Evaluation, EvalError> {
         let shape = self.eval.shape;
         let (ns, na) = (shape.n_states, shape.n_actions);
         self.check(p, vals, initial, pi)?;
@@ -330,8 +356,17 @@ impl Evaluator {
                 e.occupancy[s * na + a] = e.state_occupancy[s] * pi[s * na + a];
             }
         }
-        e.objective = utility.value(shape, &e.occupancy)?;
-        utility.pseudo_cost(shape, &e.occupancy, &mut e.pseudo_cost)?;
+        if floor > 0.0 {
+            let delta = floor * scale / (1.0 - gamma);
+            self.floored.clear();
+            self.floored
+                .extend(e.occupancy.iter().map(|&x| x.max(delta)));
+            e.objective = utility.value(shape, &self.floored)?;
+            utility.pseudo_cost(shape, &self.floored, &mut e.pseudo_cost)?;
+        } else {
+            e.objective = utility.value(shape, &e.occupancy)?;
+            utility.pseudo_cost(shape, &e.occupancy, &mut e.pseudo_cost)?;
+        }
         match utility.transition_cost() {
             Some(tc) => {
                 // The costs over this pattern, kept while pattern and costs stay the same.
@@ -500,6 +535,48 @@ impl Problem {
         g_xi: &mut [f64],
     ) -> Result<f64, EvalError> {
         self.evaluate(ws, theta, xi)?;
+        Ok(self.gradients_of_last(ws, theta, xi, g_theta, g_xi))
+    }
+
+    /// Theorem 1 at `π_θ` and the kernel values `kernel` (over the kernel
+    /// parameterization's pattern) in place of `ξ`'s own, with `f` taken at `max(λ, δ)`
+    /// (`floor`, as in [`Evaluator::evaluate_floored`]); the kernel gradient goes through the
+    /// parameterization's chain rule at `ξ`. This is the plug-in of the `model-based`
+    /// estimator (SPEC §6), with `kernel` a kernel estimated from sampled transitions.
+    #[allow(clippy::too_many_arguments)]
+    pub fn gradients_at_kernel(
+        &self,
+        ws: &mut ProblemWorkspace,
+        theta: &[f64],
+        xi: &[f64],
+        kernel: &[f64],
+        floor: f64,
+        g_theta: &mut [f64],
+        g_xi: &mut [f64],
+    ) -> Result<f64, EvalError> {
+        self.policy.policy(theta, &mut ws.pi);
+        ws.evaluator.evaluate_floored(
+            self.gamma,
+            &self.initial,
+            self.kernel.pattern(),
+            kernel,
+            &ws.pi,
+            self.utility.as_ref(),
+            floor,
+        )?;
+        Ok(self.gradients_of_last(ws, theta, xi, g_theta, g_xi))
+    }
+
+    /// The gradients of the evaluation `ws` holds (at `π_θ`), the kernel's by the chain rule
+    /// at `ξ`; returns its `F`.
+    fn gradients_of_last(
+        &self,
+        ws: &mut ProblemWorkspace,
+        theta: &[f64],
+        xi: &[f64],
+        g_theta: &mut [f64],
+        g_xi: &mut [f64],
+    ) -> f64 {
         let e = ws.evaluator.last();
         self.policy
             .gradient(theta, &ws.pi, e.gradient_inputs(), g_theta);
@@ -510,7 +587,7 @@ impl Problem {
             e.direct_kernel_gradient(self.kernel.pattern(), &mut ws.direct);
             self.kernel.gradient(xi, &ws.direct, g_xi);
         }
-        Ok(e.objective)
+        e.objective
     }
 
     /// The current policy `π_θ` (after [`Self::evaluate`]).

@@ -7,6 +7,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use crate::eval::{EvalError, Problem, ProblemWorkspace};
 use crate::kernel::KernelParameterization;
 use crate::model::Pattern;
 use crate::policy::PolicyParameterization;
@@ -409,6 +410,43 @@ fn batch<F>(
 where
     F: Fn(&[Step], &mut Vec<f64>, &mut [f64]) + Sync,
 {
+    let (parts, count) = batch_groups(
+        sampler,
+        seed,
+        call,
+        b,
+        s,
+        || vec![0.0; dim],
+        |steps, scratch, acc: &mut Vec<f64>| visit(steps, scratch, acc),
+    );
+    let mut total = vec![0.0; dim];
+    for p in parts {
+        for (t, x) in total.iter_mut().zip(&p) {
+            *t += x;
+        }
+    }
+    let factor = s.scale / b.trajectories as f64;
+    total.iter_mut().for_each(|x| *x *= factor);
+    (total, count)
+}
+
+/// Runs `m` trajectories of estimator call `call` in groups of [`GROUP`], each group folding
+/// its trajectories into an accumulator `new_acc()` by `visit(steps, scratch, acc)`; returns
+/// the groups' accumulators in order and the number of sampled transitions.
+fn batch_groups<A, N, F>(
+    sampler: &mut Sampler<'_>,
+    seed: u64,
+    call: u64,
+    b: Batch,
+    s: &EstimatorSettings,
+    new_acc: N,
+    visit: F,
+) -> (Vec<A>, u64)
+where
+    A: Send,
+    N: Fn() -> A + Sync,
+    F: Fn(&[Step], &mut Vec<f64>, &mut A) + Sync,
+{
     let groups = b.trajectories.div_ceil(GROUP);
     let log_gamma = s.gamma.ln();
     let length = |rng: &mut ChaCha8Rng| match s.horizon_mode {
@@ -426,7 +464,7 @@ where
     };
     // One group of trajectories, each drawn by `draw(rng, len, steps)`.
     let group = |g: usize, draw: &mut dyn FnMut(&mut ChaCha8Rng, usize, &mut Vec<Step>)| {
-        let mut acc = vec![0.0; dim];
+        let mut acc = new_acc();
         let mut steps = Vec::with_capacity(b.horizon + 1);
         let mut scratch = Vec::with_capacity(b.horizon + 1);
         let mut count = 0u64;
@@ -441,7 +479,7 @@ where
     };
     // Small batches stay on this thread (waking the pool costs more than the work) and build
     // the alias tables of the rows they reach; large ones build every table first.
-    let parts: Vec<(Vec<f64>, u64)> = if b.trajectories * b.horizon >= PARALLEL_MIN_STEPS {
+    let parts: Vec<(A, u64)> = if b.trajectories * b.horizon >= PARALLEL_MIN_STEPS {
         sampler.kernel.build_all();
         sampler.policy.build_all();
         let shared = &*sampler;
@@ -458,17 +496,8 @@ where
             .map(|g| group(g, &mut |rng, len, out| sampler.trajectory(rng, len, out)))
             .collect()
     };
-    let mut total = vec![0.0; dim];
-    let mut count = 0;
-    for (p, c) in parts {
-        for (t, x) in total.iter_mut().zip(&p) {
-            *t += x;
-        }
-        count += c;
-    }
-    let factor = s.scale / b.trajectories as f64;
-    total.iter_mut().for_each(|x| *x *= factor);
-    (total, count)
+    let count = parts.iter().map(|p| p.1).sum();
+    (parts.into_iter().map(|p| p.0).collect(), count)
 }
 
 /// Weight of step `h`: `γ^h` truncated, 1 with a random horizon.
@@ -675,10 +704,234 @@ pub fn kernel_gradient_estimate(
     )
 }
 
+/// Sampled transitions counted per pattern entry, stored sparsely: the visited entries in
+/// increasing order with their counts `N(s,a,s')` (SPEC §6, `model-based`).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct TransitionCounts {
+    entries: Vec<(u32, u64)>,
+}
+
+impl TransitionCounts {
+    /// Counts the pattern entries in `visited` (in any order) of a pattern with `nnz` entries:
+    /// through a dense count array when the pattern is small beside the sample, else by
+    /// sorting (the same counts either way).
+    pub fn count(visited: Vec<u32>, nnz: usize) -> Self {
+        if nnz > 4 * visited.len() {
+            return Self::from_entries(visited);
+        }
+        let mut dense = vec![0u64; nnz];
+        for &k in &visited {
+            dense[k as usize] += 1;
+        }
+        TransitionCounts {
+            entries: (0..nnz as u32).zip(dense).filter(|&(_, n)| n > 0).collect(),
+        }
+    }
+
+    /// Counts the pattern entries in `visited` (in any order), by sorting.
+    pub fn from_entries(mut visited: Vec<u32>) -> Self {
+        visited.sort_unstable();
+        let mut entries: Vec<(u32, u64)> = Vec::new();
+        for k in visited {
+            match entries.last_mut() {
+                Some((last, n)) if *last == k => *n += 1,
+                _ => entries.push((k, 1)),
+            }
+        }
+        TransitionCounts { entries }
+    }
+
+    /// The visited entries and their counts, in increasing entry order.
+    pub fn entries(&self) -> &[(u32, u64)] {
+        &self.entries
+    }
+
+    /// Transitions counted.
+    pub fn total(&self) -> u64 {
+        self.entries.iter().map(|e| e.1).sum()
+    }
+
+    /// The counts of both (`N = N₁ + N₂`).
+    pub fn merged(&self, other: &TransitionCounts) -> TransitionCounts {
+        let (a, b) = (&self.entries, &other.entries);
+        let mut entries = Vec::with_capacity(a.len() + b.len());
+        let (mut i, mut j) = (0, 0);
+        while i < a.len() || j < b.len() {
+            let next = match (a.get(i), b.get(j)) {
+                (Some(x), Some(y)) if x.0 == y.0 => {
+                    i += 1;
+                    j += 1;
+                    (x.0, x.1 + y.1)
+                }
+                (Some(x), Some(y)) if x.0 < y.0 => {
+                    i += 1;
+                    *x
+                }
+                (Some(x), None) => {
+                    i += 1;
+                    *x
+                }
+                (_, Some(y)) => {
+                    j += 1;
+                    *y
+                }
+                (None, None) => unreachable!("the loop condition"),
+            };
+            entries.push(next);
+        }
+        TransitionCounts { entries }
+    }
+
+    /// The maximum-likelihood kernel over `pattern` into `out`: `P̂(s'|s,a) = N(s,a,s')/N(s,a)`,
+    /// and the uniform distribution over the row's listed next states where `N(s,a) = 0`.
+    pub fn plug_in_kernel(&self, pattern: &Pattern, out: &mut [f64]) {
+        let ptr = pattern.row_ptr();
+        let mut next = 0; // the first count not yet placed
+        for r in 0..ptr.len().saturating_sub(1) {
+            let (lo, hi) = (ptr[r], ptr[r + 1]);
+            let start = next;
+            while next < self.entries.len() && (self.entries[next].0 as usize) < hi {
+                next += 1;
+            }
+            let row = &self.entries[start..next];
+            let o = &mut out[lo..hi];
+            if row.is_empty() {
+                o.fill(1.0 / (hi - lo).max(1) as f64);
+            } else {
+                let n: u64 = row.iter().map(|e| e.1).sum();
+                o.fill(0.0);
+                for &(k, c) in row {
+                    o[k as usize - lo] = c as f64 / n as f64;
+                }
+            }
+        }
+    }
+}
+
+/// The transitions of one batch of trajectories (every step's `s → s'`, in both horizon
+/// modes), counted per pattern entry; returns the counts and the transitions sampled.
+pub fn transition_counts(
+    sampler: &mut Sampler<'_>,
+    seed: u64,
+    call: u64,
+    b: Batch,
+    s: &EstimatorSettings,
+) -> (TransitionCounts, u64) {
+    let (parts, count) = batch_groups(
+        sampler,
+        seed,
+        call,
+        b,
+        s,
+        Vec::new,
+        |steps, _, acc: &mut Vec<u32>| acc.extend(steps.iter().map(|st| st.entry)),
+    );
+    let nnz = sampler.pattern.nnz();
+    (TransitionCounts::count(parts.concat(), nnz), count)
+}
+
+/// The `model-based` estimator (SPEC §6): Theorem 1 at `(π, P̂)` for the kernel `P̂`
+/// estimated from sampled transitions ([`TransitionCounts::plug_in_kernel`]), with a workspace
+/// reused across calls. It reads only the counts, `π` and `ρ`, never the kernel's values.
+#[derive(Clone, Debug, Default)]
+pub struct ModelBased {
+    p_hat: Vec<f64>,
+}
+
+impl ModelBased {
+    /// `F`, `∇_θ F` and `∇_ξ F` at `(π_θ, P̂)` for `P̂` of `counts` (the kernel gradient by the
+    /// parameterization's chain rule at `ξ`), with `f` taken at `max(λ, δ)` (`floor`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn gradients(
+        &mut self,
+        problem: &Problem,
+        ws: &mut ProblemWorkspace,
+        theta: &[f64],
+        xi: &[f64],
+        counts: &TransitionCounts,
+        floor: f64,
+        g_theta: &mut [f64],
+        g_xi: &mut [f64],
+    ) -> Result<f64, EvalError> {
+        let pattern = problem.kernel.pattern();
+        self.p_hat.resize(pattern.nnz(), 0.0);
+        counts.plug_in_kernel(pattern, &mut self.p_hat);
+        problem.gradients_at_kernel(ws, theta, xi, &self.p_hat, floor, g_theta, g_xi)
+    }
+
+    /// The estimate from the counts of an occupancy batch `c1` and a gradient batch `c2`:
+    /// `g(P̂_{B₁∪B₂})`, or with `jackknife` `2 g(P̂_{B₁∪B₂}) − ½ [g(P̂_{B₁}) + g(P̂_{B₂})]`,
+    /// which removes the `O(1/m)` part of the bias. Returns `(ĝ_θ, ĝ_ξ)`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn estimate(
+        &mut self,
+        problem: &Problem,
+        ws: &mut ProblemWorkspace,
+        theta: &[f64],
+        xi: &[f64],
+        c1: &TransitionCounts,
+        c2: &TransitionCounts,
+        jackknife: bool,
+        floor: f64,
+    ) -> Result<(Vec<f64>, Vec<f64>), EvalError> {
+        let (np, nk) = (problem.policy.n_params(), problem.kernel.n_params());
+        let (mut gt, mut gx) = (vec![0.0; np], vec![0.0; nk]);
+        self.gradients(
+            problem,
+            ws,
+            theta,
+            xi,
+            &c1.merged(c2),
+            floor,
+            &mut gt,
+            &mut gx,
+        )?;
+        if jackknife {
+            gt.iter_mut().chain(gx.iter_mut()).for_each(|g| *g *= 2.0);
+            let (mut ht, mut hx) = (vec![0.0; np], vec![0.0; nk]);
+            for c in [c1, c2] {
+                self.gradients(problem, ws, theta, xi, c, floor, &mut ht, &mut hx)?;
+                for (g, h) in gt.iter_mut().zip(&ht).chain(gx.iter_mut().zip(&hx)) {
+                    *g -= 0.5 * h;
+                }
+            }
+        }
+        Ok((gt, gx))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::model::generators::uniform;
+
+    /// Counts, their merge and the plug-in kernel on a hand-checked example.
+    #[test]
+    fn counts_merge_and_plug_in() {
+        // Two states, one action: rows 0 -> {0, 1}, 1 -> {1} (entries 0, 1 | 2).
+        let pattern = Pattern::new(2, 1, vec![0, 2, 3], vec![0, 1, 1]);
+        let a = TransitionCounts::from_entries(vec![1, 0, 1, 1]);
+        assert_eq!(a.entries(), &[(0, 1), (1, 3)]);
+        let b = TransitionCounts::from_entries(vec![2, 1]);
+        assert_eq!(
+            TransitionCounts::count(vec![1, 0, 1, 1], 3),
+            a,
+            "dense counting"
+        );
+        assert_eq!(TransitionCounts::count(vec![2, 1], 30), b, "sorting");
+        let m = a.merged(&b);
+        assert_eq!(m.entries(), &[(0, 1), (1, 4), (2, 1)]);
+        assert_eq!(m.total(), 6);
+        let mut k = vec![9.0; 3];
+        a.plug_in_kernel(&pattern, &mut k);
+        assert_eq!(
+            k,
+            vec![0.25, 0.75, 1.0],
+            "row 1 unvisited: uniform over its one entry"
+        );
+        TransitionCounts::default().plug_in_kernel(&pattern, &mut k);
+        assert_eq!(k, vec![0.5, 0.5, 1.0]);
+    }
 
     /// Tables built row by row as trajectories reach them draw what tables built all at once
     /// draw (the parallel path), before and after the kernel and the policy are replaced.

@@ -88,6 +88,11 @@ pub enum Estimator {
     /// batch: unbiased for every direction tangent to the simplices (all Algorithm 1 uses),
     /// with far less variance.
     Baseline,
+    /// The certainty-equivalence plug-in: the kernel `P̂` estimated from the call's own sampled
+    /// transitions (both batches), then Theorem 1 at `(π, P̂)`, with a jackknife over the two
+    /// batches unless `jackknife = false`. Consistent but biased; it never reads the kernel's
+    /// values, only sampled transitions, `π` and `ρ`.
+    ModelBased,
 }
 
 /// Settings of Algorithm 1; defaults are the paper's Appendix-A values (SPEC §7).
@@ -126,6 +131,13 @@ pub struct Algorithm1Settings {
     pub mode: GradientMode,
     /// The sampled gradients' estimator (default `score`, the paper's).
     pub estimator: Estimator,
+    /// `model-based` only: `ĝ = 2 g(P̂_{B₁∪B₂}) − ½ [g(P̂_{B₁}) + g(P̂_{B₂})]` (default) in place
+    /// of `g(P̂_{B₁∪B₂})`.
+    pub jackknife: bool,
+    /// Weight `η` of an exponential moving average of each group's sampled gradient,
+    /// `m ← (1 − η) m + η ĝ`, started at the group's first estimate; 0 (default) is none. The
+    /// Phase-II proximal term is added outside it.
+    pub ema: f64,
     /// Master seed of the trajectory streams; in problem files it is `[solver] seed` (shared
     /// by every algorithm), so it is not one of these settings' own keys.
     #[serde(skip)]
@@ -158,6 +170,8 @@ impl Default for Algorithm1Settings {
             horizon: HorizonMode::Truncated,
             mode: GradientMode::Sampled,
             estimator: Estimator::Score,
+            jackknife: true,
+            ema: 0.0,
             seed: 0,
             floor: sample::DEFAULT_FLOOR,
         }
@@ -215,6 +229,13 @@ impl Algorithm1Settings {
         }
         if !(self.floor.is_finite() && self.floor >= 0.0) {
             return bad("floor", self.floor.to_string(), "must be non-negative");
+        }
+        if !(0.0..=1.0).contains(&self.ema) {
+            return bad(
+                "ema",
+                self.ema.to_string(),
+                "the moving-average weight must be in [0, 1] (0: none)",
+            );
         }
         Ok(())
     }
@@ -286,6 +307,10 @@ pub struct Algorithm1<'a> {
     kernel_buf: Vec<f64>,
     failure: Option<String>,
     interior_steps: usize,
+    /// Each group's moving average of its sampled gradients (empty until its first).
+    ema: [Vec<f64>; 4],
+    /// The `model-based` estimator's workspace.
+    model_based: sample::ModelBased,
 }
 
 /// The smallest policy entry a direct-policy iterate keeps when the utility takes logarithms
@@ -378,6 +403,8 @@ impl<'a> Algorithm1<'a> {
             kernel_buf,
             failure: None,
             interior_steps: 0,
+            ema: Default::default(),
+            model_based: Default::default(),
         })
     }
 
@@ -447,59 +474,88 @@ impl<'a> Algorithm1<'a> {
                 .set_kernel(kernel_at(p, &self.xi, &mut self.kernel_buf));
             self.kernel_stale = false;
         }
-        let (sampler, pi) = (&mut self.sampler, &self.pi);
         let seed = self.s.seed;
         let call = self.call;
         self.call += 2;
-        let (lam, n1) = sample::occupancy_estimate(
-            sampler,
-            seed,
-            call,
-            Batch {
-                trajectories: g.m_lambda,
-                horizon: g.h_lambda,
-            },
-            &self.est,
-            shape,
-        );
-        let mut r_hat = vec![0.0; shape.len()];
-        sample::pseudo_cost_estimate(p.utility.as_ref(), shape, &lam, &self.est, &mut r_hat)?;
-        let batch = Batch {
+        let b1 = Batch {
+            trajectories: g.m_lambda,
+            horizon: g.h_lambda,
+        };
+        let b2 = Batch {
             trajectories: g.m_grad,
             horizon: g.h_grad,
         };
-        let baseline = match self.s.estimator {
-            Estimator::Score => 0.0,
-            Estimator::Baseline => sample::scalar_baseline(&lam, &r_hat),
-        };
-        let (grad, n2) = if theta_side {
-            sample::policy_gradient_estimate(
-                sampler,
-                seed,
-                call + 1,
-                batch,
-                &self.est,
-                p.policy.as_ref(),
+        let mut grad = if self.s.estimator == Estimator::ModelBased {
+            let (c1, n1) = sample::transition_counts(&mut self.sampler, seed, call, b1, &self.est);
+            let (c2, n2) =
+                sample::transition_counts(&mut self.sampler, seed, call + 1, b2, &self.est);
+            self.samples += n1 + n2;
+            let (gt, gx) = self.model_based.estimate(
+                p,
+                &mut self.ws,
                 &self.theta,
-                pi,
-                &r_hat,
-                baseline,
-            )
-        } else {
-            sample::kernel_gradient_estimate(
-                sampler,
-                seed,
-                call + 1,
-                batch,
-                &self.est,
-                p.kernel.as_ref(),
                 &self.xi,
-                &r_hat,
-                baseline,
-                shape.n_actions,
-            )
+                &c1,
+                &c2,
+                self.s.jackknife,
+                self.s.floor,
+            )?;
+            if theta_side {
+                gt
+            } else {
+                gx
+            }
+        } else {
+            let (sampler, pi) = (&mut self.sampler, &self.pi);
+            let (lam, n1) = sample::occupancy_estimate(sampler, seed, call, b1, &self.est, shape);
+            let mut r_hat = vec![0.0; shape.len()];
+            sample::pseudo_cost_estimate(p.utility.as_ref(), shape, &lam, &self.est, &mut r_hat)?;
+            let baseline = match self.s.estimator {
+                Estimator::Baseline => sample::scalar_baseline(&lam, &r_hat),
+                _ => 0.0,
+            };
+            let (grad, n2) = if theta_side {
+                sample::policy_gradient_estimate(
+                    sampler,
+                    seed,
+                    call + 1,
+                    b2,
+                    &self.est,
+                    p.policy.as_ref(),
+                    &self.theta,
+                    pi,
+                    &r_hat,
+                    baseline,
+                )
+            } else {
+                sample::kernel_gradient_estimate(
+                    sampler,
+                    seed,
+                    call + 1,
+                    b2,
+                    &self.est,
+                    p.kernel.as_ref(),
+                    &self.xi,
+                    &r_hat,
+                    baseline,
+                    shape.n_actions,
+                )
+            };
+            self.samples += n1 + n2;
+            grad
         };
-        self.samples += n1 + n2;
+        let eta = self.s.ema;
+        if eta > 0.0 {
+            let m = &mut self.ema[group];
+            if m.is_empty() {
+                m.clone_from(&grad);
+            } else {
+                for (mi, gi) in m.iter_mut().zip(&grad) {
+                    *mi = (1.0 - eta) * *mi + eta * gi;
+                }
+                grad.clone_from(m);
+            }
+        }
         Ok(grad)
     }
 
