@@ -725,13 +725,17 @@ impl Problem {
 
 /// The paper's Appendix-A experiment: returns the summary and the history.
 #[pyfunction]
-#[pyo3(signature = (quick=false, exact=false, seed=0, batch=None))]
+#[pyo3(signature = (quick=false, exact=false, seed=0, batch=None, estimator="score", budget=None, ema=None))]
+#[allow(clippy::too_many_arguments)]
 fn reproduce<'py>(
     py: Python<'py>,
     quick: bool,
     exact: bool,
     seed: u64,
     batch: Option<usize>,
+    estimator: &str,
+    budget: Option<f64>,
+    ema: Option<f64>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let mut preset = rrl::preset::PaperAppendixA::new();
     if quick {
@@ -745,6 +749,32 @@ fn reproduce<'py>(
             return Err(input_error("batch must be at least 1"));
         }
         preset = preset.with_batch(m);
+    }
+    if let Some(x) = budget {
+        if !(x.is_finite() && x > 0.0) {
+            return Err(input_error(format!(
+                "budget must be positive and finite, got {x}"
+            )));
+        }
+        preset = preset.with_budget(x);
+    }
+    preset.settings.estimator = match estimator {
+        "score" => rrl::solve::algorithm1::Estimator::Score,
+        "baseline" => rrl::solve::algorithm1::Estimator::Baseline,
+        "model-based" => rrl::solve::algorithm1::Estimator::ModelBased,
+        other => {
+            return Err(input_error(format!(
+                "estimator {other:?}: expected \"score\", \"baseline\" or \"model-based\""
+            )))
+        }
+    };
+    if let Some(eta) = ema {
+        if !(0.0..=1.0).contains(&eta) {
+            return Err(input_error(format!(
+                "ema must be in [0, 1] (0: none), got {eta}"
+            )));
+        }
+        preset.settings.ema = eta;
     }
     preset.settings.seed = seed;
     let cancel = Arc::new(AtomicBool::new(false));

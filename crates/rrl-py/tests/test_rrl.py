@@ -80,6 +80,21 @@ def test_reproduce_matches_the_command_line(tmp_path):
         assert a == b
 
 
+def test_reproduce_estimators_match_the_command_line(tmp_path):
+    run = rrl.reproduce(quick=True, estimator="model-based", budget=2, ema=0.2, seed=5)
+    s = run["summary"]["settings"]
+    assert (s["estimator"], s["ema"], s["groups"][0]["m_lambda"]) == ("model-based", 0.2, 30)
+    subprocess.run([str(RRL_BIN), "--quiet", "reproduce", "--quick", "--estimator", "model-based",
+                    "--budget", "2", "--ema", "0.2", "--seed", "5", "--out", str(tmp_path)],
+                   check=True)
+    cli = json.loads((tmp_path / "summary.json").read_text())
+    assert cli["final"] == run["summary"]["final"]
+    with pytest.raises(ValueError, match="estimator"):
+        rrl.reproduce(quick=True, estimator="magic")
+    with pytest.raises(ValueError, match="budget"):
+        rrl.reproduce(quick=True, budget=0)
+
+
 def numpy_value_iteration(table, gamma, iters=5000):
     """V(s) = max_a sum p (r + gamma (1 - done) V(s')) from gymnasium's own P."""
     n = len(table)

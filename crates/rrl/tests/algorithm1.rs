@@ -95,6 +95,19 @@ fn same_seed_is_bit_identical_on_one_and_two_threads() {
     s.seed = 43;
     let (r3, _) = go(2, &s);
     assert_ne!(r3.xi, r1.xi);
+    // The other estimators too (model-based: counts, plug-in solves and the moving average).
+    for estimator in [
+        rrl::solve::algorithm1::Estimator::Baseline,
+        rrl::solve::algorithm1::Estimator::ModelBased,
+    ] {
+        s.estimator = estimator;
+        s.ema = 0.2;
+        let (a, _) = go(1, &s);
+        let (b, _) = go(2, &s);
+        assert_eq!(a.theta, b.theta, "{estimator:?}");
+        assert_eq!(a.xi, b.xi, "{estimator:?}");
+        assert_ne!(a.xi, r3.xi, "{estimator:?}");
+    }
 }
 
 /// A small problem where the kernel gradient's signal is strong: 4 states, 2 actions,

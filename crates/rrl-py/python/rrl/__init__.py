@@ -634,8 +634,12 @@ def sweep(sweep_file, out, **options):
 
 
 def reproduce(quick: bool = False, exact: bool = False, seed: int = 0,
-              batch: Optional[int] = None) -> Dict[str, Any]:
+              batch: Optional[int] = None, estimator: str = "score",
+              budget: Optional[float] = None, ema: Optional[float] = None) -> Dict[str, Any]:
     """The paper's Appendix-A experiment (``rrl reproduce``): returns ``{"summary": ...,
-    "log": [records]}``, the same numbers the command line writes."""
-    d = _rrl.reproduce(quick, exact, seed, batch)
+    "log": [records]}``, the same numbers the command line writes. ``estimator`` is
+    ``"score"`` (the paper's), ``"baseline"`` or ``"model-based"``; ``budget`` multiplies every
+    batch size; ``ema`` is the moving-average weight of the sampled gradients (as
+    ``rrl reproduce --estimator/--budget/--ema``)."""
+    d = _rrl.reproduce(quick, exact, seed, batch, estimator, budget, ema)
     return {"summary": json.loads(d["summary_json"]), "log": [json.loads(r) for r in d["log"]]}
