@@ -51,11 +51,11 @@ fn print_summary(s: &Report, to_stderr: bool) {
     }
 }
 
-/// Streams the result JSON into place (never a copy of it in memory): one line per top-level
+/// Streams the result JSON into a staged file (never a copy of it in memory): one line per top-level
 /// key, its value compact, so that a 100,000-state kernel is not four million lines.
-fn write_result(out: &Path, s: &Solution) -> Result<()> {
+fn stage_result(out: &Path, s: &Solution) -> Result<Option<output::Staged>> {
     use serde::Serialize;
-    output::write_stream(out, |w| {
+    output::stage_stream(out, |w| {
         let mut ser = serde_json::Serializer::with_formatter(&mut *w, TopLevelLines::default());
         s.serialize(&mut ser).map_err(std::io::Error::other)?;
         w.write_all(b"\n")
@@ -105,12 +105,16 @@ fn finish(
     out: Option<&Path>,
     dense_kernel: bool,
     quiet: bool,
+    mut files: output::StagedSet,
 ) -> Result<ExitCode> {
     if let Some(out) = out {
         let solution =
             Solution::from_report(report, &built.spec, dense_kernel).map_err(anyhow::Error::msg)?;
-        write_result(out, &solution)?;
+        if let Some(staged) = stage_result(out, &solution)? {
+            files.push(staged);
+        }
     }
+    files.commit()?;
     let to_stdout = out.is_some_and(output::is_stdout);
     if !quiet {
         print_summary(report, to_stdout);
@@ -155,17 +159,19 @@ pub fn solve(
         }
         rrl::problem::solve(&built, &mut observers, Limits::default())?
     };
+    let mut files = output::StagedSet::default();
     if let (Some(mut j), Some(staged), Some(path)) = (jsonl, staged_log, log) {
         if let Some(e) = j.error.take() {
             return Err(e).context(format!("writing {}", path.display()));
         }
         drop(j);
-        staged.commit()?;
+        files.push(staged);
     }
     if certify {
         rrl::problem::certify(&built, &mut report)?;
     }
-    finish(&report, &built, out, dense_kernel, quiet)
+    // The log and the result are renamed into place together, once both are written.
+    finish(&report, &built, out, dense_kernel, quiet, files)
 }
 
 /// `rrl evaluate` (worst case of a policy) and `rrl certify` (the same plus a lower bound).
@@ -188,7 +194,14 @@ pub fn policy_command(
         report.command = rrl::problem::Command::Certify;
         rrl::problem::certify(&built, &mut report)?;
     }
-    finish(&report, &built, out, dense_kernel, quiet)
+    finish(
+        &report,
+        &built,
+        out,
+        dense_kernel,
+        quiet,
+        output::StagedSet::default(),
+    )
 }
 
 /// Model formats of `rrl convert`.

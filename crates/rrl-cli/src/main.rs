@@ -160,6 +160,9 @@ enum Command {
         #[arg(long, default_value = "results/paper-appendix-a")]
         out: PathBuf,
     },
+    /// Panics on purpose (tests the guard that turns a panic into exit 3).
+    #[command(name = "__panic", hide = true)]
+    Panic,
     /// Print a shell completion script (e.g. `rrl completions bash > ~/.local/share/bash-completion/completions/rrl`).
     Completions {
         /// The shell.
@@ -192,10 +195,45 @@ fn keep_large_buffers_out_of_the_heap() {
     }
 }
 
+/// Any panic is a bug: the user gets one line naming it and where it happened, asking for a
+/// report, and exit code 3 — never a backtrace dump (unless RUST_BACKTRACE asks for one).
+fn install_panic_guard() {
+    std::panic::set_hook(Box::new(|info| {
+        static ONCE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+        if ONCE.swap(true, std::sync::atomic::Ordering::SeqCst) {
+            return;
+        }
+        let message = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "(no message)".into());
+        let at = info
+            .location()
+            .map(|l| format!(" at {}:{}:{}", l.file(), l.line(), l.column()))
+            .unwrap_or_default();
+        eprintln!(
+            "error: internal error in rrl {}, please report it with the command and its input: {message}{at}",
+            rrl::VERSION
+        );
+        if std::env::var_os("RUST_BACKTRACE").is_some_and(|v| v != "0") {
+            eprintln!("{}", std::backtrace::Backtrace::force_capture());
+        }
+    }));
+}
+
 fn main() -> ExitCode {
     keep_large_buffers_out_of_the_heap();
+    output::handle_interrupts();
+    install_panic_guard();
     let cli = Cli::parse();
-    match real_main(cli) {
+    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| real_main(cli)));
+    let Ok(outcome) = outcome else {
+        output::remove_staged();
+        return ExitCode::from(3);
+    };
+    match outcome {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
@@ -317,6 +355,7 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
         } => scale::run(&sizes, limit, &out, pool.current_num_threads(), quiet)
             .map(|_| ExitCode::SUCCESS),
         Command::Bench { quick, .. } => pool.install(|| commands::bench(quick, quiet)),
+        Command::Panic => panic!("rrl __panic was asked to panic"),
         Command::Completions { shell } => {
             use clap::CommandFactory;
             clap_complete::generate(shell, &mut Cli::command(), "rrl", &mut std::io::stdout());

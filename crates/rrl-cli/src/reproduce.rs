@@ -69,13 +69,14 @@ impl Options {
 }
 
 /// Runs Algorithm 1 on the preset with `settings`, logging every record to `log_path`
-/// (staged, committed once the run ended); returns the result and the records.
+/// (staged, for the caller to commit with the other files); returns the result, the records
+/// and the staged log.
 fn run_logged(
     preset: &PaperAppendixA,
     settings: Algorithm1Settings,
     log_path: &Path,
     quiet: bool,
-) -> Result<(Algorithm1Result, Vec<IterRecord>)> {
+) -> Result<(Algorithm1Result, Vec<IterRecord>, output::Staged)> {
     let log_tmp = output::Staged::new(log_path)?;
     let mut log = JsonlLog::new(std::io::BufWriter::new(log_tmp.create()?));
     let mut history = History::default();
@@ -95,8 +96,25 @@ fn run_logged(
         return Err(e).context(format!("writing {}", log_path.display()));
     }
     drop(log);
-    log_tmp.commit()?;
-    Ok((result, history.0))
+    Ok((result, history.0, log_tmp))
+}
+
+/// The marker `rrl reproduce` writes into its folder after every other file is in place: a
+/// folder without it holds an interrupted run's files (or none).
+pub const MARKER: &str = ".complete";
+
+/// Puts the staged files of a run into `out` together: the marker goes first, then every file
+/// is renamed into place, then the marker is written again, naming the files.
+fn commit_folder(out: &Path, files: output::StagedSet, names: &[String]) -> Result<()> {
+    let marker = out.join(MARKER);
+    match std::fs::remove_file(&marker) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(e).with_context(|| format!("removing {}", marker.display())),
+    }
+    files.commit()?;
+    let text = serde_json::json!({ "version": rrl::VERSION, "files": names });
+    output::write_text(&marker, &(text.to_string() + "\n"))
 }
 
 fn exit_code(status: Status) -> ExitCode {
@@ -111,23 +129,29 @@ pub fn single(options: &Options, out: &Path, quiet: bool) -> Result<ExitCode> {
     let preset = options.preset()?;
     let quick = options.quick;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let (result, records) = run_logged(
+    let mut files = output::StagedSet::default();
+    let (result, records, log) = run_logged(
         &preset,
         preset.settings.clone(),
         &out.join("log.jsonl"),
         quiet,
     )?;
+    files.push(log);
     let first = &records[0];
     let summary = preset.summary(&result, first, quick);
-    output::write_text(
+    files.push(output::stage_text(
         &out.join("summary.json"),
         &(serde_json::to_string_pretty(&summary)? + "\n"),
-    )?;
+    )?);
     let title = preset.title(quick);
     for ext in ["png", "svg"] {
         let p = out.join(format!("figure.{ext}"));
-        output::write_figure(&p, |tmp| plot::plot_records(&records, &title, tmp))?;
+        files.push(output::stage_figure(&p, |tmp| {
+            plot::plot_records(&records, &title, tmp)
+        })?);
     }
+    let names = ["log.jsonl", "summary.json", "figure.png", "figure.svg"].map(String::from);
+    commit_folder(out, files, &names)?;
     if !quiet {
         let (t0, t1) = (summary.initial.grad_map_total, summary.last.grad_map_total);
         println!(
@@ -178,9 +202,13 @@ pub fn compare(options: &Options, out: &Path, quiet: bool) -> Result<ExitCode> {
     let quick = options.quick;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut runs = Vec::new();
+    let mut files = output::StagedSet::default();
+    let mut names = Vec::new();
     for (name, settings) in preset.compare_variants() {
         let log = out.join(format!("log-{name}.jsonl"));
-        let (result, records) = run_logged(&preset, settings.clone(), &log, quiet)?;
+        let (result, records, staged) = run_logged(&preset, settings.clone(), &log, quiet)?;
+        files.push(staged);
+        names.push(format!("log-{name}.jsonl"));
         let summary = preset.summary_with(&settings, &result, &records[0], quick);
         runs.push((name, result, records, summary));
     }
@@ -200,10 +228,10 @@ pub fn compare(options: &Options, out: &Path, quiet: bool) -> Result<ExitCode> {
             .map(|(n, _, _, s)| (n.to_string(), s.clone()))
             .collect(),
     };
-    output::write_text(
+    files.push(output::stage_text(
         &out.join("summary.json"),
         &(serde_json::to_string_pretty(&summary)? + "\n"),
-    )?;
+    )?);
     let title = format!(
         "Algorithm 1 on the paper's preset: estimators compared{}",
         if quick { " (quick)" } else { "" }
@@ -212,8 +240,12 @@ pub fn compare(options: &Options, out: &Path, quiet: bool) -> Result<ExitCode> {
         runs.iter().map(|(n, _, r, _)| (*n, r.as_slice())).collect();
     for ext in ["png", "svg"] {
         let p = out.join(format!("figure.{ext}"));
-        output::write_figure(&p, |tmp| plot::plot_compare(&lines, &title, tmp))?;
+        files.push(output::stage_figure(&p, |tmp| {
+            plot::plot_compare(&lines, &title, tmp)
+        })?);
     }
+    names.extend(["summary.json", "figure.png", "figure.svg"].map(String::from));
+    commit_folder(out, files, &names)?;
     if !quiet {
         println!(
             "paper-appendix-a, estimators compared (seed {}{}):",

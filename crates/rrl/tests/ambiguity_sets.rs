@@ -682,7 +682,7 @@ fn every_set_stays_exact_with_floors() {
     ];
     let mut checked = 0;
     for (mi, (mdp, support)) in models.iter().enumerate() {
-        let nominal = rrl::ambiguity::nominal_on_support(mdp.kernel(), *support);
+        let nominal = rrl::ambiguity::nominal_on_support(mdp.kernel(), *support).unwrap();
         let p = nominal.pattern().clone();
         let (ns, na) = (p.n_states(), p.n_actions());
         // The largest floor every row admits: 1/len and the smallest nominal entry.

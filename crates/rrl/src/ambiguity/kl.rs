@@ -49,7 +49,7 @@ impl KlBall {
                 reason: format!("floor {floor} is not supported (use floor = 0)"),
             });
         }
-        let nominal = nominal_on_support(nominal, support);
+        let nominal = nominal_on_support(nominal, support)?;
         let p = nominal.pattern();
         let radius = resolve_radius(
             "sa-rect-kl",

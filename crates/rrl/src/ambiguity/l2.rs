@@ -49,7 +49,7 @@ impl L2Ball {
         support: Support,
         floor: f64,
     ) -> Result<Self, AmbiguityError> {
-        let nominal = nominal_on_support(nominal, support);
+        let nominal = nominal_on_support(nominal, support)?;
         check_floor(name, &nominal, floor)?;
         let p = nominal.pattern().clone();
         let (ns, na) = (p.n_states(), p.n_actions());

@@ -84,6 +84,9 @@ pub enum AmbiguityError {
         /// What is wrong, with the names there are.
         message: String,
     },
+    #[error("{0}")]
+    /// The set would be larger than [`crate::model::limits`] allow.
+    Size(String),
     #[error("floor {floor} is negative or not finite")]
     /// Floor `floor` is negative or not finite.
     FloorValue {
@@ -444,13 +447,19 @@ impl SetKind {
     }
 }
 
-/// The nominal kernel on the pattern the support rule allows.
-pub fn nominal_on_support(nominal: &Kernel, support: Support) -> Kernel {
+/// The nominal kernel on the pattern the support rule allows; `full` support on a model whose
+/// dense pattern (`S·A·S` entries) exceeds [`crate::model::limits`] is an error.
+pub fn nominal_on_support(nominal: &Kernel, support: Support) -> Result<Kernel, AmbiguityError> {
     match support {
-        Support::Nominal => nominal.clone(),
+        Support::Nominal => Ok(nominal.clone()),
         Support::Full => {
             let p = nominal.pattern();
-            nominal.on_pattern(Arc::new(Pattern::dense(p.n_states(), p.n_actions())))
+            let (ns, na) = (p.n_states() as u64, p.n_actions() as u64);
+            crate::model::limits::check(ns, na, ns.saturating_mul(ns).saturating_mul(na))
+                .map_err(|e| AmbiguityError::Size(format!(
+                    "support = \"full\" lists every next state of every pair: {e}; use support = \"nominal\""
+                )))?;
+            Ok(nominal.on_pattern(Arc::new(Pattern::dense(p.n_states(), p.n_actions()))))
         }
     }
 }

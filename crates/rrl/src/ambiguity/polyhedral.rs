@@ -109,7 +109,7 @@ impl PolyhedralBall {
         support: Support,
         floor: f64,
     ) -> Result<Self, AmbiguityError> {
-        let nominal = nominal_on_support(nominal, support);
+        let nominal = nominal_on_support(nominal, support)?;
         check_floor(name, &nominal, floor)?;
         let p = nominal.pattern();
         let (ns, na) = (p.n_states(), p.n_actions());

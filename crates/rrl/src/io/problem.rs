@@ -49,6 +49,7 @@ pub fn load_for(
     })?;
     let mut spec = from_toml_for(&text, &path.display().to_string(), algorithm)?;
     spec.file = Some(path.to_path_buf());
+    spec.text = crate::problem::SourceText(Some(text.into()));
     let note = algorithm.and_then(|a| spec.solver.replace_algorithm(a));
     Ok((spec, note))
 }
@@ -265,6 +266,57 @@ fn line_col(text: &str, at: usize) -> (usize, usize) {
     let line = before.matches('\n').count() + 1;
     let col = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
     (line, col)
+}
+
+/// Where the key `field` (`[mdp] states`, `[utility] terms[1].mu`, `[ambiguity]`) sits in the
+/// problem file `text`: the line and column of its key (of its section's header for a section
+/// alone), where the file has it.
+pub(crate) fn locate(text: &str, field: &str) -> Option<(usize, usize)> {
+    let root = DeTable::parse(text).ok()?;
+    let field = field.strip_prefix('[')?;
+    let (section, rest) = field.split_once(']')?;
+    // The path's steps: keys (after a space or a dot) and indices ("[i]").
+    let mut steps: Vec<String> = Vec::new();
+    let mut cur = String::new();
+    let mut chars = rest.trim().chars().peekable();
+    while let Some(c) = chars.next() {
+        match c {
+            '.' | '[' => {
+                if !cur.is_empty() {
+                    steps.push(std::mem::take(&mut cur));
+                }
+                if c == '[' {
+                    let idx: String = chars.by_ref().take_while(|&c| c != ']').collect();
+                    steps.push(format!("[{idx}"));
+                }
+            }
+            _ => cur.push(c),
+        }
+    }
+    if !cur.is_empty() {
+        steps.push(cur);
+    }
+    let (key, table) = root
+        .get_ref()
+        .iter()
+        .find(|(k, _)| k.get_ref() == section)?;
+    let mut at = key.span().start;
+    let mut value: &Spanned<DeValue<'_>> = table;
+    for step in &steps {
+        match (value.get_ref(), step.strip_prefix('[')) {
+            (DeValue::Array(a), Some(i)) => {
+                value = a.get(i.parse::<usize>().ok()?)?;
+                at = value.span().start;
+            }
+            (DeValue::Table(t), None) => {
+                let (k, v) = t.iter().find(|(k, _)| k.get_ref() == step.as_str())?;
+                at = k.span().start;
+                value = v;
+            }
+            _ => break,
+        }
+    }
+    Some(line_col(text, at))
 }
 
 /// The key path (`[solver] tolerance`, `[utility] terms[1].mu`) of the innermost key or value

@@ -61,8 +61,16 @@ pub struct MdpBuilder {
 
 impl MdpBuilder {
     /// An empty model of `n_states × n_actions` in the given sense.
+    ///
+    /// Sizes beyond [`super::limits`] allocate nothing: every transition added is then set
+    /// aside and [`Self::build`] reports the size.
     pub fn new(n_states: usize, n_actions: usize, sense: Sense) -> Self {
-        let pairs = n_states.saturating_mul(n_actions);
+        let size_error = super::limits::check(n_states as u64, n_actions as u64, 0).err();
+        let pairs = if size_error.is_some() {
+            0
+        } else {
+            n_states * n_actions
+        };
         MdpBuilder {
             n_states,
             n_actions,
@@ -72,22 +80,26 @@ impl MdpBuilder {
             row_tolerance: 1e-9,
             added: Vec::new(),
             with_cost: Vec::new(),
-            cost: vec![0.0; n_states * n_actions],
+            cost: vec![0.0; pairs],
             has_transition_cost: false,
-            declared: vec![false; n_states * n_actions],
-            masked: vec![false; n_states * n_actions],
-            index_error: (pairs > u32::MAX as usize).then_some(ModelError::Dimension {
-                what: "state-action pairs",
-                expected: u32::MAX as usize,
-                got: pairs,
-            }),
+            declared: vec![false; pairs],
+            masked: vec![false; pairs],
+            index_error: size_error,
         }
     }
 
     /// Room for `additional` more transitions (a source that knows its size avoids regrowing
-    /// the list while it adds them).
+    /// the list while it adds them). A size beyond [`super::limits`] reserves nothing and
+    /// [`Self::build`] reports it.
     pub fn reserve(&mut self, additional: usize) -> &mut Self {
-        self.added.reserve_exact(additional);
+        if self.index_error.is_some() {
+            return self;
+        }
+        let total = (self.added.len() as u64).saturating_add(additional as u64);
+        match super::limits::check(self.n_states as u64, self.n_actions as u64, total) {
+            Ok(()) => self.added.reserve_exact(additional),
+            Err(e) => self.index_error = Some(e),
+        }
         self
     }
 
@@ -130,6 +142,10 @@ impl MdpBuilder {
     }
 
     fn slot(&mut self, s: usize, a: usize, next: usize) -> Option<usize> {
+        if self.declared.len() != self.n_states.saturating_mul(self.n_actions) {
+            // Too large: nothing was allocated, and build reports why.
+            return None;
+        }
         let bad = if s >= self.n_states {
             Some(("state", self.n_states))
         } else if a >= self.n_actions {
@@ -184,7 +200,9 @@ impl MdpBuilder {
     /// action must then have no transitions; a state whose actions are all unavailable is
     /// absorbing with zero cost.
     pub fn mark_unavailable(&mut self, s: usize, a: usize) -> &mut Self {
-        if s < self.n_states && a < self.n_actions {
+        if self.masked.len() != self.n_states.saturating_mul(self.n_actions) {
+            // Too large: nothing was allocated, and build reports why.
+        } else if s < self.n_states && a < self.n_actions {
             self.masked[s * self.n_actions + a] = true;
         } else {
             self.index_error.get_or_insert(ModelError::Index {
@@ -322,6 +340,16 @@ impl MdpBuilder {
                 merged.clear();
                 for &(e, with_cost) in &given {
                     let next = e.next as usize;
+                    // Each entry as given: repeats add up, so a valid sum proves nothing
+                    // (-0.5 and 1.5). Non-negative entries that sum to 1 are each at most 1.
+                    if !(e.p.is_finite() && e.p >= 0.0) {
+                        return Err(ModelError::Probability {
+                            state: s,
+                            action: a,
+                            next,
+                            value: e.p,
+                        });
+                    }
                     if merged.last().is_none_or(|m| m.next != next) {
                         merged.push(Merged {
                             next,

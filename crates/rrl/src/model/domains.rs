@@ -19,8 +19,16 @@ use super::{Mdp, MdpBuilder, ModelError, Sense};
 
 /// CRAAM's RiverSwim with `n ≥ 2` states, uniform initial distribution.
 pub fn river_swim(n: usize, gamma: f64) -> Result<Mdp, ModelError> {
-    let n = n.max(2);
+    if n < 2 {
+        return Err(ModelError::Dimension {
+            what: "river-swim states (at least 2)",
+            expected: 2,
+            got: n,
+        });
+    }
+    super::limits::check(n as u64, 2, (n as u64).saturating_mul(5))?;
     let mut b = MdpBuilder::new(n, 2, Sense::Reward);
+    b.reserve(5 * n);
     for s in 0..n {
         b.add_transition_with_cost(
             s,
@@ -120,6 +128,7 @@ pub fn frozen_lake(map: &[&str], slippery: bool, gamma: f64) -> Result<Mdp, Doma
         )));
     }
     let n = nrow * ncol;
+    super::limits::check(n as u64, 4, (n as u64).saturating_mul(12))?;
     let step = |s: usize, a: usize| -> usize {
         let (mut r, mut c) = (s / ncol, s % ncol);
         match a {
@@ -217,14 +226,31 @@ impl Default for Inventory {
 /// The inventory model: order `a` raises the stock to `y = min(x + a, capacity)` (paying for
 /// `y − x` units), demand `D` sells `min(y, D)`, the rest is held. Uniform initial distribution.
 pub fn inventory(spec: &Inventory, gamma: f64) -> Result<Mdp, DomainError> {
+    let bad = |message: String| DomainError::Parameter {
+        domain: "inventory",
+        message,
+    };
     if spec.capacity == 0 {
-        return Err(DomainError::Parameter {
-            domain: "inventory",
-            message: "capacity must be at least 1".into(),
-        });
+        return Err(bad("capacity must be at least 1".into()));
     }
-    let n = spec.capacity + 1;
+    for (key, v) in [
+        ("price", spec.price),
+        ("unit_cost", spec.unit_cost),
+        ("fixed_cost", spec.fixed_cost),
+        ("holding_cost", spec.holding_cost),
+    ] {
+        if !v.is_finite() {
+            return Err(bad(format!("{key} = {v} is not a finite number")));
+        }
+    }
+    let n = spec.capacity.saturating_add(1);
+    // Every (stock, order, demand) is one transition as added (repeats merge when built).
+    let added = (n as u64)
+        .saturating_mul(n as u64)
+        .saturating_mul((spec.max_demand as u64).saturating_add(1));
+    super::limits::check(n as u64, n as u64, added)?;
     let mut b = MdpBuilder::new(n, n, Sense::Reward);
+    b.reserve(added as usize);
     let pd = 1.0 / (spec.max_demand + 1) as f64;
     for x in 0..n {
         for a in 0..n {

@@ -44,13 +44,45 @@ pub fn paper_like(n_states: usize, n_actions: usize, gamma: f64, seed: u64) -> M
 
 /// A Garnet MDP: every `(s, a)` row has `branching` distinct next states chosen uniformly, with
 /// probabilities from uniform weights; cost `c(s, a) ~ U[0, 1)`. Cost sense, uniform ρ.
+///
+/// Panics where [`try_garnet`] returns an error (sizes out of range); for sizes from input use
+/// that.
 pub fn garnet(n_states: usize, n_actions: usize, branching: usize, gamma: f64, seed: u64) -> Mdp {
-    assert!(
-        branching >= 1 && branching <= n_states,
-        "need 1 <= branching <= states"
-    );
+    try_garnet(n_states, n_actions, branching, gamma, seed, Sense::Cost)
+        .expect("garnet sizes within range")
+}
+
+/// [`garnet`] with the drawn numbers read in `sense` (costs or rewards), or an error for sizes
+/// out of range (`1 ≤ branching ≤ states`, [`super::limits`]) checked before anything is
+/// allocated.
+pub fn try_garnet(
+    n_states: usize,
+    n_actions: usize,
+    branching: usize,
+    gamma: f64,
+    seed: u64,
+    sense: Sense,
+) -> Result<Mdp, super::ModelError> {
+    if n_states == 0 {
+        return Err(super::ModelError::NoStates);
+    }
+    if n_actions == 0 {
+        return Err(super::ModelError::NoActions);
+    }
+    if branching == 0 || branching > n_states {
+        return Err(super::ModelError::Dimension {
+            what: "garnet branching (1 ≤ branching ≤ states)",
+            expected: n_states,
+            got: branching,
+        });
+    }
+    super::check_gamma(gamma)?;
+    let transitions = (n_states as u64)
+        .saturating_mul(n_actions as u64)
+        .saturating_mul(branching as u64);
+    super::limits::check(n_states as u64, n_actions as u64, transitions)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut b = MdpBuilder::new(n_states, n_actions, Sense::Cost).gamma(gamma);
+    let mut b = MdpBuilder::new(n_states, n_actions, sense).gamma(gamma);
     b.reserve(n_states * n_actions * branching);
     let mut chosen = Vec::with_capacity(branching);
     for s in 0..n_states {
@@ -74,7 +106,7 @@ pub fn garnet(n_states: usize, n_actions: usize, branching: usize, gamma: f64, s
             b.set_cost(s, a, uniform(&mut rng));
         }
     }
-    b.build().expect("generated rows are valid")
+    b.build()
 }
 
 /// A uniform draw in [0, 1) with 53 random bits (rand's standard `f64`: the top 53 bits of

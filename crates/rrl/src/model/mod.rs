@@ -74,7 +74,7 @@ pub enum ModelError {
         /// The sum found.
         sum: f64,
     },
-    #[error("transition (s={state}, a={action}) -> s'={next}: probability {value} is negative or not finite")]
+    #[error("transition (s={state}, a={action}) -> s'={next}: probability {value} is not a number in [0, 1]")]
     /// Transition (s=`state`, a=`action`) -> s'=`next`: probability `value` is negative or not finite.
     Probability {
         /// The state.
@@ -140,6 +140,120 @@ pub enum ModelError {
         /// The action.
         action: usize,
     },
+    #[error("{0}")]
+    /// The model is larger than rrl's limits or the machine's memory ([`limits`]).
+    TooLarge(limits::TooLarge),
+}
+
+/// Limits on model sizes, checked before anything is allocated (so that a corrupt size or
+/// index is an error, never an allocation failure).
+///
+/// - At most [`limits::MAX_STATES`] states and [`limits::MAX_PAIRS`] state-action pairs
+///   (indices are stored as 32-bit integers).
+/// - The memory a model needs (about [`limits::BYTES_PER_PAIR`] bytes per state-action pair
+///   and [`limits::BYTES_PER_TRANSITION`] per transition while it is built) must fit in the
+///   memory the machine has available (`MemAvailable` of `/proc/meminfo` on Linux; unchecked
+///   where it is unknown), or in the limit set by [`limits::set_memory_limit`].
+pub mod limits {
+    use std::sync::atomic::{AtomicU64, Ordering};
+
+    /// Most states a model may have.
+    pub const MAX_STATES: usize = u32::MAX as usize;
+    /// Most state-action pairs a model may have.
+    pub const MAX_PAIRS: usize = u32::MAX as usize;
+    /// Bytes a model needs per state-action pair (costs, row pointers, masks, policies).
+    pub const BYTES_PER_PAIR: u64 = 64;
+    /// Bytes a model needs per transition while it is built (the builder's list, the pattern,
+    /// the values, costs on transitions).
+    pub const BYTES_PER_TRANSITION: u64 = 48;
+
+    static LIMIT: AtomicU64 = AtomicU64::new(0);
+
+    /// Caps the memory a model may need at `bytes` (`None`: the machine's available memory).
+    /// For embedding rrl (a sweep worker, a fuzzer) where less than the whole machine is
+    /// meant for one model.
+    pub fn set_memory_limit(bytes: Option<u64>) {
+        LIMIT.store(bytes.unwrap_or(0), Ordering::Relaxed);
+    }
+
+    /// The memory a model may need: the limit set, else the machine's available memory, else
+    /// `None` (unknown).
+    pub fn memory_limit() -> Option<u64> {
+        match LIMIT.load(Ordering::Relaxed) {
+            0 => available_memory(),
+            b => Some(b),
+        }
+    }
+
+    fn available_memory() -> Option<u64> {
+        let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+        let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+        let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        Some(kib.saturating_mul(1024))
+    }
+
+    /// A model beyond the limits: what was asked and what is allowed.
+    #[derive(Clone, Debug, PartialEq)]
+    pub struct TooLarge {
+        /// States asked for.
+        pub states: u64,
+        /// Actions asked for.
+        pub actions: u64,
+        /// Transitions asked for (0 where not yet known).
+        pub transitions: u64,
+        /// Why it is too large.
+        pub reason: String,
+    }
+
+    impl std::fmt::Display for TooLarge {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            write!(
+                f,
+                "model too large: {} states × {} actions",
+                self.states, self.actions
+            )?;
+            if self.transitions > 0 {
+                write!(f, " and {} transitions", self.transitions)?;
+            }
+            write!(f, " {}", self.reason)
+        }
+    }
+
+    const GIB: f64 = (1u64 << 30) as f64;
+
+    /// Checks a model of `states × actions` with `transitions` transitions against the limits.
+    pub fn check(states: u64, actions: u64, transitions: u64) -> Result<(), super::ModelError> {
+        let too_large = |reason: String| {
+            Err(super::ModelError::TooLarge(TooLarge {
+                states,
+                actions,
+                transitions,
+                reason,
+            }))
+        };
+        if states > MAX_STATES as u64 {
+            return too_large(format!("(at most {MAX_STATES} states)"));
+        }
+        let pairs = states.saturating_mul(actions);
+        if pairs > MAX_PAIRS as u64 {
+            return too_large(format!(
+                "(at most {MAX_PAIRS} state-action pairs, asked {pairs})"
+            ));
+        }
+        let bytes = pairs
+            .saturating_mul(BYTES_PER_PAIR)
+            .saturating_add(transitions.saturating_mul(BYTES_PER_TRANSITION));
+        if let Some(limit) = memory_limit() {
+            if bytes > limit {
+                return too_large(format!(
+                    "need about {:.1} GiB, {:.1} GiB available",
+                    bytes as f64 / GIB,
+                    limit as f64 / GIB
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// The sparsity pattern of a kernel: for every row `(s, a)`, its sorted, distinct next states.

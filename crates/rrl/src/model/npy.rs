@@ -43,17 +43,23 @@ pub fn read_array(bytes: &[u8], file: &str) -> Result<Array, NpyError> {
         message,
     };
     // npyz multiplies the declared dimensions unchecked: a corrupt shape is refused first.
-    if let Some(dims) = declared_shape(bytes) {
-        if dims
+    let dims = declared_shape(bytes).map_err(|m| bad(m.to_string()))?;
+    // The strides multiply the dimensions after the first too, zeros or not.
+    let strides_fit = dims
+        .iter()
+        .filter(|&&d| d > 0)
+        .try_fold(16u64, |n, &d| n.checked_mul(d))
+        .is_some();
+    if !strides_fit
+        || dims
             .iter()
             .try_fold(1u64, |n, &d| n.checked_mul(d))
             .is_none_or(|n| n > bytes.len() as u64)
-        {
-            return Err(bad(format!(
-                "shape {dims:?} is too large for a file of {} bytes",
-                bytes.len()
-            )));
-        }
+    {
+        return Err(bad(format!(
+            "shape {dims:?} is too large for a file of {} bytes",
+            bytes.len()
+        )));
     }
     let npy = npyz::NpyFile::new(bytes).map_err(|e| bad(format!("not a valid .npy file: {e}")))?;
     let shape: Vec<usize> = npy
@@ -128,24 +134,42 @@ pub fn read_array(bytes: &[u8], file: &str) -> Result<Array, NpyError> {
     Ok(Array { shape, data })
 }
 
-/// The dimensions a `.npy` header declares (`'shape': (a, b, ...)`), if it can be read.
-fn declared_shape(bytes: &[u8]) -> Option<Vec<u64>> {
-    let text = std::str::from_utf8(bytes.get(..bytes.len().min(65_536 + 12))?).ok();
-    let text = match text {
-        Some(t) => t,
-        // The data after the header need not be text: look at the header's bytes only.
-        None => {
-            let end = bytes.iter().position(|&b| b == b'\n')?;
-            std::str::from_utf8(bytes.get(..end)?.get(10..)?).ok()?
-        }
+/// The dimensions a `.npy` header declares (`'shape': (a, b, ...)`), read from the header's
+/// own bytes (its length from the preamble).
+fn declared_shape(bytes: &[u8]) -> Result<Vec<u64>, &'static str> {
+    const NOT_NPY: &str = "not a valid .npy file (no \\x93NUMPY preamble)";
+    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+        return Err(NOT_NPY);
+    }
+    let (start, len): (usize, usize) = match bytes[6] {
+        1 => (10, u16::from_le_bytes([bytes[8], bytes[9]]) as usize),
+        2 | 3 if bytes.len() >= 12 => (
+            12,
+            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+        ),
+        _ => return Err("not a valid .npy file (unknown format version)"),
     };
-    let rest = &text[text.find("'shape'")? + 7..];
-    let inner = rest[rest.find('(')? + 1..].split(')').next()?;
+    let header = bytes
+        .get(start..start.saturating_add(len))
+        .ok_or("the header is longer than the file")?;
+    let text = std::str::from_utf8(header).map_err(|_| "the header is not text")?;
+    let rest = text
+        .find("'shape'")
+        .map(|i| &text[i + 7..])
+        .ok_or("the header has no 'shape'")?;
+    let inner = rest
+        .find('(')
+        .map(|i| &rest[i + 1..])
+        .and_then(|r| r.split(')').next())
+        .ok_or("the header's shape is not a tuple")?;
     inner
         .split(',')
         .map(str::trim)
         .filter(|t| !t.is_empty())
-        .map(|t| t.parse().ok())
+        .map(|t| {
+            t.parse::<u64>()
+                .map_err(|_| "the header's shape is not a tuple of non-negative integers")
+        })
         .collect()
 }
 
@@ -192,11 +216,25 @@ pub fn write_array(shape: &[usize], data: &[f64]) -> Vec<u8> {
 
 /// Reads `dir/P.npy` and `dir/c.npy` or `dir/r.npy`; uniform initial distribution.
 pub fn read_dir(dir: &Path, gamma: f64) -> Result<Mdp, NpyError> {
+    read_files(dir, gamma, |path| match std::fs::read(path) {
+        Ok(b) => Ok(Some(b)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(e),
+    })
+}
+
+/// [`read_dir`] with the files' bytes from `read(path)` (`None`: no such file), e.g. from
+/// memory.
+pub fn read_files(
+    dir: &Path,
+    gamma: f64,
+    read: impl Fn(&Path) -> std::io::Result<Option<Vec<u8>>>,
+) -> Result<Mdp, NpyError> {
     let load = |name: &str| -> Result<Option<Array>, NpyError> {
         let path = dir.join(name);
-        match std::fs::read(&path) {
-            Ok(b) => read_array(&b, &path.display().to_string()).map(Some),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        match read(&path) {
+            Ok(Some(b)) => read_array(&b, &path.display().to_string()).map(Some),
+            Ok(None) => Ok(None),
             Err(e) => Err(NpyError::File {
                 file: path.display().to_string(),
                 message: e.to_string(),

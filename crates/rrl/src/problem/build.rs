@@ -90,7 +90,10 @@ impl ProblemSpec {
             file: self.origin(),
             field: field.into(),
             message: message.into(),
-            location: None,
+            location: self
+                .text
+                .as_deref()
+                .and_then(|t| crate::io::problem::locate(t, field)),
         }
     }
 
@@ -118,15 +121,24 @@ impl ProblemSpec {
         let err = |field: &str, message: String| self.error(field, message);
         let amb = &self.ambiguity;
         let set = ambiguity::build_kind(amb.set, mdp.kernel(), &amb.radius, amb.support, amb.floor)
-            .map_err(|e| err("[ambiguity]", e.to_string()))?;
+            .map_err(|e| {
+                let key = match e {
+                    ambiguity::AmbiguityError::Size(_) => "[ambiguity] support",
+                    _ => "[ambiguity]",
+                };
+                err(key, e.to_string())
+            })?;
         if amb.set == SetKind::None
             && !matches!(amb.radius, ambiguity::Radius::Scalar(r) if r == 0.0)
         {
             return Err(err(
                 "[ambiguity] radius",
                 format!(
-                    "{:?}: set \"none\" has no radius (name a set, or leave the radius out)",
-                    amb.radius
+                    "{}: set \"none\" has no radius (name a set, or leave the radius out)",
+                    match &amb.radius {
+                        ambiguity::Radius::Scalar(r) => r.to_string(),
+                        _ => "radii per state or pair".to_string(),
+                    }
                 ),
             ));
         }
@@ -273,35 +285,34 @@ impl ProblemSpec {
                 let (ns, na) = (*states, *actions);
                 let b = branching.unwrap_or(ns.min(3));
                 if ns == 0 || na == 0 || b == 0 || b > ns {
+                    let key = if ns == 0 {
+                        "[mdp] states"
+                    } else if na == 0 {
+                        "[mdp] actions"
+                    } else {
+                        "[mdp] branching"
+                    };
                     return Err(err(
-                        "[mdp] branching",
+                        key,
                         format!("garnet needs states ≥ 1, actions ≥ 1 and 1 ≤ branching ≤ states (got {ns}, {na}, {b})"),
                     ));
                 }
                 let g = need_gamma()?;
                 crate::model::check_gamma(g).map_err(model_err)?;
-                let mdp = generators::garnet(ns, na, b, g, *seed);
-                match m.sense {
-                    Some(Sense::Reward) => {
-                        let r: Vec<f64> = mdp.cost().to_vec();
-                        let dense = mdp.kernel().to_dense();
-                        Mdp::from_dense(
-                            ns,
-                            na,
-                            g,
-                            mdp.initial().to_vec(),
-                            &dense,
-                            &r,
-                            Sense::Reward,
-                        )
-                        .map_err(model_err)?
-                    }
-                    _ => mdp,
-                }
+                let sense = m.sense.unwrap_or(Sense::Cost);
+                generators::try_garnet(ns, na, b, g, *seed, sense)
+                    .map_err(|e| err("[mdp] states", e.to_string()))?
             }
             Source::RiverSwim { states } => {
                 fixed_sense(Sense::Reward)?;
-                domains::river_swim(*states, need_gamma()?).map_err(model_err)?
+                if *states < 2 {
+                    return Err(err(
+                        "[mdp] states",
+                        format!("{states}: river-swim needs at least 2 states"),
+                    ));
+                }
+                domains::river_swim(*states, need_gamma()?)
+                    .map_err(|e| err("[mdp] states", e.to_string()))?
             }
             Source::MachineReplacement {} => {
                 fixed_sense(Sense::Reward)?;
@@ -343,6 +354,22 @@ impl ProblemSpec {
                 holding_cost,
             } => {
                 fixed_sense(Sense::Reward)?;
+                if *capacity == 0 {
+                    return Err(err(
+                        "[mdp] capacity",
+                        "0: the inventory's capacity must be at least 1".into(),
+                    ));
+                }
+                for (key, v) in [
+                    ("[mdp] price", price),
+                    ("[mdp] unit_cost", unit_cost),
+                    ("[mdp] fixed_cost", fixed_cost),
+                    ("[mdp] holding_cost", holding_cost),
+                ] {
+                    if !v.is_finite() {
+                        return Err(err(key, format!("{v} is not a finite number")));
+                    }
+                }
                 let spec = domains::Inventory {
                     capacity: *capacity,
                     max_demand: *max_demand,
@@ -351,7 +378,22 @@ impl ProblemSpec {
                     fixed_cost: *fixed_cost,
                     holding_cost: *holding_cost,
                 };
-                domains::inventory(&spec, need_gamma()?).map_err(|e| err("[mdp]", e.to_string()))?
+                let key = if capacity
+                    .saturating_add(1)
+                    .saturating_mul(capacity.saturating_add(1))
+                    > crate::model::limits::MAX_PAIRS
+                {
+                    "[mdp] capacity"
+                } else {
+                    "[mdp] max_demand"
+                };
+                domains::inventory(&spec, need_gamma()?).map_err(|e| {
+                    let key = match e {
+                        domains::DomainError::Model(crate::model::ModelError::TooLarge(_)) => key,
+                        _ => "[mdp]",
+                    };
+                    err(key, e.to_string())
+                })?
             }
             Source::PaperAppendixA {} => {
                 fixed_sense(Sense::Cost)?;

@@ -20,8 +20,8 @@ pub use report::{Certificate, Command, ObjectiveSense, Report, Settings};
 pub use run::{certify, evaluate, solve, RunError};
 pub use spec::{
     Algorithm, AlgorithmName, AmbiguitySpec, ConstraintSpec, Initial, MapSpec, ModelSpec,
-    Parameterization, PolicySpec, ProblemSpec, SetKind, SolverSpec, Source, Table2, TermSpec,
-    UtilityKind, UtilitySpec,
+    Parameterization, PolicySpec, ProblemSpec, SetKind, SolverSpec, Source, SourceText, Table2,
+    TermSpec, UtilityKind, UtilitySpec,
 };
 
 use crate::model::Mdp;

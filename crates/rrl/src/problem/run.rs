@@ -142,7 +142,28 @@ pub fn solve(
         log_every: limits.log_every.or(b.spec.solver.log_every),
         ..limits
     };
-    Ok(guard_kernel(b, solve_unguarded(b, observers, limits)?))
+    let report = solve_unguarded(b, observers, limits).map_err(|e| located(b, e))?;
+    Ok(guard_kernel(b, report))
+}
+
+/// A solver's refusal of one of its settings as bad input at that key of the problem (with
+/// the file, and the line where the problem came from a file).
+fn located(b: &Built, e: RunError) -> RunError {
+    match e {
+        RunError::Solve(SolveError::Setting {
+            field,
+            value,
+            reason,
+        }) => {
+            let key = match field {
+                "policy" => "[policy] parameterization".to_string(),
+                "start" => "[policy] start".to_string(),
+                f => format!("[solver] {f}"),
+            };
+            b.error(&key, format!("{value}: {reason}")).into()
+        }
+        e => e,
+    }
 }
 
 fn solve_unguarded(

@@ -47,6 +47,28 @@ pub struct ProblemSpec {
     /// `None`).
     #[serde(skip)]
     pub file: Option<PathBuf>,
+    /// The problem file's text, if it came from one: errors found when the problem is built
+    /// get the line and column of their key from it.
+    #[serde(skip)]
+    pub text: SourceText,
+}
+
+/// The text a problem was read from (for locating errors found later); it takes no part in
+/// comparisons: two problems are equal when their settings are.
+#[derive(Clone, Debug, Default)]
+pub struct SourceText(pub Option<std::sync::Arc<str>>);
+
+impl SourceText {
+    /// The text, if any.
+    pub fn as_deref(&self) -> Option<&str> {
+        self.0.as_deref()
+    }
+}
+
+impl PartialEq for SourceText {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
 }
 
 impl ProblemSpec {
@@ -65,6 +87,7 @@ impl ProblemSpec {
             policy: PolicySpec::default(),
             solver: SolverSpec::default(),
             file: None,
+            text: SourceText::default(),
         }
     }
 
