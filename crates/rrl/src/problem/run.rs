@@ -429,8 +429,11 @@ fn general_start(b: &Built, algorithm: &Algorithm) -> Result<StartOrEnd, RunErro
             policy,
         } => {
             let sign = b.mdp.sense().sign();
+            // Named at the threshold's key, with the file and line where there is one.
+            let at = b.error(&format!("[utility] constraints[{index}].threshold"), "");
             let message = format!(
-                "infeasible: no policy keeps constraint {index} strictly below its threshold under every kernel of the set; its smallest robust value is {:.9e} (threshold {:.9e}), attained by the reported policy (robust DP on the constraint cost)",
+                "infeasible: {}: no policy keeps constraint {index} strictly below its threshold under every kernel of the set; its smallest robust value is {:.9e} (threshold {:.9e}), attained by the reported policy (robust DP on the constraint cost)",
+                at.to_string().trim_end_matches(": ").trim_end(),
                 sign * value,
                 sign * threshold
             );
