@@ -97,6 +97,9 @@ pub struct Evaluation {
     pub entry_cost: Vec<f64>,
     /// Which pattern and costs `entry_cost` belongs to.
     entry_key: Option<(usize, usize, usize)>,
+    /// Whether `f` or `∇f` was taken at `max(λ, δ)` because it is not defined at `λ`
+    /// ([`BOUNDARY_FLOOR`]).
+    pub floored: bool,
 }
 
 impl Evaluation {
@@ -119,6 +122,7 @@ impl Evaluation {
             expected_cost: Vec::new(),
             entry_cost: Vec::new(),
             entry_key: None,
+            floored: false,
         }
     }
 
@@ -321,12 +325,13 @@ impl Evaluator {
         pi: &[f64],
         utility: &dyn Utility,
     ) -> Result<&Evaluation, EvalError> {
-        self.evaluate_floored(gamma, initial, p, vals, pi, utility, 0.0)
+        self.evaluate_floored(gamma, initial, p, vals, pi, utility, BOUNDARY_FLOOR)
     }
 
-    /// [`Self::evaluate_on`] with `f` and `r = ∇f` taken at `max(λ, δ)`, `δ = floor ×` the
-    /// total mass (SPEC §4): for kernels estimated from samples, under which a state can be
-    /// unreachable although the model reaches it. `floor = 0` is [`Self::evaluate_on`].
+    /// [`Self::evaluate_on`] where `f` or `r = ∇f`, if not defined at `λ` (a logarithm of a
+    /// zero mass: an unreachable state, or one a kernel estimated from samples never
+    /// reaches), is taken at `max(λ, δ)`, `δ = floor ×` the total mass (SPEC §4); `floor = 0`
+    /// reports the domain error instead. Where both are defined at `λ` the result is exact.
     #[allow(clippy::too_many_arguments)]
     pub fn evaluate_floored(
         &mut self,
@@ -356,16 +361,29 @@ impl Evaluator {
                 e.occupancy[s * na + a] = e.state_occupancy[s] * pi[s * na + a];
             }
         }
-        if floor > 0.0 {
-            let delta = floor * scale / (1.0 - gamma);
-            self.floored.clear();
-            self.floored
-                .extend(e.occupancy.iter().map(|&x| x.max(delta)));
-            e.objective = utility.value(shape, &self.floored)?;
-            utility.pseudo_cost(shape, &self.floored, &mut e.pseudo_cost)?;
-        } else {
-            e.objective = utility.value(shape, &e.occupancy)?;
-            utility.pseudo_cost(shape, &e.occupancy, &mut e.pseudo_cost)?;
+        let delta = floor * scale / (1.0 - gamma);
+        let fill = |buf: &mut Vec<f64>, occ: &[f64]| {
+            buf.clear();
+            buf.extend(occ.iter().map(|&x| x.max(delta)));
+        };
+        e.floored = false;
+        match utility.value(shape, &e.occupancy) {
+            Ok(v) => e.objective = v,
+            Err(UtilityError::Domain { .. }) if floor > 0.0 => {
+                fill(&mut self.floored, &e.occupancy);
+                e.floored = true;
+                e.objective = utility.value(shape, &self.floored)?;
+            }
+            Err(err) => return Err(err.into()),
+        }
+        match utility.pseudo_cost(shape, &e.occupancy, &mut e.pseudo_cost) {
+            Ok(()) => {}
+            Err(UtilityError::Domain { .. }) if floor > 0.0 => {
+                fill(&mut self.floored, &e.occupancy);
+                e.floored = true;
+                utility.pseudo_cost(shape, &self.floored, &mut e.pseudo_cost)?;
+            }
+            Err(err) => return Err(err.into()),
         }
         match utility.transition_cost() {
             Some(tc) => {
@@ -427,6 +445,11 @@ impl Evaluator {
         Ok(&self.eval)
     }
 }
+
+/// The floor `δ` (a fraction of the total mass, SPEC §4's default) at which exact evaluations
+/// take `f` or `∇f` when `λ` is at the boundary of their domain (a log of an unreachable
+/// state's zero mass): [`Evaluation::floored`] says when it happened.
+pub const BOUNDARY_FLOOR: f64 = 1e-8;
 
 /// A differentiable problem `F(θ, ξ) = f(λ_{θ,ξ})`: model data, utility and parameterizations.
 #[derive(Clone)]

@@ -122,9 +122,14 @@ impl ProblemSpec {
         let amb = &self.ambiguity;
         let set = ambiguity::build_kind(amb.set, mdp.kernel(), &amb.radius, amb.support, amb.floor)
             .map_err(|e| {
+                use ambiguity::AmbiguityError as A;
                 let key = match e {
-                    ambiguity::AmbiguityError::Size(_) => "[ambiguity] support",
-                    _ => "[ambiguity]",
+                    A::Size(_) => "[ambiguity] support",
+                    A::Radius { .. } | A::RadiusCount { .. } => "[ambiguity] radius",
+                    A::Floor { .. } | A::FloorValue { .. } | A::NominalOutside { .. } => {
+                        "[ambiguity] floor"
+                    }
+                    A::UnknownSet { .. } | A::Unsupported { .. } => "[ambiguity] set",
                 };
                 err(key, e.to_string())
             })?;
@@ -513,7 +518,18 @@ impl ProblemSpec {
                 Box::new(StateActionEntropy::masked(mdp.action_mask()))
             }
             UtilityKind::KlImitation { expert_policy } => {
-                Box::new(KlImitation::new(expert(expert_policy)?).masked(mdp.action_mask()))
+                // Pairs the expert never reaches (unreachable states under the nominal kernel)
+                // get the floor δ of SPEC §4, so that the divergence of a policy that reaches
+                // them stays finite; every other entry is the expert's occupancy as computed.
+                let mut e = expert(expert_policy)?;
+                let delta = crate::eval::BOUNDARY_FLOOR * e.iter().sum::<f64>();
+                let mask = mdp.action_mask();
+                for (i, x) in e.iter_mut().enumerate() {
+                    if *x <= 0.0 && mask.allows(i) {
+                        *x = delta;
+                    }
+                }
+                Box::new(KlImitation::new(e).masked(mask))
             }
             UtilityKind::Distance { expert_policy } => {
                 Box::new(Distance::new(expert(expert_policy)?))
