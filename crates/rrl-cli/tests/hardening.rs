@@ -219,6 +219,15 @@ fn bad_values_are_refused_with_located_messages() {
         (river("[ambiguity]\nset = \"none\"\nradius = -1\n"), "p.toml:7:1: [ambiguity] radius: -1: set \"none\" has no radius"),
         ("[mdp]\nsource = \"npy\"\npath = \"empty\"\ngamma = 0.9\n".into(), "P.npy: missing"),
         ("[mdp]\nsource = \"inventory\"\nmax_demand = 2147483648\ngamma = 0.9\n".into(), "p.toml:3:1: [mdp] max_demand: model too large"),
+        (format!("{two}gamma = nan\n"), "p.toml:4:1: [mdp] gamma: gamma = NaN"),
+        (
+            format!("{two}[utility]\nkind = \"state-entropy\"\n[solver]\nalgorithm = \"algorithm2\"\ntolerance = nan\n"),
+            "p.toml:8:1: [solver] tolerance: NaN",
+        ),
+        (
+            format!("{two}[utility]\nkind = \"state-entropy\"\n[solver]\nalgorithm = \"double-loop\"\nevaluation = {{ tolerance = -1 }}\n"),
+            "p.toml:8:16: [solver] evaluation.tolerance: -1",
+        ),
     ];
     for (text, needle) in cases {
         let p = d.join("p.toml");

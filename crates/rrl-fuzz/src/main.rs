@@ -33,9 +33,23 @@ fn main() -> ExitCode {
                     }
                 }
             }
-            "--runs" => runs = value().parse().unwrap_or(runs),
-            "--seconds" => seconds = value().parse().unwrap_or(seconds),
-            "--seed" => seed = value().parse().unwrap_or(seed),
+            "--runs" | "--seconds" | "--seed" => {
+                let v = value();
+                let ok = match a.as_str() {
+                    "--runs" => v.parse().map(|x| runs = x).is_ok(),
+                    "--seed" => v.parse().map(|x| seed = x).is_ok(),
+                    _ => v
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|x| *x > 0.0)
+                        .map(|x| seconds = x)
+                        .is_some(),
+                };
+                if !ok {
+                    eprintln!("error: {a} {v:?}: expected a positive number");
+                    return ExitCode::from(2);
+                }
+            }
             "--crashes" => crashes = PathBuf::from(value()),
             "-h" | "--help" => {
                 println!(
@@ -52,7 +66,8 @@ fn main() -> ExitCode {
     }
     let mut found = 0;
     for t in targets {
-        let r = fuzz(t, seed, runs, Duration::from_secs_f64(seconds));
+        let time = Duration::try_from_secs_f64(seconds).unwrap_or(Duration::MAX);
+        let r = fuzz(t, seed, runs, time);
         println!(
             "{:<11} {:>10} inputs in {:>8.1} s ({:>8.0}/s): {} crashes",
             t.name(),

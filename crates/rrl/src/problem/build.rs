@@ -261,6 +261,9 @@ impl ProblemSpec {
                 .map(|t| (t, file.clone()))
                 .map_err(|e| err("[mdp] path", format!("{}: {e}", file.display())))
         };
+        if let Some(g) = m.gamma {
+            crate::model::check_gamma(g).map_err(|e| err("[mdp] gamma", e.to_string()))?;
+        }
         let mut mdp = match &m.source {
             Source::Craam { path } => {
                 fixed_sense(Sense::Reward)?;

@@ -330,6 +330,7 @@ impl<'a> Algorithm2<'a> {
                 reason: "Algorithm 2 needs the direct policy parameterization",
             });
         }
+        check_tolerances(settings.tolerance, &settings.evaluation)?;
         for (field, v) in [
             ("beta", settings.beta),
             ("sigma", settings.sigma),
@@ -532,6 +533,7 @@ impl<'a> DoubleLoop<'a> {
         policy: Arc<dyn PolicyParameterization>,
         settings: DoubleLoopSettings,
     ) -> Result<Self, SolveError> {
+        check_tolerances(settings.tolerance, &settings.evaluation)?;
         if !(settings.step.is_finite() && settings.step > 0.0) {
             return Err(SolveError::Setting {
                 field: "step",
@@ -685,4 +687,21 @@ impl Solver for DoubleLoop<'_> {
     fn fail(&mut self, error: &SolveError) {
         self.core.failure = Some(error.to_string());
     }
+}
+
+/// The stopping tolerance and the robust evaluation's must be non-negative numbers.
+fn check_tolerances(tolerance: f64, evaluation: &RobustEvalSettings) -> Result<(), SolveError> {
+    for (field, v) in [
+        ("tolerance", tolerance),
+        ("evaluation.tolerance", evaluation.tolerance),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(SolveError::Setting {
+                field,
+                value: v.to_string(),
+                reason: "must be a non-negative number",
+            });
+        }
+    }
+    Ok(())
 }
