@@ -127,31 +127,8 @@ enum Command {
     /// Run the paper's Appendix-A experiment (Algorithm 1 on the built-in preset) and write
     /// log.jsonl, summary.json and figure.png/.svg.
     Reproduce {
-        /// A scaled-down run (a tenth of the outer iterations), for CI.
-        #[arg(long)]
-        quick: bool,
-        /// Exact gradients (SPEC §5) in place of trajectory samples, same loop.
-        #[arg(long)]
-        exact: bool,
-        /// Master seed of the trajectory streams.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Trajectories per batch in every sample group (default: the paper's 15/15/10/10).
-        #[arg(long)]
-        batch: Option<usize>,
-        /// Multiply every batch size by X (rounded, at least 1), after --batch.
-        #[arg(long, value_name = "X")]
-        budget: Option<f64>,
-        /// The sampled gradients' estimator: `score` (the paper's, unbiased), `baseline` (less
-        /// a scalar baseline; unbiased for the steps Algorithm 1 takes, far less variance) or
-        /// `model-based` (Theorem 1 at the kernel estimated from the sampled transitions, with a
-        /// jackknife; consistent but biased, far less variance still).
-        #[arg(long, value_enum, default_value = "score")]
-        estimator: reproduce::EstimatorArg,
-        /// Exponential moving average of each sampled gradient with weight X (e.g. 0.2);
-        /// default none (with --compare, 0.2 for model-based).
-        #[arg(long, value_name = "X")]
-        ema: Option<f64>,
+        #[command(flatten)]
+        options: reproduce::Options,
         /// Run exact, score, baseline and model-based (EMA 0.2) one after the other and draw
         /// them in one figure, with a table in summary.json and on stdout.
         #[arg(long, conflicts_with_all = ["exact", "estimator", "ema"])]
@@ -273,25 +250,10 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
     let quiet = cli.quiet;
     match cli.command {
         Command::Reproduce {
-            quick,
-            exact,
-            seed,
-            batch,
-            budget,
-            estimator,
-            ema,
+            options,
             compare,
             out,
         } => pool.install(|| {
-            let options = reproduce::Options {
-                quick,
-                exact,
-                seed,
-                batch,
-                budget,
-                estimator,
-                ema,
-            };
             if compare {
                 reproduce::compare(&options, &out, quiet)
             } else {

@@ -22,26 +22,36 @@ pub fn plot_records(records: &[IterRecord], title: &str, path: &Path) -> Result<
     if records.is_empty() {
         bail!("nothing to plot: the log has no records");
     }
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .unwrap_or("")
-        .to_ascii_lowercase();
-    match ext.as_str() {
-        "png" => {
-            let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
-            draw(root, records, title)
-        }
-        "svg" => {
-            let root = SVGBackend::new(path, (960, 600)).into_drawing_area();
-            draw(root, records, title)
-        }
-        other => bail!(
-            "{}: unknown figure format {other:?}; use .png or .svg",
-            path.display()
-        ),
-    }
+    on_backend!(path, |root| draw(root, records, title))
 }
+
+/// Runs `$draw` on a 960×600 drawing area of the PNG or SVG backend that `$path`'s extension
+/// names (a macro: the two backends are different types).
+macro_rules! on_backend {
+    ($path:expr, |$root:ident| $draw:expr) => {{
+        let path: &Path = $path;
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .unwrap_or("")
+            .to_ascii_lowercase();
+        match ext.as_str() {
+            "png" => {
+                let $root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
+                $draw
+            }
+            "svg" => {
+                let $root = SVGBackend::new(path, (960, 600)).into_drawing_area();
+                $draw
+            }
+            other => bail!(
+                "{}: unknown figure format {other:?}; use .png or .svg",
+                path.display()
+            ),
+        }
+    }};
+}
+use on_backend;
 
 fn draw<DB: DrawingBackend>(
     root: DrawingArea<DB, plotters::coord::Shift>,
@@ -164,25 +174,7 @@ where
 /// had used by the same record, as a reference.
 pub fn plot_compare(runs: &[(&str, &[IterRecord])], title: &str, path: &Path) -> Result<()> {
     register_font();
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .unwrap_or("")
-        .to_ascii_lowercase();
-    match ext.as_str() {
-        "png" => {
-            let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
-            draw_compare(root, runs, title)
-        }
-        "svg" => {
-            let root = SVGBackend::new(path, (960, 600)).into_drawing_area();
-            draw_compare(root, runs, title)
-        }
-        other => bail!(
-            "{}: unknown figure format {other:?}; use .png or .svg",
-            path.display()
-        ),
-    }
+    on_backend!(path, |root| draw_compare(root, runs, title))
 }
 
 const PALETTE: [RGBColor; 6] = [

@@ -20,13 +20,32 @@ pub enum EstimatorArg {
 }
 
 /// The options of `rrl reproduce` that shape the preset.
+#[derive(clap::Args)]
 pub struct Options {
+    /// A scaled-down run (a tenth of the outer iterations), for CI.
+    #[arg(long)]
     pub quick: bool,
+    /// Exact gradients (SPEC §5) in place of trajectory samples, same loop.
+    #[arg(long)]
     pub exact: bool,
+    /// Master seed of the trajectory streams.
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Trajectories per batch in every sample group (default: the paper's 15/15/10/10).
+    #[arg(long)]
     pub batch: Option<usize>,
+    /// Multiply every batch size by X (rounded, at least 1), after --batch.
+    #[arg(long, value_name = "X")]
     pub budget: Option<f64>,
+    /// The sampled gradients' estimator: `score` (the paper's, unbiased), `baseline` (less
+    /// a scalar baseline; unbiased for the steps Algorithm 1 takes, far less variance) or
+    /// `model-based` (Theorem 1 at the kernel estimated from the sampled transitions, with a
+    /// jackknife; consistent but biased, far less variance still).
+    #[arg(long, value_enum, default_value = "score")]
     pub estimator: EstimatorArg,
+    /// Exponential moving average of each sampled gradient with weight X (e.g. 0.2);
+    /// default none (with --compare, 0.2 for model-based).
+    #[arg(long, value_name = "X")]
     pub ema: Option<f64>,
 }
 

@@ -250,16 +250,20 @@ fn bad_values_are_refused_with_located_messages() {
 fn fuzzer_regressions_exit_2_with_located_messages() {
     let dir = tempfile::tempdir().unwrap();
     let mut n = 0;
-    for e in std::fs::read_dir(regressions().join("craam")).unwrap() {
-        let path = e.unwrap().path();
+    // `rrl convert INPUT o.json`: its exit code 2 and its message.
+    let convert = |input: &Path| -> String {
         let out = rrl()
             .arg("convert")
-            .arg(&path)
+            .arg(input)
             .arg(dir.path().join("o.json"))
             .args(["--gamma", "0.9"])
             .assert()
             .code(2);
-        let stderr = String::from_utf8(out.get_output().stderr.clone()).unwrap();
+        String::from_utf8(out.get_output().stderr.clone()).unwrap()
+    };
+    for e in std::fs::read_dir(regressions().join("craam")).unwrap() {
+        let path = e.unwrap().path();
+        let stderr = convert(&path);
         let name = path.file_name().unwrap().to_string_lossy().into_owned();
         assert!(
             stderr.contains(&name) && stderr.contains("line 1"),
@@ -286,14 +290,7 @@ fn fuzzer_regressions_exit_2_with_located_messages() {
         std::fs::create_dir_all(&model).unwrap();
         std::fs::copy(&path, model.join("P.npy")).unwrap();
         std::fs::write(model.join("c.npy"), &c).unwrap();
-        let out = rrl()
-            .arg("convert")
-            .arg(&model)
-            .arg(dir.path().join("o.json"))
-            .args(["--gamma", "0.9"])
-            .assert()
-            .code(2);
-        let stderr = String::from_utf8(out.get_output().stderr.clone()).unwrap();
+        let stderr = convert(&model);
         assert!(stderr.contains("P.npy: "), "{stderr}");
         n += 1;
     }

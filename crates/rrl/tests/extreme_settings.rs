@@ -61,6 +61,16 @@ fn indicator_table(n: usize) -> String {
     format!("[{}]", vec!["[0.0, 1.0]"; n].join(", "))
 }
 
+/// A refusal names the key and says why (`RRL_GRID_REFUSALS=1` lists them).
+fn refusal(case: &str, e: &rrl::problem::ProblemError) {
+    assert!(e.field.starts_with('['), "{case}: {e}");
+    assert!(!e.message.is_empty(), "{case}");
+    if std::env::var_os("RRL_GRID_REFUSALS").is_some() {
+        let m: String = e.message.chars().take(90).collect();
+        eprintln!("REFUSED {}: {m}", e.field);
+    }
+}
+
 #[test]
 fn extreme_settings_give_finite_answers_or_a_located_refusal() {
     let dir = tempfile::tempdir().unwrap();
@@ -118,15 +128,7 @@ fn extreme_settings_give_finite_answers_or_a_located_refusal() {
                         {
                             Ok(b) => b,
                             Err(e) => {
-                                // A refusal names the key.
-                                assert!(e.field.starts_with('['), "{case}: {e}");
-                                if std::env::var_os("RRL_GRID_REFUSALS").is_some() {
-                                    eprintln!(
-                                        "REFUSED {}: {}",
-                                        e.field,
-                                        e.message.chars().take(90).collect::<String>()
-                                    );
-                                }
+                                refusal(&case, &e);
                                 refused += 1;
                                 continue;
                             }
@@ -151,15 +153,7 @@ fn extreme_settings_give_finite_answers_or_a_located_refusal() {
                                 }
                             }
                             Err(RunError::Problem(e)) => {
-                                assert!(e.field.starts_with('['), "{case}: {e}");
-                                assert!(!e.message.is_empty(), "{case}");
-                                if std::env::var_os("RRL_GRID_REFUSALS").is_some() {
-                                    eprintln!(
-                                        "REFUSED {}: {}",
-                                        e.field,
-                                        e.message.chars().take(90).collect::<String>()
-                                    );
-                                }
+                                refusal(&case, &e);
                                 refused += 1;
                             }
                             Err(e) => panic!("{case}: {e}"),
