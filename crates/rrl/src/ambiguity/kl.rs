@@ -146,10 +146,13 @@ pub(crate) fn tilt_worst(q: &[f64], v: &[f64], t: f64, out: &mut [f64]) {
     tilt(hi.exp(), out);
 }
 
-/// Root of `e^u + η u = z` (u = log p), by Newton from the right (monotone on a convex
-/// increasing function).
-fn lambert_log(eta: f64, z: f64) -> f64 {
-    let mut u = (z.max(0.0) + 1.0).ln();
+/// Root of `e^u + η u = z` (u = log p) by Newton from `u` (the function is convex and
+/// increasing: from the left the first step lands right of the root, then the iterates fall
+/// monotonically).
+fn lambert_log(eta: f64, z: f64, mut u: f64) -> f64 {
+    if !u.is_finite() {
+        u = (z.max(0.0) + 1.0).ln();
+    }
     for _ in 0..200 {
         let e = u.exp();
         let step = (e + eta * u - z) / (e + eta);
@@ -161,7 +164,59 @@ fn lambert_log(eta: f64, z: f64) -> f64 {
     u
 }
 
+/// For a multiplier `η > 0` of the divergence: the KKT point `x_i(μ) = e^{u_i}` with
+/// `e^{u_i} + η u_i = y_i − μ − η + η log q_i` and `Σ x = 1`, found by Newton on `μ`
+/// (`Σ x(μ)` is convex and decreasing, `d x_i/dμ = −x_i/(x_i + η)`), warm-started from `mu`
+/// and the logs `u`. Returns `μ`; `x` holds the point (normalized).
+fn kl_point(ys: &[f64], lq: &[f64], eta: f64, mut mu: f64, u: &mut [f64], x: &mut [f64]) -> f64 {
+    let sum_at = |mu: f64, u: &mut [f64], x: &mut [f64]| -> (f64, f64) {
+        let (mut total, mut slope) = (0.0, 0.0);
+        for j in 0..ys.len() {
+            u[j] = lambert_log(eta, ys[j] - mu - eta + eta * lq[j], u[j]);
+            x[j] = u[j].exp();
+            total += x[j];
+            slope -= x[j] / (x[j] + eta);
+        }
+        (total, slope)
+    };
+    // A bracket [lo, hi] of the root of Σ x(μ) = 1, and Newton inside it.
+    let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+    for _ in 0..400 {
+        let (total, slope) = sum_at(mu, u, x);
+        let g = total - 1.0;
+        if g > 0.0 {
+            lo = mu;
+        } else {
+            hi = mu;
+        }
+        if g.abs() <= 1e-15 {
+            break;
+        }
+        let mut next = mu - g / slope;
+        if !(next > lo && next < hi && next.is_finite()) {
+            next = match (lo.is_finite(), hi.is_finite()) {
+                (true, true) => 0.5 * (lo + hi),
+                (true, false) => lo + (lo.abs() + 1.0),
+                _ => hi - (hi.abs() + 1.0),
+            };
+        }
+        if next == mu || (lo.is_finite() && hi.is_finite() && hi - lo <= 1e-16 * hi.abs().max(1.0))
+        {
+            break;
+        }
+        mu = next;
+    }
+    let total: f64 = x.iter().sum();
+    x.iter_mut().for_each(|v| *v /= total);
+    mu
+}
+
 /// Euclidean projection of `y` onto `{p ∈ Δ, KL(p ‖ q) ≤ t}`; writes `out`.
+///
+/// The divergence's multiplier `η` solves `KL(x(η) ‖ q) = t`, decreasing in `η` with
+/// `dKL/dη = −Σ w_i (ℓ_i − ℓ̄)²` (`ℓ_i = log(x_i/q_i) + 1`, `w_i = x_i/(x_i + η)`, `ℓ̄` their
+/// `w`-mean), by safeguarded Newton; each `x(η)` by Newton on `μ` ([`kl_point`]), warm-started
+/// from the previous `η`'s. The result is on the feasible side (`KL ≤ t`).
 pub(crate) fn project_kl(y: &[f64], q: &[f64], t: f64, out: &mut [f64]) {
     let n = y.len();
     let support: Vec<usize> = (0..n).filter(|&i| q[i] > 0.0).collect();
@@ -176,62 +231,81 @@ pub(crate) fn project_kl(y: &[f64], q: &[f64], t: f64, out: &mut [f64]) {
         }
         return;
     }
-    // For a multiplier η > 0: x_i(μ) decreasing in μ; Σ x_i(μ) = 1 by bisection.
-    let at = |eta: f64, x: &mut [f64]| {
-        let sum_at = |mu: f64, x: &mut [f64]| -> f64 {
-            let mut total = 0.0;
-            for j in 0..ys.len() {
-                x[j] = lambert_log(eta, ys[j] - mu - eta + eta * qs[j].ln()).exp();
-                total += x[j];
-            }
-            total
-        };
-        let (mut lo, mut hi) = (-1.0, 1.0);
-        while sum_at(lo, x) < 1.0 {
-            lo = 2.0 * lo - 1.0;
+    let lq: Vec<f64> = qs.iter().map(|v| v.ln()).collect();
+    let m = ys.len();
+    let mut u = vec![f64::NAN; m];
+    let mut mu = 0.0;
+    // φ(η) − t and φ'(η) at the point x(η).
+    let at = |eta: f64, mu: &mut f64, u: &mut [f64], x: &mut [f64]| -> (f64, f64) {
+        *mu = kl_point(&ys, &lq, eta, *mu, u, x);
+        let phi = kl_divergence(x, &qs) - t;
+        let (mut sw, mut swl) = (0.0, 0.0);
+        for j in 0..m {
+            let w = x[j] / (x[j] + eta);
+            let l = if x[j] > 0.0 {
+                (x[j] / qs[j]).ln() + 1.0
+            } else {
+                0.0
+            };
+            sw += w;
+            swl += w * l;
         }
-        while sum_at(hi, x) > 1.0 {
-            hi = 2.0 * hi + 1.0;
-        }
-        for _ in 0..200 {
-            let mid = 0.5 * (lo + hi);
-            if mid <= lo || mid >= hi {
+        let lbar = if sw > 0.0 { swl / sw } else { 0.0 };
+        let d: f64 = (0..m)
+            .map(|j| {
+                let w = x[j] / (x[j] + eta);
+                let l = if x[j] > 0.0 {
+                    (x[j] / qs[j]).ln() + 1.0
+                } else {
+                    0.0
+                };
+                -w * (l - lbar) * (l - lbar)
+            })
+            .sum();
+        (phi, d)
+    };
+    // Bracket: lo infeasible (η → 0 is the plain projection), hi feasible.
+    let (mut lo, mut hi) = (0.0f64, f64::INFINITY);
+    let mut eta = 1.0f64;
+    let mut best: Option<(f64, Vec<f64>)> = None;
+    for _ in 0..400 {
+        let (phi, d) = at(eta, &mut mu, &mut u, &mut x);
+        if phi > 0.0 {
+            lo = eta;
+        } else {
+            hi = eta;
+            best = Some((eta, x.clone()));
+            if phi >= -1e-13 * t.max(1e-300) {
                 break;
             }
-            if sum_at(mid, x) > 1.0 {
-                lo = mid;
-            } else {
-                hi = mid;
-            }
         }
-        sum_at(hi, x);
-        let total: f64 = x.iter().sum();
-        for v in x.iter_mut() {
-            *v /= total;
+        let mut next = eta - phi / d;
+        if !(next > lo && next < hi && next.is_finite()) {
+            next = if hi.is_finite() {
+                if lo > 0.0 {
+                    (lo * hi).sqrt()
+                } else {
+                    0.5 * hi
+                }
+            } else {
+                4.0 * lo.max(eta)
+            };
+        }
+        if hi.is_finite() && hi - lo <= 1e-15 * hi {
+            break;
+        }
+        if next > 1e300 {
+            break;
+        }
+        eta = next;
+    }
+    let x = match best {
+        Some((_, x)) => x,
+        None => {
+            at(hi.min(1e300), &mut mu, &mut u, &mut x);
+            x
         }
     };
-    let (mut lo, mut hi) = (0.0f64, 1.0f64);
-    loop {
-        at(hi, &mut x);
-        if kl_divergence(&x, &qs) <= t || hi > 1e300 {
-            break;
-        }
-        lo = hi;
-        hi *= 4.0;
-    }
-    for _ in 0..200 {
-        let mid = 0.5 * (lo + hi);
-        if mid <= lo || mid >= hi {
-            break;
-        }
-        at(mid, &mut x);
-        if kl_divergence(&x, &qs) > t {
-            lo = mid;
-        } else {
-            hi = mid;
-        }
-    }
-    at(hi, &mut x);
     for (j, &i) in support.iter().enumerate() {
         out[i] = x[j];
     }
