@@ -364,24 +364,58 @@ impl PolyhedralBall {
                     }
                     gsum
                 };
-                let mut hi = 0.0f64;
-                for (r, &o) in rows.iter().zip(&offsets) {
-                    hi = hi.max(gain(r, o, EPS0, xi));
-                }
+                // Each row's gain at its largest and smallest radius: they do not depend on η.
+                let tops: Vec<f64> = rows.iter().map(eps_max).collect();
+                let at_top: Vec<f64> = (rows.iter().zip(&offsets).zip(&tops))
+                    .map(|((r, &o), &t)| gain(r, o, t, xi))
+                    .collect();
+                let at_zero: Vec<f64> = (rows.iter().zip(&offsets))
+                    .map(|(r, &o)| gain(r, o, EPS0, xi))
+                    .collect();
+                let hi = at_zero.iter().fold(0.0f64, |a, &b| a.max(b));
+                // Every η tried, with each row's (radius, gain): a row's radius falls as η
+                // rises, so the tried η nearest below and above bracket its radius at a new η.
+                let mut tried: Vec<(f64, Vec<(f64, f64)>)> = Vec::new();
                 let mut spend = |eta: f64, xi: &mut KernelRows<'_>| -> f64 {
+                    let below = tried
+                        .iter()
+                        .filter(|t| t.0 < eta)
+                        .max_by(|a, b| a.0.total_cmp(&b.0));
+                    let above = tried
+                        .iter()
+                        .filter(|t| t.0 > eta)
+                        .min_by(|a, b| a.0.total_cmp(&b.0));
                     let mut total = 0.0;
-                    for (r, &o) in rows.iter().zip(&offsets) {
-                        let top = eps_max(r);
-                        let e = if gain(r, o, top, xi) > eta {
+                    let mut radii = Vec::with_capacity(rows.len());
+                    for (i, (r, &o)) in rows.iter().zip(&offsets).enumerate() {
+                        let top = tops[i];
+                        let e = if at_top[i] > eta {
                             top
-                        } else if gain(r, o, EPS0, xi) <= eta {
+                        } else if at_zero[i] <= eta {
                             0.0
                         } else {
-                            bisect_decreasing(|e| gain(r, o, e, xi), EPS0, top, eta)
+                            // The narrowest bracket known: gain(lo) > η ≥ gain(hi).
+                            let mut lo = (EPS0, at_zero[i]);
+                            let mut hi = (top, at_top[i]);
+                            if let Some((_, v)) = above {
+                                let (e, g) = v[i];
+                                if e > lo.0 && g > eta {
+                                    lo = (e, g);
+                                }
+                            }
+                            if let Some((_, v)) = below {
+                                let (e, g) = v[i];
+                                if e < hi.0 && e > lo.0 && g <= eta {
+                                    hi = (e, g);
+                                }
+                            }
+                            bisect_decreasing_from(|e| gain(r, o, e, xi), lo, hi, eta)
                         };
-                        gain(r, o, e, xi);
+                        let g = gain(r, o, e, xi);
+                        radii.push((e, g));
                         total += e;
                     }
+                    tried.push((eta, radii));
                     total
                 };
                 if spend(0.0, xi) <= kappa {
@@ -458,8 +492,18 @@ fn newton_decreasing(
 /// with `f ≤ target` found by bisection to machine precision, refined by a secant step when
 /// the bracket is one affine piece. The result always satisfies `f ≤ target` (up to rounding).
 fn bisect_decreasing(mut f: impl FnMut(f64) -> f64, lo: f64, hi: f64, target: f64) -> f64 {
-    let (mut lo, mut hi) = (lo, hi);
-    let (mut flo, mut fhi) = (f(lo), f(hi));
+    let (flo, fhi) = (f(lo), f(hi));
+    bisect_decreasing_from(f, (lo, flo), (hi, fhi), target)
+}
+
+/// [`bisect_decreasing`] with `f` at the bracket's ends already known.
+fn bisect_decreasing_from(
+    mut f: impl FnMut(f64) -> f64,
+    (lo, flo): (f64, f64),
+    (hi, fhi): (f64, f64),
+    target: f64,
+) -> f64 {
+    let (mut lo, mut hi, mut flo, mut fhi) = (lo, hi, flo, fhi);
     // Within rounding of the function's own range: on a piecewise-linear `f` the secant step
     // lands there once the bracket is one affine piece (a bound relative to the target alone
     // is out of reach when the target is small next to f's terms).
