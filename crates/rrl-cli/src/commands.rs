@@ -12,7 +12,8 @@ use rrl::problem::{AlgorithmName, Built, JsonlLog, Limits, Observer, Report, Sta
 
 use crate::{output, progress};
 
-fn exit_for(status: Status) -> ExitCode {
+/// 0 for a run that converged or finished, 1 for any other status.
+pub(crate) fn exit_for(status: Status) -> ExitCode {
     match status {
         Status::Converged | Status::Finished => ExitCode::SUCCESS,
         _ => ExitCode::from(1),

@@ -136,13 +136,6 @@ fn commit_folder(out: &Path, files: output::StagedSet, names: &[String]) -> Resu
     output::write_text(&marker, &(text.to_string() + "\n"))
 }
 
-fn exit_code(status: Status) -> ExitCode {
-    match status {
-        Status::Converged | Status::Finished => ExitCode::SUCCESS,
-        _ => ExitCode::from(1),
-    }
-}
-
 /// One run: log.jsonl, summary.json and figure.png/.svg.
 pub fn single(options: &Options, out: &Path, quiet: bool) -> Result<ExitCode> {
     let preset = options.preset()?;
@@ -198,7 +191,7 @@ pub fn single(options: &Options, out: &Path, quiet: bool) -> Result<ExitCode> {
             out.display()
         );
     }
-    Ok(exit_code(result.status))
+    Ok(crate::commands::exit_for(result.status))
 }
 
 /// What `summary.json` holds for `--compare`.
@@ -291,5 +284,5 @@ pub fn compare(options: &Options, out: &Path, quiet: bool) -> Result<ExitCode> {
         .map(|r| r.1.status)
         .find(|s| !matches!(s, Status::Converged | Status::Finished))
         .unwrap_or(Status::Finished);
-    Ok(exit_code(worst))
+    Ok(crate::commands::exit_for(worst))
 }

@@ -89,12 +89,14 @@ pub const FROZEN_LAKE_8X8: [&str; 8] = [
 /// An invalid domain parameter.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DomainError {
-    #[error("{domain}: {message}")]
-    /// `domain`: `message`.
+    #[error("{domain}: {key}: {message}")]
+    /// `domain`: `key`: `message`.
     Parameter {
         /// The domain.
         domain: &'static str,
-        /// What is wrong.
+        /// The parameter (its key in a problem file's `[mdp]` section).
+        key: &'static str,
+        /// What is wrong, with the value.
         message: String,
     },
     #[error(transparent)]
@@ -107,6 +109,7 @@ pub enum DomainError {
 pub fn frozen_lake(map: &[&str], slippery: bool, gamma: f64) -> Result<Mdp, DomainError> {
     let bad = |message: String| DomainError::Parameter {
         domain: "frozen-lake",
+        key: "map",
         message,
     };
     let nrow = map.len();
@@ -226,12 +229,16 @@ impl Default for Inventory {
 /// The inventory model: order `a` raises the stock to `y = min(x + a, capacity)` (paying for
 /// `y − x` units), demand `D` sells `min(y, D)`, the rest is held. Uniform initial distribution.
 pub fn inventory(spec: &Inventory, gamma: f64) -> Result<Mdp, DomainError> {
-    let bad = |message: String| DomainError::Parameter {
+    let bad = |key: &'static str, message: String| DomainError::Parameter {
         domain: "inventory",
+        key,
         message,
     };
     if spec.capacity == 0 {
-        return Err(bad("capacity must be at least 1".into()));
+        return Err(bad(
+            "capacity",
+            "0: the inventory's capacity must be at least 1".into(),
+        ));
     }
     for (key, v) in [
         ("price", spec.price),
@@ -240,7 +247,7 @@ pub fn inventory(spec: &Inventory, gamma: f64) -> Result<Mdp, DomainError> {
         ("holding_cost", spec.holding_cost),
     ] {
         if !v.is_finite() {
-            return Err(bad(format!("{key} = {v} is not a finite number")));
+            return Err(bad(key, format!("{v} is not a finite number")));
         }
     }
     let n = spec.capacity.saturating_add(1);
@@ -248,7 +255,16 @@ pub fn inventory(spec: &Inventory, gamma: f64) -> Result<Mdp, DomainError> {
     let added = (n as u64)
         .saturating_mul(n as u64)
         .saturating_mul((spec.max_demand as u64).saturating_add(1));
-    super::limits::check(n as u64, n as u64, added)?;
+    // Too large: the capacity alone when its pairs are, else the demand's transitions.
+    super::limits::check(n as u64, n as u64, added).map_err(|e| {
+        let pairs = (n as u64).saturating_mul(n as u64);
+        let key = if pairs > super::limits::MAX_PAIRS as u64 {
+            "capacity"
+        } else {
+            "max_demand"
+        };
+        bad(key, e.to_string())
+    })?;
     let mut b = MdpBuilder::new(n, n, Sense::Reward);
     b.reserve(added as usize);
     let pd = 1.0 / (spec.max_demand + 1) as f64;

@@ -264,6 +264,13 @@ impl ProblemSpec {
         if let Some(g) = m.gamma {
             crate::model::check_gamma(g).map_err(|e| err("[mdp] gamma", e.to_string()))?;
         }
+        // A domain's bad parameter at its own key; its other errors at `other`.
+        let domain_err = |other: &str, e: domains::DomainError| match e {
+            domains::DomainError::Parameter { key, message, .. } => {
+                err(&format!("[mdp] {key}"), message)
+            }
+            e => err(other, e.to_string()),
+        };
         let mut mdp = match &m.source {
             Source::Craam { path } => {
                 fixed_sense(Sense::Reward)?;
@@ -351,7 +358,7 @@ impl ProblemSpec {
                 };
                 let refs: Vec<&str> = rows.iter().map(String::as_str).collect();
                 domains::frozen_lake(&refs, *slippery, need_gamma()?)
-                    .map_err(|e| err("[mdp] map", e.to_string()))?
+                    .map_err(|e| domain_err("[mdp] map", e))?
             }
             Source::Inventory {
                 capacity,
@@ -362,22 +369,6 @@ impl ProblemSpec {
                 holding_cost,
             } => {
                 fixed_sense(Sense::Reward)?;
-                if *capacity == 0 {
-                    return Err(err(
-                        "[mdp] capacity",
-                        "0: the inventory's capacity must be at least 1".into(),
-                    ));
-                }
-                for (key, v) in [
-                    ("[mdp] price", price),
-                    ("[mdp] unit_cost", unit_cost),
-                    ("[mdp] fixed_cost", fixed_cost),
-                    ("[mdp] holding_cost", holding_cost),
-                ] {
-                    if !v.is_finite() {
-                        return Err(err(key, format!("{v} is not a finite number")));
-                    }
-                }
                 let spec = domains::Inventory {
                     capacity: *capacity,
                     max_demand: *max_demand,
@@ -386,22 +377,7 @@ impl ProblemSpec {
                     fixed_cost: *fixed_cost,
                     holding_cost: *holding_cost,
                 };
-                let key = if capacity
-                    .saturating_add(1)
-                    .saturating_mul(capacity.saturating_add(1))
-                    > crate::model::limits::MAX_PAIRS
-                {
-                    "[mdp] capacity"
-                } else {
-                    "[mdp] max_demand"
-                };
-                domains::inventory(&spec, need_gamma()?).map_err(|e| {
-                    let key = match e {
-                        domains::DomainError::Model(crate::model::ModelError::TooLarge(_)) => key,
-                        _ => "[mdp]",
-                    };
-                    err(key, e.to_string())
-                })?
+                domains::inventory(&spec, need_gamma()?).map_err(|e| domain_err("[mdp]", e))?
             }
             Source::PaperAppendixA {} => {
                 fixed_sense(Sense::Cost)?;
