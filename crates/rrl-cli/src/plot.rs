@@ -3,6 +3,7 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use rrl::solve::IterRecord;
 
@@ -91,43 +92,28 @@ where
             RGBColor(214, 39, 40),
         ),
     ];
-    let positive = series
-        .iter()
-        .flat_map(|s| s.1.iter().copied())
-        .filter(|v| *v > 0.0 && v.is_finite());
-    let (lo, hi) = positive.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| {
-        (lo.min(v), hi.max(v))
-    });
-    if !lo.is_finite() {
-        bail!("nothing to plot: every gradient-mapping norm is zero or not finite");
-    }
+    let (lo, hi) = log_range(series.iter().flat_map(|s| s.1.iter().copied()))?;
     let xmax = xs.last().copied().unwrap_or(1.0).max(1.0);
-    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(16)
-        .x_label_area_size(48)
-        .y_label_area_size(72)
-        .build_cartesian_2d(0.0..xmax, (lo / 1.5..hi * 1.5).log_scale())
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    chart
-        .configure_mesh()
-        .x_desc(if by_samples {
-            "sampled transitions"
+    let x_desc = if by_samples {
+        "sampled transitions"
+    } else {
+        "outer iteration"
+    };
+    let x_label = |x: &f64| {
+        if by_samples {
+            format!("{:.0}M", x / 1e6)
         } else {
-            "outer iteration"
-        })
-        .y_desc("exact gradient-mapping norm")
-        .label_style(("sans-serif", 15))
-        .x_label_formatter(&|x| {
-            if by_samples {
-                format!("{:.0}M", x / 1e6)
-            } else {
-                format!("{x:.0}")
-            }
-        })
-        .draw()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            format!("{x:.0}")
+        }
+    };
+    let mut chart = log_chart(
+        &root,
+        title,
+        xmax,
+        (lo, hi),
+        (x_desc, "exact gradient-mapping norm"),
+        &x_label,
+    )?;
     // The total last, so that it stays visible where it meets a component.
     for (name, ys, color) in series.iter().rev() {
         let pts: Vec<(f64, f64)> = xs
@@ -155,17 +141,7 @@ where
             .label("Phase I → Phase II")
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 15))
-        .draw()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    root.present()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))
-        .context("writing the figure")?;
-    Ok(())
+    finish_chart(&mut chart, &root)
 }
 
 /// Draws the runs of `rrl reproduce --compare` to `path` (`.png` or `.svg`): each run's total
@@ -225,33 +201,22 @@ where
             (*name, sampled, pts)
         })
         .collect();
-    let ys = curves.iter().flat_map(|c| c.2.iter().map(|p| p.1));
-    let (lo, hi) = ys.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| {
-        (lo.min(v), hi.max(v))
-    });
-    if !lo.is_finite() {
-        bail!("nothing to plot: every gradient-mapping norm is zero or not finite");
-    }
+    let (lo, hi) = log_range(curves.iter().flat_map(|c| c.2.iter().map(|p| p.1)))?;
     let xmax = curves
         .iter()
         .flat_map(|c| c.2.iter().map(|p| p.0))
         .fold(1.0f64, f64::max);
-    root.fill(&WHITE).map_err(|e| err(&e))?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(16)
-        .x_label_area_size(48)
-        .y_label_area_size(72)
-        .build_cartesian_2d(0.0..xmax, (lo / 1.5..hi * 1.5).log_scale())
-        .map_err(|e| err(&e))?;
-    chart
-        .configure_mesh()
-        .x_desc("sampled transitions")
-        .y_desc("exact gradient-mapping norm ‖(G_θ, G_ξ)‖")
-        .label_style(("sans-serif", 15))
-        .x_label_formatter(&|x| format!("{:.1}M", x / 1e6))
-        .draw()
-        .map_err(|e| err(&e))?;
+    let mut chart = log_chart(
+        &root,
+        title,
+        xmax,
+        (lo, hi),
+        (
+            "sampled transitions",
+            "exact gradient-mapping norm ‖(G_θ, G_ξ)‖",
+        ),
+        &|x| format!("{:.1}M", x / 1e6),
+    )?;
     let mut colors = PALETTE.iter().cycle();
     for (name, sampled, pts) in curves {
         if sampled {
@@ -272,15 +237,72 @@ where
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
         }
     }
+    finish_chart(&mut chart, &root)
+}
+
+/// The smallest and largest positive finite value of `values` (a log axis's range).
+fn log_range(values: impl Iterator<Item = f64>) -> Result<(f64, f64)> {
+    let (lo, hi) = values
+        .filter(|v| *v > 0.0 && v.is_finite())
+        .fold((f64::INFINITY, 0.0f64), |(lo, hi), v| {
+            (lo.min(v), hi.max(v))
+        });
+    if !lo.is_finite() {
+        bail!("nothing to plot: every gradient-mapping norm is zero or not finite");
+    }
+    Ok((lo, hi))
+}
+
+/// A chart titled `title` on a white `root`: x linear on `[0, xmax]`, y logarithmic around
+/// `[lo, hi]`, with its mesh drawn.
+fn log_chart<'a, DB: DrawingBackend>(
+    root: &'a DrawingArea<DB, plotters::coord::Shift>,
+    title: &str,
+    xmax: f64,
+    (lo, hi): (f64, f64),
+    (x_desc, y_desc): (&str, &str),
+    x_label: &dyn Fn(&f64) -> String,
+) -> Result<ChartContext<'a, DB, Cartesian2d<RangedCoordf64, LogCoord<f64>>>>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: &dyn std::fmt::Debug| anyhow::anyhow!("{e:?}");
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(root)
+        .caption(title, ("sans-serif", 22))
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(72)
+        .build_cartesian_2d(0.0..xmax, (lo / 1.5..hi * 1.5).log_scale())
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style(("sans-serif", 15))
+        .x_label_formatter(x_label)
+        .draw()
+        .map_err(|e| err(&e))?;
+    Ok(chart)
+}
+
+/// Draws `chart`'s legend and writes `root` out.
+fn finish_chart<'a, DB: DrawingBackend + 'a>(
+    chart: &mut ChartContext<'a, DB, Cartesian2d<RangedCoordf64, LogCoord<f64>>>,
+    root: &DrawingArea<DB, plotters::coord::Shift>,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
     chart
         .configure_series_labels()
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
         .label_font(("sans-serif", 15))
         .draw()
-        .map_err(|e| err(&e))?;
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     root.present()
-        .map_err(|e| err(&e))
+        .map_err(|e| anyhow::anyhow!("{e:?}"))
         .context("writing the figure")?;
     Ok(())
 }
