@@ -30,7 +30,7 @@ pub fn plot_records(records: &[IterRecord], title: &str, path: &Path) -> Result<
 /// names (a macro: the two backends are different types).
 macro_rules! on_backend {
     ($path:expr, |$root:ident| $draw:expr) => {{
-        let path: &Path = $path;
+        let path: &::std::path::Path = $path;
         let ext = path
             .extension()
             .and_then(|e| e.to_str())
@@ -38,21 +38,23 @@ macro_rules! on_backend {
             .to_ascii_lowercase();
         match ext.as_str() {
             "png" => {
-                let $root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
+                let $root =
+                    ::plotters::prelude::BitMapBackend::new(path, (960, 600)).into_drawing_area();
                 $draw
             }
             "svg" => {
-                let $root = SVGBackend::new(path, (960, 600)).into_drawing_area();
+                let $root =
+                    ::plotters::prelude::SVGBackend::new(path, (960, 600)).into_drawing_area();
                 $draw
             }
-            other => bail!(
+            other => ::anyhow::bail!(
                 "{}: unknown figure format {other:?}; use .png or .svg",
                 path.display()
             ),
         }
     }};
 }
-use on_backend;
+pub(crate) use on_backend;
 
 fn draw<DB: DrawingBackend>(
     root: DrawingArea<DB, plotters::coord::Shift>,
@@ -153,7 +155,8 @@ pub fn plot_compare(runs: &[(&str, &[IterRecord])], title: &str, path: &Path) ->
     on_backend!(path, |root| draw_compare(root, runs, title))
 }
 
-const PALETTE: [RGBColor; 6] = [
+/// The line colours of the figures, in order.
+pub(crate) const PALETTE: [RGBColor; 6] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
     RGBColor(44, 160, 44),

@@ -256,18 +256,7 @@ fn table(results: &[Measured], sizes: &[usize]) -> String {
 /// Time against S, log-log, one line per command.
 fn plot(results: &[Measured], path: &Path) -> Result<()> {
     crate::plot::register_font();
-    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
-    if ext == "svg" {
-        draw(
-            SVGBackend::new(path, (960, 600)).into_drawing_area(),
-            results,
-        )
-    } else {
-        draw(
-            BitMapBackend::new(path, (960, 600)).into_drawing_area(),
-            results,
-        )
-    }
+    crate::plot::on_backend!(path, |root| draw(root, results))
 }
 
 fn draw<DB: DrawingBackend>(
@@ -311,14 +300,11 @@ where
         .label_style(("sans-serif", 15))
         .draw()
         .map_err(|e| err(&e))?;
-    let colors = [
-        RGBColor(31, 119, 180),
-        RGBColor(214, 39, 40),
-        RGBColor(44, 160, 44),
-        RGBColor(148, 103, 189),
-        RGBColor(255, 127, 14),
-    ];
-    for (name, c) in rrl::bench::scale_cases().iter().map(|c| c.name).zip(colors) {
+    for (name, c) in rrl::bench::scale_cases()
+        .iter()
+        .map(|c| c.name)
+        .zip(crate::plot::PALETTE)
+    {
         let pts: Vec<(f64, f64)> = done
             .iter()
             .filter(|m| m.case == name)
