@@ -65,6 +65,29 @@ fn long_problem(dir: &Path) -> PathBuf {
     p
 }
 
+/// Starts `rrl solve` on [`long_problem`] in `dir`, writing `r.json` and `l.jsonl` there.
+fn start_long_solve(dir: &Path) -> std::process::Child {
+    let problem = long_problem(dir);
+    Std::new(bin())
+        .args(["--quiet", "solve"])
+        .arg(&problem)
+        .args(["--out", "r.json", "--log", "l.jsonl"])
+        .current_dir(dir)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+/// Waits (up to 5 s) until a run has staged a file in `dir`.
+fn wait_until_staged(dir: &Path) {
+    for _ in 0..200 {
+        if !partials(dir).is_empty() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(25));
+    }
+}
+
 fn signal(child: &std::process::Child, sig: i32) {
     // SAFETY: sending a signal to a child this test started.
     assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, sig) }, 0);
@@ -74,22 +97,8 @@ fn signal(child: &std::process::Child, sig: i32) {
 fn sigint_and_sigterm_remove_staged_files() {
     for (sig, code) in [(libc::SIGTERM, 143), (libc::SIGINT, 130)] {
         let dir = tempfile::tempdir().unwrap();
-        let problem = long_problem(dir.path());
-        let mut child = Std::new(bin())
-            .args(["--quiet", "solve"])
-            .arg(&problem)
-            .args(["--out", "r.json", "--log", "l.jsonl"])
-            .current_dir(dir.path())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        // Wait until the run has staged its log.
-        for _ in 0..200 {
-            if !partials(dir.path()).is_empty() {
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(25));
-        }
+        let mut child = start_long_solve(dir.path());
+        wait_until_staged(dir.path());
         assert!(!partials(dir.path()).is_empty(), "nothing staged");
         signal(&child, sig);
         let status = child.wait().unwrap();
@@ -125,12 +134,7 @@ fn sigkill_leaves_the_previous_complete_folder_and_the_next_run_cleans_up() {
         .arg(&out)
         .spawn()
         .unwrap();
-    for _ in 0..200 {
-        if !partials(&out).is_empty() {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(25));
-    }
+    wait_until_staged(&out);
     std::thread::sleep(Duration::from_millis(200));
     signal(&child, libc::SIGKILL);
     child.wait().unwrap();
@@ -160,14 +164,7 @@ fn sigkill_leaves_the_previous_complete_folder_and_the_next_run_cleans_up() {
         ]
     );
     // And a killed solve leaves no result behind.
-    let problem = long_problem(dir.path());
-    let mut child = Std::new(bin())
-        .args(["--quiet", "solve"])
-        .arg(&problem)
-        .args(["--out", "r.json", "--log", "l.jsonl"])
-        .current_dir(dir.path())
-        .spawn()
-        .unwrap();
+    let mut child = start_long_solve(dir.path());
     std::thread::sleep(Duration::from_millis(500));
     signal(&child, libc::SIGKILL);
     child.wait().unwrap();

@@ -54,14 +54,24 @@ impl Stats {
     }
 }
 
-fn check(problem: &Problem, theta: &[f64], xi: &[f64], mode: HorizonMode, tag: &str) {
-    let shape = problem.shape();
+/// Theorem 1 at (θ, ξ): the workspace (its evaluator holds the evaluation), `∇_θ F`, `∇_ξ F`.
+fn exact_gradients(
+    problem: &Problem,
+    theta: &[f64],
+    xi: &[f64],
+) -> (rrl::eval::ProblemWorkspace, Vec<f64>, Vec<f64>) {
     let mut ws = problem.workspace();
     let mut gt = vec![0.0; problem.policy.n_params()];
     let mut gx = vec![0.0; problem.kernel.n_params()];
     problem
         .gradients_into(&mut ws, theta, xi, &mut gt, &mut gx)
         .unwrap();
+    (ws, gt, gx)
+}
+
+fn check(problem: &Problem, theta: &[f64], xi: &[f64], mode: HorizonMode, tag: &str) {
+    let shape = problem.shape();
+    let (ws, gt, gx) = exact_gradients(problem, theta, xi);
     let e = ws.evaluator.last().clone();
     let pi = problem.policy_of(theta);
     let kernel = problem.kernel.kernel(xi);
@@ -278,12 +288,7 @@ fn tangent_estimates(
     baseline: Option<f64>,
 ) -> (Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<f64>, Vec<f64>) {
     let shape = problem.shape();
-    let mut ws = problem.workspace();
-    let mut gt = vec![0.0; problem.policy.n_params()];
-    let mut gx = vec![0.0; problem.kernel.n_params()];
-    problem
-        .gradients_into(&mut ws, theta, xi, &mut gt, &mut gx)
-        .unwrap();
+    let (ws, gt, gx) = exact_gradients(problem, theta, xi);
     let e = ws.evaluator.last().clone();
     let pi = problem.policy_of(theta);
     let kernel = problem.kernel.kernel(xi);
@@ -411,12 +416,7 @@ fn model_based_estimates(
     reps: usize,
     jackknife: bool,
 ) -> (Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<f64>, Vec<f64>) {
-    let mut ws = problem.workspace();
-    let mut gt = vec![0.0; problem.policy.n_params()];
-    let mut gx = vec![0.0; problem.kernel.n_params()];
-    problem
-        .gradients_into(&mut ws, theta, xi, &mut gt, &mut gx)
-        .unwrap();
+    let (mut ws, gt, gx) = exact_gradients(problem, theta, xi);
     let pi = problem.policy_of(theta);
     let kernel = problem.kernel.kernel(xi);
     let mut sampler = Sampler::new(kernel.pattern(), kernel.values(), &pi, &problem.initial);
@@ -555,11 +555,7 @@ fn jackknife_reduces_the_model_based_bias() {
         horizon: 100,
     };
     let (np, nk) = (problem.policy.n_params(), problem.kernel.n_params());
-    let mut ws = problem.workspace();
-    let (mut gt, mut gx) = (vec![0.0; np], vec![0.0; nk]);
-    problem
-        .gradients_into(&mut ws, theta, xi, &mut gt, &mut gx)
-        .unwrap();
+    let (mut ws, gt, gx) = exact_gradients(problem, theta, xi);
     let (pr, kr) = rows_of(problem);
     let exact = [tangent(&gt, &pr), tangent(&gx, &kr)].concat();
     let pi = problem.policy_of(theta);
