@@ -66,6 +66,31 @@ impl MdpBuilder {
     /// aside and [`Self::build`] reports the size.
     pub fn new(n_states: usize, n_actions: usize, sense: Sense) -> Self {
         let size_error = super::limits::check(n_states as u64, n_actions as u64, 0).err();
+        Self::allocate(n_states, n_actions, sense, size_error)
+    }
+
+    /// An empty model of `n_states × n_actions` with room for `transitions` transitions, or
+    /// the size error of [`super::limits`] (checked once, before anything is allocated): for
+    /// sources that know their size.
+    pub fn with_capacity(
+        n_states: usize,
+        n_actions: usize,
+        sense: Sense,
+        transitions: u64,
+    ) -> Result<Self, ModelError> {
+        super::limits::check(n_states as u64, n_actions as u64, transitions)?;
+        let mut b = Self::allocate(n_states, n_actions, sense, None);
+        b.added.reserve_exact(transitions as usize);
+        Ok(b)
+    }
+
+    /// The builder's arrays, or none where `size_error` says the model is too large.
+    fn allocate(
+        n_states: usize,
+        n_actions: usize,
+        sense: Sense,
+        size_error: Option<ModelError>,
+    ) -> Self {
         let pairs = if size_error.is_some() {
             0
         } else {

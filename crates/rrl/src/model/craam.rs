@@ -64,32 +64,32 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
     let max_state = rows.iter().map(|r| r.0.max(r.2)).max().unwrap_or(0);
     let max_action = rows.iter().map(|r| r.1).max().unwrap_or(0);
     let (n_states, n_actions) = (max_state.saturating_add(1), max_action.saturating_add(1));
-    if let Err(e) =
-        crate::model::limits::check(n_states as u64, n_actions as u64, rows.len() as u64)
-    {
-        // The sizes come from the largest indices: name the line that holds one.
-        let line = text
-            .lines()
-            .position(|l| {
-                let ids: Vec<Option<usize>> = l
-                    .split(',')
-                    .take(3)
-                    .map(|f| f.trim().parse().ok())
-                    .collect();
-                ids.first() == Some(&Some(max_state))
-                    || ids.get(2) == Some(&Some(max_state))
-                    || ids.get(1) == Some(&Some(max_action))
-            })
-            .map_or(0, |i| i + 1);
-        return Err(CraamError::Parse {
-            line,
-            message: format!(
-                "largest state index {max_state}, largest action index {max_action}: {e}"
-            ),
-        });
-    }
-    let mut b = MdpBuilder::new(n_states, n_actions, Sense::Reward).gamma(gamma);
-    b.reserve(rows.len());
+    let built = MdpBuilder::with_capacity(n_states, n_actions, Sense::Reward, rows.len() as u64);
+    let mut b = match built {
+        Ok(b) => b.gamma(gamma),
+        Err(e) => {
+            // The sizes come from the largest indices: name the line that holds one.
+            let line = text
+                .lines()
+                .position(|l| {
+                    let ids: Vec<Option<usize>> = l
+                        .split(',')
+                        .take(3)
+                        .map(|f| f.trim().parse().ok())
+                        .collect();
+                    ids.first() == Some(&Some(max_state))
+                        || ids.get(2) == Some(&Some(max_state))
+                        || ids.get(1) == Some(&Some(max_action))
+                })
+                .map_or(0, |i| i + 1);
+            return Err(CraamError::Parse {
+                line,
+                message: format!(
+                    "largest state index {max_state}, largest action index {max_action}: {e}"
+                ),
+            });
+        }
+    };
     // By value: the parsed rows are freed before the model is built.
     for (s, a, t, p, r) in rows {
         b.add_transition_with_cost(s, a, t, p, r);

@@ -26,9 +26,7 @@ pub fn river_swim(n: usize, gamma: f64) -> Result<Mdp, ModelError> {
             got: n,
         });
     }
-    super::limits::check(n as u64, 2, (n as u64).saturating_mul(5))?;
-    let mut b = MdpBuilder::new(n, 2, Sense::Reward);
-    b.reserve(5 * n);
+    let mut b = MdpBuilder::with_capacity(n, 2, Sense::Reward, (n as u64).saturating_mul(5))?;
     for s in 0..n {
         b.add_transition_with_cost(
             s,
@@ -131,7 +129,6 @@ pub fn frozen_lake(map: &[&str], slippery: bool, gamma: f64) -> Result<Mdp, Doma
         )));
     }
     let n = nrow * ncol;
-    super::limits::check(n as u64, 4, (n as u64).saturating_mul(12))?;
     let step = |s: usize, a: usize| -> usize {
         let (mut r, mut c) = (s / ncol, s % ncol);
         match a {
@@ -142,7 +139,9 @@ pub fn frozen_lake(map: &[&str], slippery: bool, gamma: f64) -> Result<Mdp, Doma
         }
         r * ncol + c
     };
-    let mut b = MdpBuilder::new(n, 4, Sense::Reward);
+    // At most three moves per pair (one where the ice is not slippery).
+    let moves = if slippery { 12 } else { 4 };
+    let mut b = MdpBuilder::with_capacity(n, 4, Sense::Reward, (n as u64).saturating_mul(moves))?;
     for s in 0..n {
         for a in 0..4 {
             if matches!(cells[s], b'H' | b'G') {
@@ -256,7 +255,7 @@ pub fn inventory(spec: &Inventory, gamma: f64) -> Result<Mdp, DomainError> {
         .saturating_mul(n as u64)
         .saturating_mul((spec.max_demand as u64).saturating_add(1));
     // Too large: the capacity alone when its pairs are, else the demand's transitions.
-    super::limits::check(n as u64, n as u64, added).map_err(|e| {
+    let mut b = MdpBuilder::with_capacity(n, n, Sense::Reward, added).map_err(|e| {
         let pairs = (n as u64).saturating_mul(n as u64);
         let key = if pairs > super::limits::MAX_PAIRS as u64 {
             "capacity"
@@ -265,8 +264,6 @@ pub fn inventory(spec: &Inventory, gamma: f64) -> Result<Mdp, DomainError> {
         };
         bad(key, e.to_string())
     })?;
-    let mut b = MdpBuilder::new(n, n, Sense::Reward);
-    b.reserve(added as usize);
     let pd = 1.0 / (spec.max_demand + 1) as f64;
     for x in 0..n {
         for a in 0..n {

@@ -80,10 +80,8 @@ pub fn try_garnet(
     let transitions = (n_states as u64)
         .saturating_mul(n_actions as u64)
         .saturating_mul(branching as u64);
-    super::limits::check(n_states as u64, n_actions as u64, transitions)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut b = MdpBuilder::new(n_states, n_actions, sense).gamma(gamma);
-    b.reserve(n_states * n_actions * branching);
+    let mut b = MdpBuilder::with_capacity(n_states, n_actions, sense, transitions)?.gamma(gamma);
     let mut chosen = Vec::with_capacity(branching);
     for s in 0..n_states {
         for a in 0..n_actions {
