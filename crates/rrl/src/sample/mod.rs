@@ -94,11 +94,11 @@ impl AliasTables {
     pub fn draw(&self, base: usize, len: usize, u: u64) -> usize {
         let i = (((u >> 32) * len as u64) >> 32) as usize;
         let frac = (u as u32) as f64 * (1.0 / 4_294_967_296.0);
-        if frac < self.threshold[base + i] {
-            i
-        } else {
-            self.alias[base + i] as usize
-        }
+        // `if frac < threshold { i } else { alias }` without a branch: the comparison is a coin
+        // flip, and a mispredicted branch stalls every trajectory walked beside this one.
+        let (t, alias) = (self.threshold[base + i], self.alias[base + i] as usize);
+        let keep = ((frac < t) as usize).wrapping_neg();
+        alias ^ ((i ^ alias) & keep)
     }
 }
 
@@ -111,10 +111,23 @@ fn fill_table(
     large: &mut Vec<usize>,
     p: &mut Vec<f64>,
 ) {
-    let n = w.len();
-    if n == 0 {
-        return;
+    match w.len() {
+        0 => {}
+        n if n <= SMALL_TABLE => fill_small_table(w, threshold, alias),
+        _ => fill_vec_table(w, threshold, alias, small, large, p),
     }
+}
+
+/// Vose's construction with its stacks in vectors (any row length).
+fn fill_vec_table(
+    w: &[f64],
+    threshold: &mut [f64],
+    alias: &mut [u32],
+    small: &mut Vec<usize>,
+    large: &mut Vec<usize>,
+    p: &mut Vec<f64>,
+) {
+    let n = w.len();
     let total: f64 = w.iter().sum();
     p.clear();
     p.extend(w.iter().map(|x| x / total * n as f64));
@@ -140,6 +153,49 @@ fn fill_table(
     for &i in large.iter().chain(small.iter()) {
         threshold[i] = 1.0;
         alias[i] = i as u32;
+    }
+}
+
+/// Rows up to this long are built by [`fill_small_table`], on the stack.
+const SMALL_TABLE: usize = 64;
+
+/// [`fill_table`] for a row of at most [`SMALL_TABLE`] entries, with its stacks and scaled
+/// weights in fixed arrays: the same operations in the same order, so the same table bit for
+/// bit, without the vectors' length checks and growth.
+fn fill_small_table(w: &[f64], threshold: &mut [f64], alias: &mut [u32]) {
+    let n = w.len();
+    debug_assert!(n <= SMALL_TABLE && threshold.len() == n && alias.len() == n);
+    let total: f64 = w.iter().sum();
+    let mut p = [0.0f64; SMALL_TABLE];
+    for (pi, x) in p.iter_mut().zip(w) {
+        *pi = x / total * n as f64;
+    }
+    let (mut small, mut large) = ([0u8; SMALL_TABLE], [0u8; SMALL_TABLE]);
+    let (mut ns, mut nl) = (0usize, 0usize);
+    for (i, &v) in p[..n].iter().enumerate() {
+        if v < 1.0 {
+            small[ns] = i as u8;
+            ns += 1;
+        } else {
+            large[nl] = i as u8;
+            nl += 1;
+        }
+    }
+    while ns > 0 && nl > 0 {
+        ns -= 1;
+        let (s, l) = (small[ns] as usize, large[nl - 1] as usize);
+        threshold[s] = p[s];
+        alias[s] = l as u32;
+        p[l] -= 1.0 - p[s];
+        if p[l] < 1.0 {
+            nl -= 1;
+            small[ns] = l as u8;
+            ns += 1;
+        }
+    }
+    for &i in large[..nl].iter().chain(&small[..ns]) {
+        threshold[i as usize] = 1.0;
+        alias[i as usize] = i as u32;
     }
 }
 
@@ -312,15 +368,35 @@ impl<'a> Sampler<'a> {
         );
     }
 
-    /// [`Self::trajectory`] once every table is built (shared between threads).
-    #[inline]
-    fn trajectory_built<R: Rng>(&self, rng: &mut R, len: usize, out: &mut Vec<Step>) {
-        walk(
+    /// [`Self::trajectory`] for up to [`LANES`] trajectories at once (lane `i`: `rngs[i]`,
+    /// `lens[i]` steps into `outs[i]`), walked side by side: the same steps.
+    fn trajectories<R: Rng>(&mut self, rngs: &mut [R], lens: &[usize], outs: &mut [Vec<Step>]) {
+        let Sampler {
+            pattern,
+            initial,
+            policy,
+            kernel,
+            ..
+        } = self;
+        walk_lanes(
+            pattern,
+            initial,
+            rngs,
+            lens,
+            outs,
+            |s, lo, hi, u| policy.draw(s, lo, hi, u),
+            |r, lo, hi, u| kernel.draw(r, lo, hi, u),
+        );
+    }
+
+    /// [`Self::trajectories`] once every table is built (shared between threads).
+    fn trajectories_built<R: Rng>(&self, rngs: &mut [R], lens: &[usize], outs: &mut [Vec<Step>]) {
+        walk_lanes(
             self.pattern,
             &self.initial,
-            rng,
-            len,
-            out,
+            rngs,
+            lens,
+            outs,
             |s, lo, hi, u| self.policy.draw_built(s, lo, hi, u),
             |r, lo, hi, u| self.kernel.draw_built(r, lo, hi, u),
         );
@@ -354,6 +430,58 @@ fn walk<R: Rng>(
             entry: k as u32,
         });
         s = cols[k] as usize;
+    }
+}
+
+/// Trajectories walked side by side in one loop (see [`walk_lanes`]).
+const LANES: usize = 4;
+
+/// [`walk`] for several trajectories at once, lane `i` drawing `lens[i]` steps into `outs[i]`
+/// from `rngs[i]`. Each lane takes exactly the draws [`walk`] would take alone (the lanes share
+/// nothing but the tables), so the steps are the same; walked in lockstep, the lanes' chains
+/// of dependent table lookups overlap instead of waiting on one another.
+#[inline(always)]
+fn walk_lanes<R: Rng>(
+    pattern: &Pattern,
+    initial: &AliasTables,
+    rngs: &mut [R],
+    lens: &[usize],
+    outs: &mut [Vec<Step>],
+    mut action: impl FnMut(usize, usize, usize, u64) -> usize,
+    mut next: impl FnMut(usize, usize, usize, u64) -> usize,
+) {
+    let lanes = rngs.len();
+    debug_assert!(lanes <= LANES && lens.len() == lanes && outs.len() == lanes);
+    let ns = pattern.n_states();
+    let (cols, ptr, na) = (pattern.cols(), pattern.row_ptr(), pattern.n_actions());
+    let mut s = [0usize; LANES];
+    for i in 0..lanes {
+        outs[i].clear();
+        outs[i].reserve(lens[i]);
+        s[i] = initial.draw(0, ns, rngs[i].next_u64());
+    }
+    let mut step = |s: &mut usize, rng: &mut R, out: &mut Vec<Step>| {
+        let a = action(*s, *s * na, (*s + 1) * na, rng.next_u64());
+        let r = *s * na + a;
+        let (lo, hi) = (ptr[r], ptr[r + 1]);
+        let k = lo + next(r, lo, hi, rng.next_u64());
+        out.push(Step {
+            state: *s as u32,
+            action: a as u32,
+            entry: k as u32,
+        });
+        *s = cols[k] as usize;
+    };
+    let common = lens.iter().copied().min().unwrap_or(0);
+    for _ in 0..common {
+        for i in 0..lanes {
+            step(&mut s[i], &mut rngs[i], &mut outs[i]);
+        }
+    }
+    for i in 0..lanes {
+        for _ in common..lens[i] {
+            step(&mut s[i], &mut rngs[i], &mut outs[i]);
+        }
     }
 }
 
@@ -462,18 +590,29 @@ where
             (h.min(1e9) as usize) + 1
         }
     };
-    // One group of trajectories, each drawn by `draw(rng, len, steps)`.
-    let group = |g: usize, draw: &mut dyn FnMut(&mut ChaCha8Rng, usize, &mut Vec<Step>)| {
+    // One group of trajectories, [`LANES`] at a time drawn by `draw(rngs, lens, steps)`, then
+    // visited in order.
+    type Draw<'d> = dyn FnMut(&mut [ChaCha8Rng], &[usize], &mut [Vec<Step>]) + 'd;
+    let group = |g: usize, draw: &mut Draw<'_>| {
         let mut acc = new_acc();
-        let mut steps = Vec::with_capacity(b.horizon + 1);
+        let mut steps: Vec<Vec<Step>> = (0..LANES).map(|_| Vec::new()).collect();
         let mut scratch = Vec::with_capacity(b.horizon + 1);
+        let (mut rngs, mut lens) = (Vec::with_capacity(LANES), Vec::with_capacity(LANES));
         let mut count = 0u64;
-        for t in g * GROUP..((g + 1) * GROUP).min(b.trajectories) {
-            let mut rng = stream(seed, call, t as u64);
-            let len = length(&mut rng);
-            draw(&mut rng, len, &mut steps);
-            count += len as u64;
-            visit(&steps, &mut scratch, &mut acc);
+        let end = ((g + 1) * GROUP).min(b.trajectories);
+        let mut t0 = g * GROUP;
+        while t0 < end {
+            let lanes = (end - t0).min(LANES);
+            rngs.clear();
+            rngs.extend((t0..t0 + lanes).map(|t| stream(seed, call, t as u64)));
+            lens.clear();
+            lens.extend(rngs.iter_mut().map(&length));
+            draw(&mut rngs, &lens, &mut steps[..lanes]);
+            for (out, &len) in steps.iter().zip(&lens) {
+                count += len as u64;
+                visit(out, &mut scratch, &mut acc);
+            }
+            t0 += lanes;
         }
         (acc, count)
     };
@@ -486,14 +625,18 @@ where
         (0..groups)
             .into_par_iter()
             .map(|g| {
-                group(g, &mut |rng, len, out| {
-                    shared.trajectory_built(rng, len, out)
+                group(g, &mut |rngs, lens, outs| {
+                    shared.trajectories_built(rngs, lens, outs)
                 })
             })
             .collect()
     } else {
         (0..groups)
-            .map(|g| group(g, &mut |rng, len, out| sampler.trajectory(rng, len, out)))
+            .map(|g| {
+                group(g, &mut |rngs, lens, outs| {
+                    sampler.trajectories(rngs, lens, outs)
+                })
+            })
             .collect()
     };
     let count = parts.iter().map(|p| p.1).sum();
@@ -933,8 +1076,34 @@ mod tests {
         assert_eq!(k, vec![0.5, 0.5, 1.0]);
     }
 
+    /// The fixed-array construction of short rows gives the vector construction's table bit
+    /// for bit: rows of 1 to 64 entries with zeros, ties and uniform weights.
+    #[test]
+    fn small_tables_equal_vector_tables() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let (mut small, mut large, mut p) = (Vec::new(), Vec::new(), Vec::new());
+        for case in 0..4000 {
+            let n = 1 + case % SMALL_TABLE;
+            let w: Vec<f64> = (0..n)
+                .map(|i| match case % 4 {
+                    0 => 1.0,
+                    1 if i % 3 == 0 => 0.0,
+                    2 => (uniform(&mut rng) * 4.0).floor() / 4.0 + 0.25,
+                    _ => uniform(&mut rng),
+                })
+                .collect();
+            let (mut t1, mut a1) = (vec![0.0; n], vec![0u32; n]);
+            let (mut t2, mut a2) = (vec![0.0; n], vec![0u32; n]);
+            fill_small_table(&w, &mut t1, &mut a1);
+            fill_vec_table(&w, &mut t2, &mut a2, &mut small, &mut large, &mut p);
+            let bits = |t: &[f64]| t.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!((bits(&t1), &a1), (bits(&t2), &a2), "case {case}: {w:?}");
+        }
+    }
+
     /// Tables built row by row as trajectories reach them draw what tables built all at once
-    /// draw (the parallel path), before and after the kernel and the policy are replaced.
+    /// draw (the parallel path), before and after the kernel and the policy are replaced; and
+    /// trajectories walked side by side take the steps they take one at a time.
     #[test]
     fn lazy_tables_draw_what_full_tables_draw() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
@@ -951,14 +1120,21 @@ mod tests {
             let mut full = Sampler::new(&pattern, k, p, &initial);
             full.kernel.build_all();
             full.policy.build_all();
-            let (mut a, mut b) = (Vec::new(), Vec::new());
-            for t in 0..20 {
-                lazy.trajectory(&mut stream(1, 2, t), 30, &mut a);
-                full.trajectory_built(&mut stream(1, 2, t), 30, &mut b);
-                let key = |v: &[Step]| -> Vec<(u32, u32, u32)> {
-                    v.iter().map(|s| (s.state, s.action, s.entry)).collect()
-                };
-                assert_eq!(key(&a), key(&b), "trajectory {t}");
+            let key = |v: &[Step]| -> Vec<(u32, u32, u32)> {
+                v.iter().map(|s| (s.state, s.action, s.entry)).collect()
+            };
+            // Lanes of unequal lengths (as with random horizons), walked side by side.
+            let lens = [30, 7, 30, 1];
+            let mut lanes: Vec<Vec<Step>> = vec![Vec::new(); LANES];
+            for t0 in (0..20).step_by(LANES) {
+                let mut rngs: Vec<_> = (0..LANES).map(|i| stream(1, 2, t0 + i as u64)).collect();
+                full.trajectories_built(&mut rngs, &lens, &mut lanes);
+                for (i, b) in lanes.iter().enumerate() {
+                    let t = t0 + i as u64;
+                    let mut a = Vec::new();
+                    lazy.trajectory(&mut stream(1, 2, t), lens[i], &mut a);
+                    assert_eq!(key(&a), key(b), "trajectory {t}");
+                }
             }
         }
     }
