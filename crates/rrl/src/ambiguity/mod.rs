@@ -256,6 +256,12 @@ pub trait RectangularSet: AmbiguitySet {
     /// Whether the set is (s, a)- or s-rectangular.
     fn rectangularity(&self) -> Rectangularity;
 
+    /// Whether the set holds the nominal kernel alone, so that every oracle answers with it
+    /// whatever the values (default: no).
+    fn is_nominal_only(&self) -> bool {
+        false
+    }
+
     /// `max ⟨ξ(s,a,·), v⟩` over the kernels of the set whose other rows are nominal (for an
     /// s-rectangular set: the whole budget of state `s` on row `a`). Writes row `(s, a)` of
     /// `xi` (full-length kernel values) and returns the maximum.
@@ -480,6 +486,9 @@ impl NoAmbiguity {
 impl RectangularSet for NoAmbiguity {
     fn rectangularity(&self) -> Rectangularity {
         Rectangularity::StateAction
+    }
+    fn is_nominal_only(&self) -> bool {
+        true
     }
     fn row_worst(
         &self,

@@ -603,6 +603,10 @@ impl<'a> RobustMdp<'a> {
         let mut tv = vec![0.0; ns];
         let mut solves = 0;
         let (mut best, mut flat) = (f64::INFINITY, 0);
+        // With the nominal kernel alone, every solve is the same linear system (the same
+        // kernel, costs and policy, and the solvers do not start from `v`), so after the first
+        // one its solution is reused: the same values, residuals and count, bit for bit.
+        let mut fixed_solution: Option<Vec<f64>> = None;
         loop {
             self.bellman_policy(pi, v, &mut tv, xi, ws);
             let r = sup_dist(&tv, v);
@@ -622,7 +626,15 @@ impl<'a> RobustMdp<'a> {
                 flat = 0;
             }
             best = best.min(r);
-            self.evaluate_fixed(pi, xi, v, lin)?;
+            match &fixed_solution {
+                Some(x) => v.copy_from_slice(x),
+                None => {
+                    self.evaluate_fixed(pi, xi, v, lin)?;
+                    if self.set.is_nominal_only() {
+                        fixed_solution = Some(v.to_vec());
+                    }
+                }
+            }
             solves += 1;
         }
     }
@@ -684,4 +696,96 @@ pub fn sup_dist(a: &[f64], b: &[f64]) -> f64 {
         .zip(b)
         .map(|(x, y)| (x - y).abs())
         .fold(0.0, f64::max)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ambiguity::{
+        AmbiguitySet, KernelRows, NoAmbiguity, Objective, OracleScratch, Rectangularity,
+    };
+    use crate::eval::linear::{LinearSettings, LinearSolver};
+    use crate::model::Kernel;
+
+    /// [`NoAmbiguity`] that does not say it holds the nominal kernel alone, so that every
+    /// evaluation re-solves its linear system.
+    struct Unmarked(NoAmbiguity);
+
+    impl AmbiguitySet for Unmarked {
+        fn name(&self) -> &'static str {
+            self.0.name()
+        }
+        fn nominal(&self) -> &Kernel {
+            self.0.nominal()
+        }
+        fn project(&self, xi: &mut [f64]) {
+            self.0.project(xi)
+        }
+        fn contains(&self, xi: &[f64], tol: f64) -> bool {
+            self.0.contains(xi, tol)
+        }
+    }
+
+    impl RectangularSet for Unmarked {
+        fn rectangularity(&self) -> Rectangularity {
+            self.0.rectangularity()
+        }
+        fn row_worst(
+            &self,
+            s: usize,
+            a: usize,
+            obj: Objective<'_>,
+            xi: &mut KernelRows<'_>,
+            sc: &mut OracleScratch,
+        ) -> f64 {
+            self.0.row_worst(s, a, obj, xi, sc)
+        }
+    }
+
+    /// Reusing the one solve of a nominal-only set gives what solving again gives, bit for
+    /// bit: values, kernel, residual, status and the count of solves, for every linear solver
+    /// and residuals that end converged, stalled and at the solve limit.
+    #[test]
+    fn a_nominal_only_set_solves_once_with_the_same_result() {
+        let mdp = crate::model::generators::garnet(60, 3, 5, 0.95, 4);
+        let marked = NoAmbiguity::new(mdp.kernel().clone());
+        let unmarked = Unmarked(NoAmbiguity::new(mdp.kernel().clone()));
+        assert!(marked.is_nominal_only() && !unmarked.is_nominal_only());
+        let pi: Vec<f64> = (0..60 * 3).map(|i| [0.2, 0.3, 0.5][i % 3]).collect();
+        let solvers = [
+            LinearSolver::Auto,
+            LinearSolver::DenseLu,
+            LinearSolver::SparseLu,
+            LinearSolver::Krylov,
+        ];
+        for solver in solvers {
+            for (residual, max_solves) in [(1e-6, 100), (0.0, 100), (0.0, 2)] {
+                let run = |set: &dyn RectangularSet| {
+                    let rm = RobustMdp::new(&mdp, set, Nature::Adversarial);
+                    let mut lin = LinearEval::new(LinearSettings {
+                        solver,
+                        ..LinearSettings::default()
+                    });
+                    let mut v = vec![0.0; 60];
+                    let mut xi = mdp.kernel().values().to_vec();
+                    let out = rm
+                        .evaluate_policy(
+                            &pi,
+                            &mut v,
+                            &mut xi,
+                            residual,
+                            max_solves,
+                            &mut BellmanWorkspace::default(),
+                            &mut lin,
+                        )
+                        .expect("evaluates");
+                    let bits = |x: &[f64]| x.iter().map(|a| a.to_bits()).collect::<Vec<_>>();
+                    (out.0, out.1.to_bits(), out.2, bits(&v), bits(&xi))
+                };
+                let (a, b) = (run(&marked), run(&unmarked));
+                assert_eq!(a, b, "{solver:?}, residual {residual}, {max_solves} solves");
+                assert!(a.0 >= 1, "at least one solve");
+            }
+        }
+    }
 }
