@@ -7,7 +7,7 @@
 
 use super::rows::{
     dot_row, l1_prefix, l1_row_max, l1_segments, linf_row_max, linf_segments, nominal_row,
-    project_box_simplex, sorted_row, L1RowProx,
+    project_box_simplex, sorted_row, L1RowProx, ORDERED_ROW,
 };
 use super::srect::{self, Curves};
 use super::{
@@ -36,6 +36,21 @@ pub struct PolyhedralBall {
     nominal: Kernel,
     radius: Vec<f64>,
     floor: f64,
+    /// Each short row's entry order at its last L1 projection (see [`SortOrders`]).
+    orders: SortOrders,
+}
+
+/// Per kernel entry, the position-to-entry order its row sorted in at the last L1 projection,
+/// for rows of at most [`ORDERED_ROW`] entries (Algorithm 1 projects nearly the same point
+/// again and again, so the next sort starts nearly sorted). Allocated at the first projection;
+/// a clone starts empty. Only a cache: the projection is the same without it.
+#[derive(Debug, Default)]
+struct SortOrders(std::sync::Mutex<Vec<u8>>);
+
+impl Clone for SortOrders {
+    fn clone(&self) -> Self {
+        SortOrders::default()
+    }
 }
 
 impl PolyhedralBall {
@@ -126,6 +141,7 @@ impl PolyhedralBall {
             nominal,
             radius,
             floor,
+            orders: SortOrders::default(),
         })
     }
 
@@ -261,6 +277,7 @@ impl PolyhedralBall {
         rows: &[std::ops::Range<usize>],
         kappa: f64,
         sc: &mut OracleScratch,
+        mut orders: Option<(usize, &mut [u8])>,
     ) {
         let x0 = self.nominal.values();
         let floor = self.floor;
@@ -302,7 +319,10 @@ impl PolyhedralBall {
                     l1.resize_with(rows.len(), L1RowProx::default);
                 }
                 for ((r, &o), p) in rows.iter().zip(&offsets).zip(l1.iter_mut()) {
-                    p.prepare(&y[o..o + r.len()], &x0[r.clone()]);
+                    let order = orders
+                        .as_mut()
+                        .map(|(base, ord)| &mut ord[r.start - *base..r.end - *base]);
+                    p.prepare(&y[o..o + r.len()], &x0[r.clone()], order);
                 }
                 let mut dist_at = |eta: f64, xi: &mut KernelRows<'_>| -> (f64, f64) {
                     let (mut d, mut slope) = (0.0, 0.0);
@@ -566,21 +586,56 @@ impl AmbiguitySet for PolyhedralBall {
         } else {
             ns
         };
-        let pieces: Vec<_> = crate::model::row_pieces(xi, p.row_ptr(), ns * na, chunk * na)
+        let ptr = p.row_ptr();
+        // The sort orders, when no other projection holds them (a projection running beside
+        // this one on the same set goes without: the same result).
+        let mut guard = match self.norm {
+            Norm::L1 => self.orders.0.try_lock().ok(),
+            Norm::Linf => None,
+        };
+        let orders = guard.as_deref_mut().map(|o| {
+            if o.len() != p.nnz() {
+                o.clear();
+                o.resize(p.nnz(), 0);
+                for r in 0..ns * na {
+                    let row = &mut o[ptr[r]..ptr[r + 1]];
+                    if row.len() <= ORDERED_ROW {
+                        row.iter_mut().enumerate().for_each(|(j, v)| *v = j as u8);
+                    }
+                }
+            }
+            crate::model::row_pieces(o, ptr, ns * na, chunk * na)
+        });
+        let mut orders = orders.map(|v| v.into_iter());
+        let pieces: Vec<_> = crate::model::row_pieces(xi, ptr, ns * na, chunk * na)
             .into_iter()
-            .map(|(r0, r1, xi)| (r0 / na..r1 / na, KernelRows::window(p.row_ptr()[r0], xi)))
+            .map(|(r0, r1, xi)| {
+                let order = orders
+                    .as_mut()
+                    .and_then(|o| o.next())
+                    .map(|(_, _, o)| (ptr[r0], o));
+                (r0 / na..r1 / na, KernelRows::window(ptr[r0], xi), order)
+            })
             .collect();
-        let run = |(states, mut xi): (std::ops::Range<usize>, KernelRows<'_>)| {
+        type Piece<'x> = (
+            std::ops::Range<usize>,
+            KernelRows<'x>,
+            Option<(usize, &'x mut [u8])>,
+        );
+        let run = |(states, mut xi, mut order): Piece<'_>| {
             let mut sc = OracleScratch::default();
             let mut rows = Vec::with_capacity(p.n_actions());
             for s in states {
                 if self.by_state {
                     rows.clear();
                     rows.extend((0..p.n_actions()).map(|a| p.row(s, a)));
-                    self.project_block(&mut xi, &rows, self.radius[s], &mut sc);
+                    let ord = order.as_mut().map(|(base, o)| (*base, &mut **o));
+                    self.project_block(&mut xi, &rows, self.radius[s], &mut sc, ord);
                 } else {
                     for a in 0..p.n_actions() {
-                        self.project_block(&mut xi, &[p.row(s, a)], self.radius(s, a), &mut sc);
+                        let r = [p.row(s, a)];
+                        let ord = order.as_mut().map(|(base, o)| (*base, &mut **o));
+                        self.project_block(&mut xi, &r, self.radius(s, a), &mut sc, ord);
                     }
                 }
             }
@@ -706,5 +761,59 @@ impl RectangularSet for PolyhedralBall {
         }
         sc.eps = eps;
         value
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ambiguity::Support;
+    use crate::model::generators::{garnet, uniform};
+    use rand::SeedableRng;
+
+    /// The kept sort orders change the time of an L1 projection, never its result: a set
+    /// projecting point after point (its orders warm) gives, bit for bit, what a fresh copy
+    /// gives and what it gives without its orders (held elsewhere), for rows of 1 to 12 and of
+    /// 30 entries (past [`ORDERED_ROW`]), with ties (entries at their nominal value) and floors.
+    #[test]
+    fn kept_sort_orders_do_not_change_l1_projections() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        for (case, branching) in [1, 2, 5, 12, 30].into_iter().enumerate() {
+            let mdp = garnet(40, 3, branching, 0.9, case as u64);
+            let least = mdp.kernel().values().iter().copied().fold(1.0, f64::min);
+            let floor = if case % 2 == 0 { 0.0 } else { 0.5 * least };
+            let radius = Radius::Scalar(0.3);
+            let sets = [
+                PolyhedralBall::s_rect_l1(mdp.kernel(), &radius, Support::Nominal, floor),
+                PolyhedralBall::sa_rect_l1(mdp.kernel(), &radius, Support::Nominal, floor),
+            ];
+            for set in sets {
+                let set = set.expect("a set");
+                let x0 = set.nominal().values().to_vec();
+                let mut xi = x0.clone();
+                for step in 0..60 {
+                    let y: Vec<f64> = xi
+                        .iter()
+                        .zip(&x0)
+                        .map(|(x, c)| match (step + (c * 1e6) as usize) % 4 {
+                            0 => *c,
+                            _ => x + 0.2 * (uniform(&mut rng) - 0.5),
+                        })
+                        .collect();
+                    let (mut warm, mut fresh, mut without) = (y.clone(), y.clone(), y.clone());
+                    set.project(&mut warm);
+                    set.clone().project(&mut fresh);
+                    {
+                        let _held = set.orders.0.lock().expect("not poisoned");
+                        set.project(&mut without);
+                    }
+                    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&warm), bits(&fresh), "{} step {step}", set.name);
+                    assert_eq!(bits(&warm), bits(&without), "{} step {step}", set.name);
+                    assert!(set.contains(&warm, 1e-9), "{} step {step}", set.name);
+                    xi = warm;
+                }
+            }
+        }
     }
 }

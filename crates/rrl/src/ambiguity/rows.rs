@@ -387,6 +387,11 @@ pub(crate) struct L1RowProx {
     state: Vec<u8>,
 }
 
+/// Rows up to this long may keep their sort order between projections (see
+/// [`L1RowProx::prepare`]); the standard library sorts them by stable insertion, so the order
+/// is the same either way.
+pub(crate) const ORDERED_ROW: usize = 20;
+
 /// What one row prox reports besides the row: `‖x − x0‖₁` and the counts of entries above
 /// `x0` and strictly between the floor and `x0` (they give the slope of the budget curve).
 #[derive(Clone, Copy, Debug)]
@@ -397,16 +402,45 @@ pub(crate) struct RowMove {
 }
 
 impl L1RowProx {
-    /// Sorts the row `y` (with nominal `x0`).
-    pub(crate) fn prepare(&mut self, y: &[f64], x0: &[f64]) {
+    /// Sorts the row `y` (with nominal `x0`). `order`, when given for a row of at most
+    /// [`ORDERED_ROW`] entries, is a permutation of its entries (the order they sorted in last
+    /// time): the sort starts from it and writes the new order back. Either way the entries
+    /// end sorted by `(w, index)`, so the result does not depend on `order`, only the time.
+    pub(crate) fn prepare(&mut self, y: &[f64], x0: &[f64], order: Option<&mut [u8]>) {
         self.by_w.clear();
-        self.by_w.extend(
-            y.iter()
-                .zip(x0)
-                .enumerate()
-                .map(|(i, (a, b))| (a - b, i as u32)),
-        );
-        self.by_w.sort_unstable_by(|p, q| p.0.total_cmp(&q.0));
+        match order {
+            Some(order) if y.len() <= ORDERED_ROW => {
+                debug_assert_eq!(order.len(), y.len());
+                self.by_w.extend(order.iter().map(|&i| {
+                    let i = i as usize;
+                    (y[i] - x0[i], i as u32)
+                }));
+                // Insertion sort: nearly sorted input costs one comparison per entry.
+                let before = |p: &(f64, u32), q: &(f64, u32)| {
+                    p.0.total_cmp(&q.0).then(p.1.cmp(&q.1)) == std::cmp::Ordering::Less
+                };
+                for j in 1..self.by_w.len() {
+                    let mut k = j;
+                    while k > 0 && before(&self.by_w[k], &self.by_w[k - 1]) {
+                        self.by_w.swap(k, k - 1);
+                        k -= 1;
+                    }
+                }
+                for (o, p) in order.iter_mut().zip(&self.by_w) {
+                    *o = p.1 as u8;
+                }
+            }
+            _ => {
+                self.by_w.extend(
+                    y.iter()
+                        .zip(x0)
+                        .enumerate()
+                        .map(|(i, (a, b))| (a - b, i as u32)),
+                );
+                // Rows this short sort by insertion, stably: by `(w, index)` as well.
+                self.by_w.sort_unstable_by(|p, q| p.0.total_cmp(&q.0));
+            }
+        }
         self.by_y.clear();
         self.by_y
             .extend(y.iter().enumerate().map(|(i, &v)| (v, i as u32)));
@@ -571,7 +605,7 @@ mod tests {
             let eta = [0.0, 1e-3, 0.05, 0.3, 2.0][case % 5];
             let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
             l1_row_prox(&y, &x0, floor, eta, &mut a, &mut bp);
-            prox.prepare(&y, &x0);
+            prox.prepare(&y, &x0, None);
             // Another η first: the sweep keeps what it sorted lazily between calls.
             let (mut c, mut d) = (vec![0.0; n], vec![0.0; n]);
             let other = [0.5, 0.0, 2.0, 1e-4, 0.05][case % 5];
