@@ -133,6 +133,7 @@
 pub mod ambiguity;
 pub mod bench;
 pub mod certify;
+mod duo;
 pub mod eval;
 pub mod io;
 pub mod kernel;

@@ -240,3 +240,82 @@ fn model_based_and_baseline_estimators_approach_the_exact_run() {
         "the paper's estimator at 1x: {score:.4e} against exact {exact_quick:.4e}"
     );
 }
+
+/// Small models run each step's projection, alias tables and two batches in halves on a
+/// helper thread when there are two threads: the log and the result are the same bits as on
+/// one thread, for every set the helper splits (L1 and L∞ boxes, L2 and KL balls, no set),
+/// both estimators' paths and a random horizon.
+#[test]
+fn the_helper_thread_changes_no_bit() {
+    // 60 x 4 x 6 = 1440 entries: projections and alias tables both in halves; 20 x 3 x 4 =
+    // 240: projections only (the final robust evaluation is slow on the other sets).
+    let cases = [
+        ("s-rect-l1", "nominal", "score", "truncated", 60, 4, 6),
+        ("sa-rect-l1", "nominal", "baseline", "random", 60, 4, 6),
+        ("none", "nominal", "score", "truncated", 60, 4, 6),
+        ("s-rect-linf", "nominal", "score", "truncated", 20, 3, 4),
+        ("s-rect-l2", "full", "model-based", "truncated", 20, 3, 4),
+        ("sa-rect-kl", "nominal", "score", "random", 20, 3, 4),
+    ];
+    for (set, support, estimator, horizon, states, actions, branching) in cases {
+        let text = format!(
+            r#"
+[mdp]
+source = "garnet"
+states = {states}
+actions = {actions}
+branching = {branching}
+seed = 5
+gamma = 0.95
+
+[ambiguity]
+set = "{set}"
+radius = {radius}
+support = "{support}"
+
+[utility]
+kind = "state-entropy"
+
+[solver]
+algorithm = "algorithm1"
+k = 3
+t = 4
+k2 = 3
+t2 = 4
+estimator = "{estimator}"
+horizon = "{horizon}"
+seed = 7
+"#,
+            radius = if set == "none" { 0.0 } else { 0.1 }
+        );
+        let built = rrl::io::problem::from_toml(&text, "helper.toml")
+            .unwrap()
+            .build()
+            .unwrap();
+        let go = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut h = History::default();
+                let r = rrl::problem::solve(&built, &mut [&mut h], Limits::default()).unwrap();
+                let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                let log: Vec<_> =
+                    h.0.iter()
+                        .map(|a| {
+                            let m = [a.objective, a.grad_map_theta, a.grad_map_xi];
+                            (a.phase, a.iteration, a.samples, bits(&m))
+                        })
+                        .collect();
+                (log, bits(&r.policy), bits(r.kernel.values()), r.samples)
+            })
+        };
+        let (one, two) = (go(1), go(2));
+        assert!(one.3 > 0, "{set}: sampled");
+        assert_eq!(
+            one, two,
+            "{set} {estimator} {horizon}: 1 and 2 threads differ"
+        );
+    }
+}

@@ -319,10 +319,14 @@ impl AmbiguitySet for KlBall {
         &self.nominal
     }
     fn project(&self, xi: &mut [f64]) {
+        let ns = self.nominal.pattern().n_states();
+        self.project_states(0..ns, &mut KernelRows::whole(xi));
+    }
+    fn project_states(&self, states: std::ops::Range<usize>, xi: &mut KernelRows<'_>) -> bool {
         let p = self.nominal.pattern().clone();
         let q = self.nominal.values();
         let mut out = Vec::new();
-        for s in 0..p.n_states() {
+        for s in states {
             for a in 0..p.n_actions() {
                 let r = p.row(s, a);
                 out.resize(r.len(), 0.0);
@@ -330,6 +334,7 @@ impl AmbiguitySet for KlBall {
                 xi[r].copy_from_slice(&out);
             }
         }
+        true
     }
     fn contains(&self, xi: &[f64], tol: f64) -> bool {
         let p = self.nominal.pattern();

@@ -357,8 +357,16 @@ impl AmbiguitySet for L2Ball {
         &self.nominal
     }
     fn project(&self, xi: &mut [f64]) {
+        let ns = self.nominal.pattern().n_states();
+        self.project_states(0..ns, &mut KernelRows::whole(xi));
+    }
+    fn project_states(&self, states: std::ops::Range<usize>, xi: &mut KernelRows<'_>) -> bool {
+        // Blocks are states (s-rectangular) or rows (sa-rectangular), in order.
+        let per = self.blocks.len() / self.nominal.pattern().n_states().max(1);
+        let blocks = states.start * per..states.end * per;
         let mut scratch = BallScratch::default();
-        for ((range, rows), &kappa) in self.blocks.iter().zip(&self.radius) {
+        for ((range, rows), &kappa) in self.blocks[blocks.clone()].iter().zip(&self.radius[blocks])
+        {
             let x0 = &self.nominal.values()[range.clone()];
             scratch.d.clear();
             scratch
@@ -378,6 +386,7 @@ impl AmbiguitySet for L2Ball {
             );
             scratch.d = d;
         }
+        true
     }
     fn contains(&self, xi: &[f64], tol: f64) -> bool {
         let x0 = self.nominal.values();

@@ -129,6 +129,14 @@ pub trait AmbiguitySet: Send + Sync {
     }
     /// Euclidean projection of kernel values (over the pattern) onto the set, in place.
     fn project(&self, xi: &mut [f64]);
+    /// [`Self::project`] for the states `states` alone, whose entries `xi` holds (a window of
+    /// the kernel): projections of disjoint ranges may run at once and together give
+    /// `project`'s result, bit for bit. Returns `false`, writing nothing, for a set that
+    /// cannot project part of a kernel (the default).
+    fn project_states(&self, states: std::ops::Range<usize>, xi: &mut KernelRows<'_>) -> bool {
+        let _ = (states, xi);
+        false
+    }
     /// Whether `xi` lies in the set up to `tol`.
     fn contains(&self, xi: &[f64], tol: f64) -> bool;
 }
@@ -217,6 +225,25 @@ impl<'a> KernelRows<'a> {
     /// The entries `base..base + data.len()`.
     pub fn window(base: usize, data: &'a mut [f64]) -> Self {
         KernelRows { base, data }
+    }
+
+    /// The number of the first entry.
+    pub fn base(&self) -> usize {
+        self.base
+    }
+
+    /// The entries, from the first.
+    pub fn values(&mut self) -> &mut [f64] {
+        self.data
+    }
+
+    /// The entries before entry `k` and those from `k` on.
+    pub fn split_at(self, k: usize) -> (KernelRows<'a>, KernelRows<'a>) {
+        let (head, tail) = self.data.split_at_mut(k - self.base);
+        (
+            KernelRows::window(self.base, head),
+            KernelRows::window(k, tail),
+        )
     }
 }
 
@@ -516,6 +543,12 @@ impl AmbiguitySet for NoAmbiguity {
     }
     fn project(&self, xi: &mut [f64]) {
         xi.copy_from_slice(self.nominal.values());
+    }
+    fn project_states(&self, _states: std::ops::Range<usize>, xi: &mut KernelRows<'_>) -> bool {
+        let base = xi.base();
+        let xi = xi.values();
+        xi.copy_from_slice(&self.nominal.values()[base..base + xi.len()]);
+        true
     }
     fn contains(&self, xi: &[f64], tol: f64) -> bool {
         xi.iter()

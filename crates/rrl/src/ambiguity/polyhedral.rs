@@ -42,10 +42,37 @@ pub struct PolyhedralBall {
 
 /// Per kernel entry, the position-to-entry order its row sorted in at the last L1 projection,
 /// for rows of at most [`ORDERED_ROW`] entries (Algorithm 1 projects nearly the same point
-/// again and again, so the next sort starts nearly sorted). Allocated at the first projection;
-/// a clone starts empty. Only a cache: the projection is the same without it.
+/// again and again, so the next sort starts nearly sorted), in chunks of [`ORDER_CHUNK`]
+/// states with a lock each (projections of different states may run at once). Allocated at
+/// the first projection; a clone starts empty. Only a cache: the projection is the same
+/// without it.
 #[derive(Debug, Default)]
-struct SortOrders(std::sync::Mutex<Vec<u8>>);
+struct SortOrders(std::sync::OnceLock<Vec<std::sync::Mutex<Vec<u8>>>>);
+
+/// States per lock of [`SortOrders`].
+const ORDER_CHUNK: usize = 16;
+
+impl SortOrders {
+    /// The chunks, each starting as the identity order of its rows.
+    fn get(&self, p: &crate::model::Pattern) -> &[std::sync::Mutex<Vec<u8>>] {
+        self.0.get_or_init(|| {
+            let (ns, na, ptr) = (p.n_states(), p.n_actions(), p.row_ptr());
+            (0..ns.div_ceil(ORDER_CHUNK))
+                .map(|c| {
+                    let (r0, r1) = (c * ORDER_CHUNK * na, ((c + 1) * ORDER_CHUNK).min(ns) * na);
+                    let mut o = vec![0u8; ptr[r1] - ptr[r0]];
+                    for r in r0..r1 {
+                        let row = &mut o[ptr[r] - ptr[r0]..ptr[r + 1] - ptr[r0]];
+                        if row.len() <= ORDERED_ROW {
+                            row.iter_mut().enumerate().for_each(|(j, v)| *v = j as u8);
+                        }
+                    }
+                    std::sync::Mutex::new(o)
+                })
+                .collect()
+        })
+    }
+}
 
 impl Clone for SortOrders {
     fn clone(&self) -> Self {
@@ -576,65 +603,57 @@ impl AmbiguitySet for PolyhedralBall {
         &self.nominal
     }
     fn project(&self, xi: &mut [f64]) {
+        let ns = self.nominal.pattern().n_states();
+        self.project_states(0..ns, &mut KernelRows::whole(xi));
+    }
+
+    fn project_states(&self, states: std::ops::Range<usize>, xi: &mut KernelRows<'_>) -> bool {
         use rayon::prelude::*;
         let p = self.nominal.pattern();
         // States in chunks of whole rows; chunks are independent, so the result does not
         // depend on how many threads run them. Small kernels stay on this thread.
         let (ns, na) = (p.n_states(), p.n_actions());
+        debug_assert!(states.end <= ns);
         let chunk = if p.nnz() >= PARALLEL_PROJECTION_ENTRIES {
             PROJECTION_CHUNK
         } else {
-            ns
+            ns.max(1)
         };
         let ptr = p.row_ptr();
-        // The sort orders, when no other projection holds them (a projection running beside
-        // this one on the same set goes without: the same result).
-        let mut guard = match self.norm {
-            Norm::L1 => self.orders.0.try_lock().ok(),
+        let (r0, r1) = (states.start * na, states.end * na);
+        debug_assert_eq!(xi.base(), ptr[r0]);
+        let orders = match self.norm {
+            Norm::L1 => Some(self.orders.get(p)),
             Norm::Linf => None,
         };
-        let orders = guard.as_deref_mut().map(|o| {
-            if o.len() != p.nnz() {
-                o.clear();
-                o.resize(p.nnz(), 0);
-                for r in 0..ns * na {
-                    let row = &mut o[ptr[r]..ptr[r + 1]];
-                    if row.len() <= ORDERED_ROW {
-                        row.iter_mut().enumerate().for_each(|(j, v)| *v = j as u8);
-                    }
-                }
-            }
-            crate::model::row_pieces(o, ptr, ns * na, chunk * na)
-        });
-        let mut orders = orders.map(|v| v.into_iter());
-        let pieces: Vec<_> = crate::model::row_pieces(xi, ptr, ns * na, chunk * na)
+        let pieces: Vec<_> = crate::model::row_pieces(xi.values(), &ptr[r0..], r1 - r0, chunk * na)
             .into_iter()
-            .map(|(r0, r1, xi)| {
-                let order = orders
-                    .as_mut()
-                    .and_then(|o| o.next())
-                    .map(|(_, _, o)| (ptr[r0], o));
-                (r0 / na..r1 / na, KernelRows::window(ptr[r0], xi), order)
+            .map(|(a, b, xi)| {
+                let (a, b) = (r0 + a, r0 + b);
+                (a / na..b / na, KernelRows::window(ptr[a], xi))
             })
             .collect();
-        type Piece<'x> = (
-            std::ops::Range<usize>,
-            KernelRows<'x>,
-            Option<(usize, &'x mut [u8])>,
-        );
-        let run = |(states, mut xi, mut order): Piece<'_>| {
+        let run = |(states, mut xi): (std::ops::Range<usize>, KernelRows<'_>)| {
             let mut sc = OracleScratch::default();
-            let mut rows = Vec::with_capacity(p.n_actions());
+            let mut rows = Vec::with_capacity(na);
+            // The sort orders of the states' chunk, when no other projection holds them (one
+            // running beside this one on the same states goes without: the same result).
+            let mut held: Option<(usize, std::sync::MutexGuard<'_, Vec<u8>>)> = None;
             for s in states {
+                let c = s / ORDER_CHUNK;
+                if held.as_ref().map(|h| h.0) != Some(c) {
+                    held = orders.and_then(|o| o[c].try_lock().ok()).map(|g| (c, g));
+                }
+                let base = ptr[(s / ORDER_CHUNK) * ORDER_CHUNK * na];
                 if self.by_state {
                     rows.clear();
-                    rows.extend((0..p.n_actions()).map(|a| p.row(s, a)));
-                    let ord = order.as_mut().map(|(base, o)| (*base, &mut **o));
+                    rows.extend((0..na).map(|a| p.row(s, a)));
+                    let ord = held.as_mut().map(|(_, o)| (base, &mut o[..]));
                     self.project_block(&mut xi, &rows, self.radius[s], &mut sc, ord);
                 } else {
-                    for a in 0..p.n_actions() {
+                    for a in 0..na {
                         let r = [p.row(s, a)];
-                        let ord = order.as_mut().map(|(base, o)| (*base, &mut **o));
+                        let ord = held.as_mut().map(|(_, o)| (base, &mut o[..]));
                         self.project_block(&mut xi, &r, self.radius(s, a), &mut sc, ord);
                     }
                 }
@@ -645,6 +664,7 @@ impl AmbiguitySet for PolyhedralBall {
         } else {
             pieces.into_iter().for_each(run);
         }
+        true
     }
 
     fn contains(&self, xi: &[f64], tol: f64) -> bool {
@@ -804,7 +824,8 @@ mod tests {
                     set.project(&mut warm);
                     set.clone().project(&mut fresh);
                     {
-                        let _held = set.orders.0.lock().expect("not poisoned");
+                        let chunks = set.orders.get(set.nominal.pattern());
+                        let _held: Vec<_> = chunks.iter().map(|c| c.lock().unwrap()).collect();
                         set.project(&mut without);
                     }
                     let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();

@@ -199,6 +199,10 @@ fn fill_small_table(w: &[f64], threshold: &mut [f64], alias: &mut [u32]) {
     }
 }
 
+/// Kernels with fewer entries build their alias tables on one thread even with a
+/// [`crate::duo::Duo`] (the hand-off would cost about what the half saves).
+const SPLIT_ALIAS_ENTRIES: usize = 1000;
+
 /// Kernels with at least this many entries get their alias tables built in parallel, in
 /// chunks of `ALIAS_CHUNK_ROWS` rows.
 const PARALLEL_ALIAS_ENTRIES: usize = 20_000;
@@ -288,6 +292,41 @@ impl<'a> LazyTables<'a> {
         self.stamp.iter_mut().for_each(|t| *t = self.generation);
     }
 
+    /// [`Self::build_all`] with the rows in two halves, the second on `duo`'s helper (the
+    /// same tables: each row's is its own).
+    fn build_all_split(&mut self, duo: &mut crate::duo::Duo) {
+        if self.stamp.iter().all(|&t| t == self.generation) {
+            return;
+        }
+        if self.weights.len() < SPLIT_ALIAS_ENTRIES {
+            return self.build_all();
+        }
+        let rows = self.stamp.len();
+        let mid = rows / 2;
+        let ptr = &self.ptr;
+        let split = ptr[mid];
+        let (t1, t2) = self.tables.threshold.split_at_mut(split);
+        let (a1, a2) = self.tables.alias.split_at_mut(split);
+        let weights = &self.weights;
+        let build = |r0: usize, r1: usize, th: &mut [f64], al: &mut [u32]| {
+            let base = ptr[r0];
+            let (mut small, mut large, mut p) = (Vec::new(), Vec::new(), Vec::new());
+            for r in r0..r1 {
+                let (lo, hi) = (ptr[r], ptr[r + 1]);
+                fill_table(
+                    &weights[lo..hi],
+                    &mut th[lo - base..hi - base],
+                    &mut al[lo - base..hi - base],
+                    &mut small,
+                    &mut large,
+                    &mut p,
+                );
+            }
+        };
+        duo.join(|| build(0, mid, t1, a1), || build(mid, rows, t2, a2));
+        self.stamp.iter_mut().for_each(|t| *t = self.generation);
+    }
+
     /// Draws from row `r` (entries `lo..hi`) once [`Self::build_all`] has run.
     #[inline(always)]
     fn draw_built(&self, r: usize, lo: usize, hi: usize, u: u64) -> usize {
@@ -307,6 +346,8 @@ pub struct Sampler<'a> {
     kernel: LazyTables<'a>,
     /// Costs on transitions over the pattern (each sampled step pays its own), if any.
     entry_cost: Option<std::sync::Arc<[f64]>>,
+    /// Trajectories drawn ahead for coming estimator calls ([`Self::predraw`]).
+    drawn: Vec<Drawn>,
 }
 
 impl<'a> Sampler<'a> {
@@ -321,6 +362,7 @@ impl<'a> Sampler<'a> {
             policy: LazyTables::new(policy_rows.into(), pi),
             kernel: LazyTables::new(pattern.row_ptr().into(), kernel),
             entry_cost: None,
+            drawn: Vec::new(),
         }
     }
 
@@ -339,11 +381,59 @@ impl<'a> Sampler<'a> {
     /// Replaces the policy `π(a|s)` (same shape).
     pub fn set_policy(&mut self, pi: &[f64]) {
         self.policy.set(pi);
+        self.drawn.clear();
     }
 
     /// Replaces the kernel's values (same pattern).
     pub fn set_kernel(&mut self, kernel: &[f64]) {
         self.kernel.set(kernel);
+        self.drawn.clear();
+    }
+
+    /// Draws the trajectories of the estimator calls `calls` (each `(call, batch)`) ahead,
+    /// the first on this thread and the second on `duo`'s helper, after building every alias
+    /// table (the kernel's in two halves, one on each thread). The next estimate of each of
+    /// those calls visits them instead of drawing: the same trajectories, so the same
+    /// estimates, bit for bit. Meant for batches too small for the rayon pool.
+    pub(crate) fn predraw(
+        &mut self,
+        duo: &mut crate::duo::Duo,
+        seed: u64,
+        s: &EstimatorSettings,
+        calls: [(u64, Batch); 2],
+    ) {
+        self.kernel.build_all_split(duo);
+        self.policy.build_all();
+        let shared = &*self;
+        let draw = |(call, b): (u64, Batch)| {
+            let mut trajectories: Vec<Vec<Step>> =
+                (0..b.trajectories).map(|_| Vec::new()).collect();
+            draw_range(
+                seed,
+                call,
+                b,
+                s,
+                0,
+                &mut trajectories,
+                &mut |rngs, lens, outs| shared.trajectories_built(rngs, lens, outs),
+            );
+            Drawn {
+                call,
+                batch: b,
+                trajectories,
+            }
+        };
+        let (a, b) = duo.join(|| draw(calls[0]), || draw(calls[1]));
+        self.drawn = vec![a, b];
+    }
+
+    /// The trajectories drawn ahead for estimator call `call` with batch `b`, if any.
+    fn take_drawn(&mut self, call: u64, b: Batch) -> Option<Drawn> {
+        let i = self
+            .drawn
+            .iter()
+            .position(|d| d.call == call && d.batch == b)?;
+        Some(self.drawn.swap_remove(i))
     }
 
     /// Writes `len` steps `s_0, a_0, s_0→s_1, ...` into `out` (the last step's transition is
@@ -501,6 +591,17 @@ const GROUP: usize = 8;
 /// Batches with fewer expected steps than this run sequentially.
 const PARALLEL_MIN_STEPS: usize = 50_000;
 
+/// Whether a batch is small enough to run on one thread (larger ones use the rayon pool).
+pub(crate) fn small_batch(b: Batch) -> bool {
+    b.trajectories * b.horizon < PARALLEL_MIN_STEPS
+}
+
+/// Whether a kernel pattern is small enough that its alias tables and projections stay on one
+/// thread (larger ones use the rayon pool).
+pub(crate) fn small_model(p: &Pattern) -> bool {
+    p.nnz() < PARALLEL_ALIAS_ENTRIES
+}
+
 /// Batch size and horizon of one estimator.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Batch {
@@ -558,9 +659,64 @@ where
     (total, count)
 }
 
+/// The length of a trajectory (steps kept) from its own stream: `H` truncated, `1 + H` with
+/// `P(H ≥ h) = γ^h` for a random horizon.
+fn trajectory_length(s: &EstimatorSettings, b: Batch, rng: &mut ChaCha8Rng) -> usize {
+    match s.horizon_mode {
+        HorizonMode::Truncated => b.horizon,
+        HorizonMode::Random => {
+            // P(H ≥ h) = γ^h; the trajectory keeps steps 0..=H.
+            let u = 1.0 - crate::model::generators::uniform(rng);
+            let h = if s.gamma > 0.0 {
+                (u.ln() / s.gamma.ln()).floor()
+            } else {
+                0.0
+            };
+            (h.min(1e9) as usize) + 1
+        }
+    }
+}
+
+/// `draw(rngs, lens, outs)`: up to [`LANES`] trajectories at once.
+type Draw<'d> = dyn FnMut(&mut [ChaCha8Rng], &[usize], &mut [Vec<Step>]) + 'd;
+
+/// Draws trajectories `t0..t0 + out.len()` of estimator call `call` into `out`, [`LANES`] at
+/// a time; returns the transitions sampled.
+fn draw_range(
+    seed: u64,
+    call: u64,
+    b: Batch,
+    s: &EstimatorSettings,
+    t0: usize,
+    out: &mut [Vec<Step>],
+    draw: &mut Draw<'_>,
+) -> u64 {
+    let (mut rngs, mut lens) = (Vec::with_capacity(LANES), Vec::with_capacity(LANES));
+    let mut count = 0;
+    for (i, lanes) in out.chunks_mut(LANES).enumerate() {
+        let first = t0 + i * LANES;
+        rngs.clear();
+        rngs.extend((first..first + lanes.len()).map(|t| stream(seed, call, t as u64)));
+        lens.clear();
+        lens.extend(rngs.iter_mut().map(|rng| trajectory_length(s, b, rng)));
+        draw(&mut rngs, &lens, lanes);
+        count += lens.iter().map(|&l| l as u64).sum::<u64>();
+    }
+    count
+}
+
+/// The trajectories of one estimator call, drawn ahead of it (see [`Sampler::predraw`]).
+#[derive(Debug)]
+struct Drawn {
+    call: u64,
+    batch: Batch,
+    trajectories: Vec<Vec<Step>>,
+}
+
 /// Runs `m` trajectories of estimator call `call` in groups of [`GROUP`], each group folding
 /// its trajectories into an accumulator `new_acc()` by `visit(steps, scratch, acc)`; returns
-/// the groups' accumulators in order and the number of sampled transitions.
+/// the groups' accumulators in order and the number of sampled transitions. Trajectories the
+/// sampler drew ahead for this call ([`Sampler::predraw`]) are visited instead of drawn.
 fn batch_groups<A, N, F>(
     sampler: &mut Sampler<'_>,
     seed: u64,
@@ -576,49 +732,31 @@ where
     F: Fn(&[Step], &mut Vec<f64>, &mut A) + Sync,
 {
     let groups = b.trajectories.div_ceil(GROUP);
-    let log_gamma = s.gamma.ln();
-    let length = |rng: &mut ChaCha8Rng| match s.horizon_mode {
-        HorizonMode::Truncated => b.horizon,
-        HorizonMode::Random => {
-            // P(H ≥ h) = γ^h; the trajectory keeps steps 0..=H.
-            let u = 1.0 - crate::model::generators::uniform(rng);
-            let h = if s.gamma > 0.0 {
-                (u.ln() / log_gamma).floor()
-            } else {
-                0.0
-            };
-            (h.min(1e9) as usize) + 1
-        }
-    };
-    // One group of trajectories, [`LANES`] at a time drawn by `draw(rngs, lens, steps)`, then
-    // visited in order.
-    type Draw<'d> = dyn FnMut(&mut [ChaCha8Rng], &[usize], &mut [Vec<Step>]) + 'd;
-    let group = |g: usize, draw: &mut Draw<'_>| {
+    let group_range = |g: usize| g * GROUP..((g + 1) * GROUP).min(b.trajectories);
+    // Visits a group's trajectories in order.
+    let fold = |trajectories: &[Vec<Step>]| {
         let mut acc = new_acc();
-        let mut steps: Vec<Vec<Step>> = (0..LANES).map(|_| Vec::new()).collect();
         let mut scratch = Vec::with_capacity(b.horizon + 1);
-        let (mut rngs, mut lens) = (Vec::with_capacity(LANES), Vec::with_capacity(LANES));
         let mut count = 0u64;
-        let end = ((g + 1) * GROUP).min(b.trajectories);
-        let mut t0 = g * GROUP;
-        while t0 < end {
-            let lanes = (end - t0).min(LANES);
-            rngs.clear();
-            rngs.extend((t0..t0 + lanes).map(|t| stream(seed, call, t as u64)));
-            lens.clear();
-            lens.extend(rngs.iter_mut().map(&length));
-            draw(&mut rngs, &lens, &mut steps[..lanes]);
-            for (out, &len) in steps.iter().zip(&lens) {
-                count += len as u64;
-                visit(out, &mut scratch, &mut acc);
-            }
-            t0 += lanes;
+        for steps in trajectories {
+            count += steps.len() as u64;
+            visit(steps, &mut scratch, &mut acc);
         }
         (acc, count)
     };
-    // Small batches stay on this thread (waking the pool costs more than the work) and build
-    // the alias tables of the rows they reach; large ones build every table first.
-    let parts: Vec<(A, u64)> = if b.trajectories * b.horizon >= PARALLEL_MIN_STEPS {
+    // One group of trajectories, drawn by `draw`, then visited.
+    let group = |g: usize, draw: &mut Draw<'_>| {
+        let range = group_range(g);
+        let mut steps: Vec<Vec<Step>> = (0..range.len()).map(|_| Vec::new()).collect();
+        draw_range(seed, call, b, s, range.start, &mut steps, draw);
+        fold(&steps)
+    };
+    let parts: Vec<(A, u64)> = if let Some(drawn) = sampler.take_drawn(call, b) {
+        (0..groups)
+            .map(|g| fold(&drawn.trajectories[group_range(g)]))
+            .collect()
+    } else if b.trajectories * b.horizon >= PARALLEL_MIN_STEPS {
+        // Large batches build every alias table first and run their groups in parallel.
         sampler.kernel.build_all();
         sampler.policy.build_all();
         let shared = &*sampler;
@@ -631,6 +769,8 @@ where
             })
             .collect()
     } else {
+        // Small ones stay on this thread (waking the pool costs more than the work) and build
+        // the alias tables of the rows they reach.
         (0..groups)
             .map(|g| {
                 group(g, &mut |rngs, lens, outs| {

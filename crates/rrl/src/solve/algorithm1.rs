@@ -311,6 +311,10 @@ pub struct Algorithm1<'a> {
     ema: [Vec<f64>; 4],
     /// The `model-based` estimator's workspace.
     model_based: sample::ModelBased,
+    /// A helper thread for the halves of each step's projection, alias tables and batches,
+    /// on two or more threads when the model is too small for the rayon pool (see
+    /// [`crate::duo`]); results are the same without it.
+    duo: Option<crate::duo::Duo>,
 }
 
 /// The smallest policy entry a direct-policy iterate keeps when the utility takes logarithms
@@ -318,6 +322,30 @@ pub struct Algorithm1<'a> {
 /// where it is defined). Far below any accuracy the method reaches; a step that
 /// would go below it mixes that state's row with the uniform policy just enough.
 pub const INTERIOR_FLOOR: f64 = 1e-12;
+
+/// Kernels with fewer entries are projected on one thread even with a [`crate::duo::Duo`]:
+/// the hand-off would cost about what the half saves.
+const SPLIT_PROJECTION_ENTRIES: usize = 64;
+
+/// Projects `xi` onto `set`: with a [`crate::duo::Duo`], its states in two halves at once where
+/// the set can project part of a kernel (the same result).
+fn project_in_halves(set: &dyn AmbiguitySet, xi: &mut [f64], duo: Option<&mut crate::duo::Duo>) {
+    let p = set.pattern();
+    let (ns, na) = (p.n_states(), p.n_actions());
+    let Some(duo) = duo.filter(|_| p.nnz() >= SPLIT_PROJECTION_ENTRIES) else {
+        return set.project(xi);
+    };
+    let mid = ns / 2;
+    let (lo, hi) = crate::ambiguity::KernelRows::whole(xi).split_at(p.row_ptr()[mid * na]);
+    let (mut lo, mut hi) = (lo, hi);
+    let (a, b) = duo.join(
+        || set.project_states(0..mid, &mut lo),
+        || set.project_states(mid..ns, &mut hi),
+    );
+    if !(a && b) {
+        set.project(xi);
+    }
+}
 
 /// The kernel's values at `ξ`: `ξ` itself for the direct parameterization, else written into
 /// `buf`.
@@ -405,6 +433,9 @@ impl<'a> Algorithm1<'a> {
             interior_steps: 0,
             ema: Default::default(),
             model_based: Default::default(),
+            duo: (rayon::current_num_threads() > 1 && sample::small_model(set.pattern()))
+                .then(crate::duo::Duo::new)
+                .flatten(),
         })
     }
 
@@ -485,6 +516,12 @@ impl<'a> Algorithm1<'a> {
             trajectories: g.m_grad,
             horizon: g.h_grad,
         };
+        if let Some(duo) = &mut self.duo {
+            if sample::small_batch(b1) && sample::small_batch(b2) {
+                let calls = [(call, b1), (call + 1, b2)];
+                self.sampler.predraw(duo, seed, &self.est, calls);
+            }
+        }
         let mut grad = if self.s.estimator == Estimator::ModelBased {
             let (c1, n1) = sample::transition_counts(&mut self.sampler, seed, call, b1, &self.est);
             let (c2, n2) =
@@ -583,7 +620,7 @@ impl<'a> Algorithm1<'a> {
             let pull = prox.map_or(0.0, |l| 2.0 * l * (*x - h));
             *x += step * (gi - pull);
         }
-        self.set.project(&mut self.xi);
+        project_in_halves(self.set, &mut self.xi, self.duo.as_mut());
         self.kernel_stale = true;
         Ok(())
     }
