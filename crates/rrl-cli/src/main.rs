@@ -163,12 +163,17 @@ enum Command {
 /// system and back when freed. glibc otherwise raises its mmap threshold to the size of the
 /// largest block freed (up to 32 MiB), after which such buffers come from the heap and their
 /// pages stay resident after use: the peak memory a user sees grows by whatever was freed.
+/// A fixed mmap threshold also fixes the trim threshold at 128 KiB, so a solver step that
+/// frees and reallocates a few hundred kilobytes (Algorithm 1 at 1,000 states: 450,000 page
+/// faults, 8% of its time) hands them to the system and faults them back in every time; the
+/// heap keeps up to 16 MiB of free memory instead (peak memory within 2 MB of before).
 fn keep_large_buffers_out_of_the_heap() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only changes a tuning parameter of the allocator, before any thread
+    // SAFETY: mallopt only changes tuning parameters of the allocator, before any thread
     // starts.
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 16 << 20);
     }
 }
 
