@@ -376,8 +376,8 @@ pub(crate) fn l1_row_prox(
 /// `η` after the `O(n log n)` sorts.
 #[derive(Default, Debug)]
 pub(crate) struct L1RowProx {
-    /// `(w_i, i)` and `(y_i, i)`, sorted; `by_y` only once a sweep reaches a floor event
-    /// (until then its least value `y_min` is all a sweep reads from it).
+    /// `(w_i, i)` and `(y_i, i)`, sorted; `by_y` filled and sorted only once a sweep reaches a
+    /// floor event (until then the least `y`, `y_min`, is all a sweep needs of it).
     by_w: Vec<(f64, u32)>,
     by_y: Vec<(f64, u32)>,
     y_sorted: bool,
@@ -441,14 +441,11 @@ impl L1RowProx {
                 self.by_w.sort_unstable_by(|p, q| p.0.total_cmp(&q.0));
             }
         }
-        self.by_y.clear();
-        self.by_y
-            .extend(y.iter().enumerate().map(|(i, &v)| (v, i as u32)));
+        // `by_y` is filled and sorted only if a sweep reaches a floor event.
         self.y_sorted = false;
-        self.y_min = self
-            .by_y
+        self.y_min = y
             .iter()
-            .map(|p| p.0)
+            .copied()
             .min_by(f64::total_cmp)
             .unwrap_or(f64::INFINITY);
     }
@@ -519,6 +516,9 @@ impl L1RowProx {
             } else {
                 if !self.y_sorted {
                     // The first floor event: the order by `y` is needed from here on.
+                    self.by_y.clear();
+                    self.by_y
+                        .extend(y.iter().enumerate().map(|(i, &v)| (v, i as u32)));
                     self.by_y.sort_unstable_by(|p, q| p.0.total_cmp(&q.0));
                     self.y_sorted = true;
                 }
