@@ -597,10 +597,11 @@ impl Gmres {
     ) -> Result<usize, LinearError> {
         let n = b.len();
         let k_max = s.restart.max(1).min(n.max(1));
+        // Krylov vectors are allocated as the iteration reaches them (a solve that converges
+        // in 19 steps holds 20 of the restart's 41), and kept for the next solve.
         self.basis.resize_with(k_max + 1, Vec::new);
-        for v in &mut self.basis {
-            v.resize(n, 0.0);
-        }
+        self.basis.iter_mut().for_each(|v| v.truncate(n));
+        self.basis[0].resize(n, 0.0);
         self.h.resize((k_max + 1) * k_max, 0.0);
         self.cs.resize(k_max, 0.0);
         self.sn.resize(k_max, 0.0);
@@ -651,6 +652,7 @@ impl Gmres {
                 }
                 let hn = dot(&self.w, &self.w).sqrt();
                 self.h[(j + 1) * k_max + j] = hn;
+                tail[0].resize(n, 0.0);
                 if hn > 0.0 {
                     for (t, wk) in tail[0].iter_mut().zip(&self.w) {
                         *t = wk / hn;

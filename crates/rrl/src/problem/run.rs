@@ -496,12 +496,23 @@ pub fn evaluate(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
 fn evaluate_unguarded(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
     let clock = std::time::Instant::now();
     if b.is_linear() {
-        let pv = policy_worst_case(b, Nature::Adversarial, pi, 1e-9)?;
-        let (v, residual) = (pv.values, pv.residual);
-        let kernel = Kernel::new(b.set.pattern().clone(), pv.kernel);
+        let crate::robust::PolicyValues {
+            values: v,
+            kernel: worst,
+            residual,
+            status: pv_status,
+        } = policy_worst_case(b, Nature::Adversarial, pi, 1e-9)?;
+        // With the nominal kernel alone, the worst kernel is the nominal one: shared, and the
+        // evaluation's copy freed before the occupancy's solve (the same values).
+        let kernel = if b.set.is_nominal_only() {
+            drop(worst);
+            b.set.nominal().clone()
+        } else {
+            Kernel::new(b.set.pattern().clone(), worst)
+        };
         // Stalled means the linear solver's accuracy was reached above the residual asked for
         // (the values are as exact as double precision allows): still a converged evaluation.
-        let status = match pv.status {
+        let status = match pv_status {
             Status::MaxIterations => Status::MaxIterations,
             _ => Status::Converged,
         };
