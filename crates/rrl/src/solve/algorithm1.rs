@@ -336,8 +336,7 @@ fn project_in_halves(set: &dyn AmbiguitySet, xi: &mut [f64], duo: Option<&mut cr
         return set.project(xi);
     };
     let mid = ns / 2;
-    let (lo, hi) = crate::ambiguity::KernelRows::whole(xi).split_at(p.row_ptr()[mid * na]);
-    let (mut lo, mut hi) = (lo, hi);
+    let (mut lo, mut hi) = crate::ambiguity::KernelRows::whole(xi).split_at(p.row_ptr()[mid * na]);
     let (a, b) = duo.join(
         || set.project_states(0..mid, &mut lo),
         || set.project_states(mid..ns, &mut hi),
