@@ -383,15 +383,23 @@ impl PolyhedralBall {
             }
             Norm::Linf => {
                 // Σ_a ε_a(η) = κ where ε_a(η) makes the row's marginal gain −D_a'(ε) equal η.
+                // On a piece where each entry's place (at its moving upper or lower bound, at
+                // a fixed cap, or free) is fixed, the row's projection is affine in ε and its
+                // gain linear, with slope −((|U| − |L|)²/|F| + |U| + |L|); the gain is convex
+                // (entries only leave the bounds as ε grows), so ε_a(η) and Σ_a ε_a(η) are
+                // convex and piecewise linear too, and safeguarded Newton searches on the exact
+                // slopes land on both roots in a few steps.
                 let eps_max = |r: &std::ops::Range<usize>| {
                     r.clone()
                         .map(|k| (x0[k] - floor).max(1.0 - x0[k]))
                         .fold(0.0, f64::max)
                 };
+                // The row's gain at radius ε and the slope of its piece to the right of ε.
                 let mut gain = |r: &std::ops::Range<usize>,
                                 o: usize,
                                 eps: f64,
-                                out: &mut KernelRows<'_>| {
+                                out: &mut KernelRows<'_>|
+                 -> (f64, f64) {
                     let n = r.len();
                     for (i, k) in r.clone().enumerate() {
                         f[i] = (x0[k] - eps).max(floor);
@@ -401,75 +409,79 @@ impl PolyhedralBall {
                         project_box_simplex(&y[o..o + n], &f[..n], &g[..n], 1.0, &mut h[..n], bp);
                     out[r.clone()].copy_from_slice(&h[..n]);
                     let mut gsum = 0.0;
+                    let (mut up, mut down, mut free) = (0usize, 0usize, 0usize);
                     for (i, k) in r.clone().enumerate() {
-                        let free = y[o + i] - mu;
-                        if h[i] == g[i] && free > h[i] && x0[k] + eps < 1.0 {
-                            gsum += free - h[i];
-                        } else if h[i] == f[i] && free < h[i] && x0[k] - eps > floor {
-                            gsum += h[i] - free;
+                        let v = y[o + i] - mu;
+                        let (up_moves, down_moves) = (x0[k] + eps < 1.0, x0[k] - eps > floor);
+                        if h[i] == g[i] && v > h[i] && up_moves {
+                            gsum += v - h[i];
+                            up += 1;
+                        } else if h[i] == f[i] && v < h[i] && down_moves {
+                            gsum += h[i] - v;
+                            down += 1;
+                        } else if !((h[i] == g[i] && v >= h[i]) || (h[i] == f[i] && v <= h[i]))
+                            || (h[i] == g[i] && up_moves)
+                            || (h[i] == f[i] && down_moves)
+                        {
+                            // Strictly inside, or on a moving bound it leaves as ε grows.
+                            free += 1;
                         }
                     }
-                    gsum
+                    let (u, d) = (up as f64, down as f64);
+                    let slope = if free > 0 {
+                        -((u - d) * (u - d) / free as f64 + u + d)
+                    } else {
+                        -(u + d)
+                    };
+                    (gsum, slope)
                 };
                 // Each row's gain at its largest and smallest radius: they do not depend on η.
                 let tops: Vec<f64> = rows.iter().map(eps_max).collect();
                 let at_top: Vec<f64> = (rows.iter().zip(&offsets).zip(&tops))
-                    .map(|((r, &o), &t)| gain(r, o, t, xi))
+                    .map(|((r, &o), &t)| gain(r, o, t, xi).0)
                     .collect();
-                let at_zero: Vec<f64> = (rows.iter().zip(&offsets))
+                let at_zero: Vec<(f64, f64)> = (rows.iter().zip(&offsets))
                     .map(|(r, &o)| gain(r, o, EPS0, xi))
                     .collect();
-                let hi = at_zero.iter().fold(0.0f64, |a, &b| a.max(b));
-                // Every η tried, with each row's (radius, gain): a row's radius falls as η
-                // rises, so the tried η nearest below and above bracket its radius at a new η.
-                let mut tried: Vec<(f64, Vec<(f64, f64)>)> = Vec::new();
-                let mut spend = |eta: f64, xi: &mut KernelRows<'_>| -> f64 {
-                    let below = tried
-                        .iter()
-                        .filter(|t| t.0 < eta)
-                        .max_by(|a, b| a.0.total_cmp(&b.0));
-                    let above = tried
-                        .iter()
-                        .filter(|t| t.0 > eta)
-                        .min_by(|a, b| a.0.total_cmp(&b.0));
-                    let mut total = 0.0;
-                    let mut radii = Vec::with_capacity(rows.len());
+                let hi = at_zero.iter().fold(0.0f64, |a, b| a.max(b.0));
+                // Σ_a ε_a(η), each row written at its ε_a, and the slope to the right in η.
+                let mut spend = |eta: f64, xi: &mut KernelRows<'_>| -> (f64, f64) {
+                    let (mut total, mut slope) = (0.0, 0.0);
                     for (i, (r, &o)) in rows.iter().zip(&offsets).enumerate() {
                         let top = tops[i];
                         let e = if at_top[i] > eta {
                             top
-                        } else if at_zero[i] <= eta {
+                        } else if at_zero[i].0 <= eta {
                             0.0
                         } else {
-                            // The narrowest bracket known: gain(lo) > η ≥ gain(hi).
-                            let mut lo = (EPS0, at_zero[i]);
-                            let mut hi = (top, at_top[i]);
-                            if let Some((_, v)) = above {
-                                let (e, g) = v[i];
-                                if e > lo.0 && g > eta {
-                                    lo = (e, g);
-                                }
-                            }
-                            if let Some((_, v)) = below {
-                                let (e, g) = v[i];
-                                if e < hi.0 && e > lo.0 && g <= eta {
-                                    hi = (e, g);
-                                }
-                            }
-                            bisect_decreasing_from(|e| gain(r, o, e, xi), lo, hi, eta)
+                            let tol = 1e-14 * at_zero[i].0.abs().max(eta.abs()).max(1e-300);
+                            newton_decreasing_tol(
+                                |e| gain(r, o, e, xi),
+                                EPS0,
+                                at_zero[i],
+                                top,
+                                eta,
+                                tol,
+                            )
+                            .0
                         };
-                        let g = gain(r, o, e, xi);
-                        radii.push((e, g));
+                        let (_, s) = gain(r, o, e, xi);
+                        if e > 0.0 && e < top && s < 0.0 {
+                            slope += 1.0 / s;
+                        }
                         total += e;
                     }
-                    tried.push((eta, radii));
-                    total
+                    (total, slope)
                 };
-                if spend(0.0, xi) <= kappa {
+                let at_lo = spend(0.0, xi);
+                if at_lo.0 <= kappa {
                     return;
                 }
-                let eta = bisect_decreasing(|e| spend(e, xi), 0.0, hi * 1.0001 + 1e-300, kappa);
-                spend(eta, xi);
+                let top = hi * 1.0001 + 1e-300;
+                let (eta, written) = newton_decreasing(|e| spend(e, xi), 0.0, at_lo, top, kappa);
+                if !written {
+                    spend(eta, xi);
+                }
             }
         }
     }
@@ -493,15 +505,27 @@ const EPS0: f64 = 1e-14;
 /// Returns a point with `f ≤ target` (up to rounding), and whether it was the last point `f`
 /// saw.
 fn newton_decreasing(
-    mut f: impl FnMut(f64) -> (f64, f64),
+    f: impl FnMut(f64) -> (f64, f64),
     lo: f64,
     at_lo: (f64, f64),
     hi: f64,
     target: f64,
 ) -> (f64, bool) {
+    let tol = 1e-14 * target.abs().max(1e-300);
+    newton_decreasing_tol(f, lo, at_lo, hi, target, tol)
+}
+
+/// [`newton_decreasing`], done once `|f − target| ≤ tol`.
+fn newton_decreasing_tol(
+    mut f: impl FnMut(f64) -> (f64, f64),
+    lo: f64,
+    at_lo: (f64, f64),
+    hi: f64,
+    target: f64,
+    tol: f64,
+) -> (f64, bool) {
     let (mut lo, mut hi) = (lo, hi);
     let (mut f_lo, mut s_lo) = at_lo;
-    let tol = 1e-14 * target.abs().max(1e-300);
     let (mut width, mut since) = (hi - lo, 0);
     for _ in 0..200 {
         if hi - lo <= 2.0 * f64::EPSILON * hi.abs().max(1e-300) {
@@ -533,66 +557,6 @@ fn newton_decreasing(
         }
     }
     (hi, false)
-}
-
-/// For a nonincreasing `f` on `[lo, hi]` with `f(lo) > target ≥ f(hi)`, the smallest point
-/// with `f ≤ target` found by bisection to machine precision, refined by a secant step when
-/// the bracket is one affine piece. The result always satisfies `f ≤ target` (up to rounding).
-fn bisect_decreasing(mut f: impl FnMut(f64) -> f64, lo: f64, hi: f64, target: f64) -> f64 {
-    let (flo, fhi) = (f(lo), f(hi));
-    bisect_decreasing_from(f, (lo, flo), (hi, fhi), target)
-}
-
-/// [`bisect_decreasing`] with `f` at the bracket's ends already known.
-fn bisect_decreasing_from(
-    mut f: impl FnMut(f64) -> f64,
-    (lo, flo): (f64, f64),
-    (hi, fhi): (f64, f64),
-    target: f64,
-) -> f64 {
-    let (mut lo, mut hi, mut flo, mut fhi) = (lo, hi, flo, fhi);
-    // Within rounding of the function's own range: on a piecewise-linear `f` the secant step
-    // lands there once the bracket is one affine piece (a bound relative to the target alone
-    // is out of reach when the target is small next to f's terms).
-    let tol = 1e-14 * flo.abs().max(fhi.abs()).max(target.abs()).max(1e-300);
-    for _ in 0..200 {
-        if hi - lo <= 2.0 * f64::EPSILON * hi.abs().max(1e-300) {
-            break;
-        }
-        // Secant guess inside the bracket, then bisection as a safeguard.
-        let sec = if flo > fhi {
-            lo + (flo - target) * (hi - lo) / (flo - fhi)
-        } else {
-            0.5 * (lo + hi)
-        };
-        let mid = if sec > lo && sec < hi {
-            sec
-        } else {
-            0.5 * (lo + hi)
-        };
-        let fm = f(mid);
-        if (fm - target).abs() <= tol {
-            return mid;
-        }
-        if fm > target {
-            lo = mid;
-            flo = fm;
-        } else {
-            hi = mid;
-            fhi = fm;
-        }
-        // Plain bisection step as well, so a bad secant cannot stall the bracket.
-        let mid = 0.5 * (lo + hi);
-        let fm = f(mid);
-        if fm > target {
-            lo = mid;
-            flo = fm;
-        } else {
-            hi = mid;
-            fhi = fm;
-        }
-    }
-    hi
 }
 
 impl AmbiguitySet for PolyhedralBall {
