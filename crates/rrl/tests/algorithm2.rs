@@ -170,3 +170,56 @@ fn convex_utility_improves_on_the_start() {
         eprintln!("entropy: Φ = {}, lower {}, gap {}", c.upper, c.lower, c.gap);
     }
 }
+
+/// Algorithm 2 stops on its certified gap: on a linear problem where its schedules would creep
+/// through all 5000 iterations (seed 3), it ends converged within a hundred, its gap at most
+/// 1e-6 and its worst case within that of robust DP's optimum (an independent solver); with
+/// `gap = 0` it runs its full `k` and reports no gap.
+#[test]
+fn algorithm2_stops_on_its_certified_gap() {
+    let mdp = random_mdp(3, 5, 3, 0.9);
+    let set = build(
+        "s-rect-l1",
+        mdp.kernel(),
+        &Radius::Scalar(0.3),
+        Support::Full,
+        0.0,
+    )
+    .unwrap();
+    let opt = dp_optimum(&mdp, "s-rect-l1", 0.3);
+    let u: Arc<dyn Utility> = Arc::new(Linear::new(mdp.cost().to_vec()));
+    let pol: Arc<dyn PolicyParameterization> = Arc::new(Direct::new(
+        Shape::new(mdp.n_states(), mdp.n_actions()),
+        0.0,
+    ));
+    let go = |s: Algorithm2Settings| {
+        let a2 = Algorithm2::new(&mdp, set.as_ref(), &u, pol.clone(), s).unwrap();
+        run(a2, &mut [], Limits::default()).unwrap()
+    };
+    let r = go(Algorithm2Settings::default());
+    assert_eq!(r.status, Status::Converged);
+    assert!(r.iterations <= 100, "{} iterations", r.iterations);
+    let gap = r.gap.expect("a certified gap");
+    assert!((0.0..=1e-6).contains(&gap), "gap {gap}");
+    assert!(r.worst_case >= opt - 1e-12 && r.worst_case - opt <= 1e-6);
+    let off = go(Algorithm2Settings {
+        gap: 0.0,
+        k: 200,
+        ..Algorithm2Settings::default()
+    });
+    assert_eq!(
+        (off.status, off.iterations, off.gap),
+        (Status::Finished, 200, None)
+    );
+    let bad = Algorithm2::new(
+        &mdp,
+        set.as_ref(),
+        &u,
+        pol.clone(),
+        Algorithm2Settings {
+            gap_every: 0,
+            ..Algorithm2Settings::default()
+        },
+    );
+    assert!(bad.is_err(), "gap_every = 0 is refused");
+}

@@ -327,11 +327,14 @@ fn solve_unguarded(
                 regularized_values(b, &r.kernel, &r.policy)?
             };
             let message = format!(
-                "{name} ended ({:?}) after {} iterations: worst case of the best policy {:.9e}, {} candidate kernels{}{}",
+                "{name} ended ({:?}) after {} iterations: worst case of the best policy {:.9e}, {} candidate kernels{}{}{}",
                 r.status,
                 r.iterations,
                 r.worst_case,
                 r.candidates.len(),
+                r.gap
+                    .map(|g| format!(", certified gap {g:.3e}"))
+                    .unwrap_or_default(),
                 notes(&r.failure, r.interior_steps),
                 start_note.map(|n| format!("; {n}")).unwrap_or_default()
             );

@@ -39,7 +39,7 @@ const KEEP_RECENT: usize = 10;
 #[serde(default, deny_unknown_fields)]
 pub struct Algorithm2Settings {
     /// Outer iterations (default 5000); the run ends `finished` after them, `converged`
-    /// earlier if a step moves `θ` by at most `tolerance`.
+    /// earlier if a step moves `θ` by at most `tolerance` or the certified gap falls to `gap`.
     pub k: usize,
     /// Trust-region scale `β` (`β_k = β/(k+2)`), default 2.
     pub beta: f64,
@@ -52,6 +52,13 @@ pub struct Algorithm2Settings {
     pub inner_iterations: usize,
     /// Stop when an iteration moves `θ` by at most this (sup norm), default 1e-13.
     pub tolerance: f64,
+    /// Stop when the certified gap is at most this (default 1e-6; 0 turns the check off): the
+    /// best worst case found less the best lower bound `min_π f(λ_{π,ξ})` over the kernels
+    /// checked so far (weak duality: each bounds the min-max from below).
+    pub gap: f64,
+    /// Iterations between gap checks (default 10); each certifies the best iterate as `rrl
+    /// certify` does (exact MDP solves for a linear utility, conic programs otherwise).
+    pub gap_every: usize,
     /// Settings of the robust evaluations.
     pub evaluation: RobustEvalSettings,
 }
@@ -65,6 +72,8 @@ impl Default for Algorithm2Settings {
             epsilon: 1e-9,
             inner_iterations: 300,
             tolerance: 1e-13,
+            gap: 1e-6,
+            gap_every: 10,
             evaluation: RobustEvalSettings::default(),
         }
     }
@@ -125,6 +134,9 @@ pub struct GlobalResult {
     pub interior_steps: usize,
     /// Why the run failed (status `failed`).
     pub failure: Option<String>,
+    /// Algorithm 2's last certified gap (the best worst case less the best lower bound over
+    /// the kernels it checked), if it checked one.
+    pub gap: Option<f64>,
 }
 
 /// State shared by both methods.
@@ -145,6 +157,8 @@ struct Core<'a> {
     moved: f64,
     interior_steps: usize,
     failure: Option<String>,
+    /// Algorithm 2's last certified gap, where it checks one.
+    gap: Option<f64>,
 }
 
 impl<'a> Core<'a> {
@@ -183,6 +197,7 @@ impl<'a> Core<'a> {
             moved: f64::INFINITY,
             interior_steps: 0,
             failure: None,
+            gap: None,
         }
     }
 
@@ -287,6 +302,7 @@ impl<'a> Core<'a> {
             seconds,
             interior_steps: self.interior_steps,
             failure: self.failure,
+            gap: self.gap,
         }
     }
 }
@@ -312,6 +328,8 @@ pub struct Algorithm2<'a> {
     /// The entries of `θ` of offered actions, and each state's range among them.
     offered: Vec<usize>,
     rows: Vec<std::ops::Range<usize>>,
+    /// The best lower bound on the min-max found so far.
+    lower: f64,
 }
 
 impl<'a> Algorithm2<'a> {
@@ -331,6 +349,20 @@ impl<'a> Algorithm2<'a> {
             });
         }
         check_tolerances(settings.tolerance, &settings.evaluation)?;
+        if !(settings.gap.is_finite() && settings.gap >= 0.0) {
+            return Err(SolveError::Setting {
+                field: "gap",
+                value: settings.gap.to_string(),
+                reason: "must be a non-negative number (0: no gap check)",
+            });
+        }
+        if settings.gap_every == 0 {
+            return Err(SolveError::Setting {
+                field: "gap_every",
+                value: "0".into(),
+                reason: "must be at least 1",
+            });
+        }
         for (field, v) in [
             ("beta", settings.beta),
             ("sigma", settings.sigma),
@@ -367,7 +399,27 @@ impl<'a> Algorithm2<'a> {
             sigma: 1.0,
             offered,
             rows,
+            lower: f64::NEG_INFINITY,
         })
+    }
+
+    /// Every `gap_every` iterations, certifies the best iterate as `rrl certify` does (lower
+    /// bounds at the nominal kernel, the iterate's worst kernel and, for a linear utility, the
+    /// saddle kernel at its robust values), keeping the best bound; the certified gap is the
+    /// best worst case found less it.
+    fn check_gap(&mut self) {
+        if self.s.gap <= 0.0 || !self.core.k.is_multiple_of(self.s.gap_every) {
+            return;
+        }
+        let c = &self.core;
+        let pi = c.problem.policy_of(&c.best.1);
+        // Where no bound can be had (e.g. a conic solver's trouble) this check is skipped.
+        if let Ok(cert) = crate::certify::certify(c.mdp, c.set, c.utility, &c.eval.eval, &pi, &[]) {
+            if cert.lower.is_finite() {
+                self.lower = self.lower.max(cert.lower);
+                self.core.gap = Some(self.core.best.0 - self.lower);
+            }
+        }
     }
 
     /// Starts from `θ` (projected onto `Θ`) instead of the uniform policy.
@@ -483,11 +535,12 @@ impl Solver for Algorithm2<'_> {
         });
         let (theta, phi, kernel) = self.core.evaluate_step(theta)?;
         self.core.accept(theta, phi, kernel);
+        self.check_gap();
         self.core.record(clock)
     }
 
     fn terminate(&self) -> Option<Status> {
-        if self.core.moved <= self.s.tolerance {
+        if self.core.moved <= self.s.tolerance || self.core.gap.is_some_and(|g| g <= self.s.gap) {
             Some(Status::Converged)
         } else if self.core.k >= self.s.k {
             // The method's schedule has run its course (its guarantee is O(1/K) + max ε_k).
