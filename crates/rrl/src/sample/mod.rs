@@ -71,21 +71,7 @@ impl AliasTables {
         let al = crate::model::row_pieces(&mut t.alias, ptr, rows, ALIAS_CHUNK_ROWS);
         th.into_par_iter()
             .zip(al)
-            .for_each(|((r0, r1, th), (_, _, al))| {
-                let (mut small, mut large, mut p) = (Vec::new(), Vec::new(), Vec::new());
-                let base = ptr[r0];
-                for r in r0..r1 {
-                    let (lo, hi) = (ptr[r], ptr[r + 1]);
-                    fill_table(
-                        &weights[lo..hi],
-                        &mut th[lo - base..hi - base],
-                        &mut al[lo - base..hi - base],
-                        &mut small,
-                        &mut large,
-                        &mut p,
-                    );
-                }
-            });
+            .for_each(|((r0, r1, th), (_, _, al))| fill_rows(weights, ptr, r0..r1, th, al));
         t
     }
 
@@ -99,6 +85,30 @@ impl AliasTables {
         let (t, alias) = (self.threshold[base + i], self.alias[base + i] as usize);
         let keep = ((frac < t) as usize).wrapping_neg();
         alias ^ ((i ^ alias) & keep)
+    }
+}
+
+/// The tables of rows `rows` (entries `ptr[r]..ptr[r + 1]` of `weights`) into `threshold` and
+/// `alias`, which start at the first row's first entry.
+fn fill_rows(
+    weights: &[f64],
+    ptr: &[usize],
+    rows: std::ops::Range<usize>,
+    threshold: &mut [f64],
+    alias: &mut [u32],
+) {
+    let base = ptr[rows.start];
+    let (mut small, mut large, mut p) = (Vec::new(), Vec::new(), Vec::new());
+    for r in rows {
+        let (lo, hi) = (ptr[r], ptr[r + 1]);
+        fill_table(
+            &weights[lo..hi],
+            &mut threshold[lo - base..hi - base],
+            &mut alias[lo - base..hi - base],
+            &mut small,
+            &mut large,
+            &mut p,
+        );
     }
 }
 
@@ -308,22 +318,10 @@ impl<'a> LazyTables<'a> {
         let (t1, t2) = self.tables.threshold.split_at_mut(split);
         let (a1, a2) = self.tables.alias.split_at_mut(split);
         let weights = &self.weights;
-        let build = |r0: usize, r1: usize, th: &mut [f64], al: &mut [u32]| {
-            let base = ptr[r0];
-            let (mut small, mut large, mut p) = (Vec::new(), Vec::new(), Vec::new());
-            for r in r0..r1 {
-                let (lo, hi) = (ptr[r], ptr[r + 1]);
-                fill_table(
-                    &weights[lo..hi],
-                    &mut th[lo - base..hi - base],
-                    &mut al[lo - base..hi - base],
-                    &mut small,
-                    &mut large,
-                    &mut p,
-                );
-            }
-        };
-        duo.join(|| build(0, mid, t1, a1), || build(mid, rows, t2, a2));
+        duo.join(
+            || fill_rows(weights, ptr, 0..mid, t1, a1),
+            || fill_rows(weights, ptr, mid..rows, t2, a2),
+        );
         self.stamp.iter_mut().for_each(|t| *t = self.generation);
     }
 
