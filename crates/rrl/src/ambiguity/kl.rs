@@ -3,7 +3,8 @@
 //! Worst case by the one-dimensional dual: the maximizer of `⟨p, v⟩` is the exponential tilt
 //! `p ∝ ξ⁰ e^{v/β}` with `β` the root of `KL(p_β ‖ ξ⁰) = t` (bisection in `log β`). Projection by
 //! the Lagrangian: `p + η log p = y − μ − η + η log ξ⁰` per entry (a Lambert-type equation solved
-//! by Newton), `μ` for the row sum and `η` for the divergence budget, both by bisection.
+//! by Newton), `μ` for the row sum and `η` for the divergence budget, both by safeguarded Newton
+//! (see `project_kl`).
 
 use super::{
     nominal_on_support, resolve_radius, simplex, AmbiguityError, AmbiguitySet, Objective,
