@@ -112,7 +112,8 @@ fn fill_rows(
     }
 }
 
-/// Vose's construction for one distribution `w` into its table slices.
+/// Vose's construction for one distribution `w` into its table slices; rows of at most
+/// [`SMALL_TABLE`] entries keep their stacks and scaled weights on the stack.
 fn fill_table(
     w: &[f64],
     threshold: &mut [f64],
@@ -121,26 +122,98 @@ fn fill_table(
     large: &mut Vec<usize>,
     p: &mut Vec<f64>,
 ) {
-    match w.len() {
-        0 => {}
-        n if n <= SMALL_TABLE => fill_small_table(w, threshold, alias),
-        _ => fill_vec_table(w, threshold, alias, small, large, p),
+    let n = w.len();
+    if n <= SMALL_TABLE {
+        let mut p = [0.0f64; SMALL_TABLE];
+        let (mut small, mut large) = (FixedStack::default(), FixedStack::default());
+        vose(w, threshold, alias, &mut small, &mut large, &mut p[..n]);
+    } else {
+        p.resize(n, 0.0);
+        vose(w, threshold, alias, small, large, &mut p[..n]);
     }
 }
 
-/// Vose's construction with its stacks in vectors (any row length).
-fn fill_vec_table(
+/// Rows up to this long build their tables with [`FixedStack`]s.
+const SMALL_TABLE: usize = 64;
+
+/// A stack of indices for [`vose`]: a vector, or a fixed array for short rows (no length
+/// checks or growth); both hold the same indices in the same order.
+trait IndexStack {
+    fn clear(&mut self);
+    fn push(&mut self, i: usize);
+    fn pop(&mut self) -> Option<usize>;
+    fn items(&self) -> &[usize];
+}
+
+impl IndexStack for Vec<usize> {
+    #[inline(always)]
+    fn clear(&mut self) {
+        Vec::clear(self)
+    }
+    #[inline(always)]
+    fn push(&mut self, i: usize) {
+        Vec::push(self, i)
+    }
+    #[inline(always)]
+    fn pop(&mut self) -> Option<usize> {
+        Vec::pop(self)
+    }
+    #[inline(always)]
+    fn items(&self) -> &[usize] {
+        self
+    }
+}
+
+/// At most [`SMALL_TABLE`] indices.
+struct FixedStack {
+    items: [usize; SMALL_TABLE],
+    len: usize,
+}
+
+impl Default for FixedStack {
+    fn default() -> Self {
+        FixedStack {
+            items: [0; SMALL_TABLE],
+            len: 0,
+        }
+    }
+}
+
+impl IndexStack for FixedStack {
+    #[inline(always)]
+    fn clear(&mut self) {
+        self.len = 0;
+    }
+    #[inline(always)]
+    fn push(&mut self, i: usize) {
+        self.items[self.len] = i;
+        self.len += 1;
+    }
+    #[inline(always)]
+    fn pop(&mut self) -> Option<usize> {
+        self.len = self.len.checked_sub(1)?;
+        Some(self.items[self.len])
+    }
+    #[inline(always)]
+    fn items(&self) -> &[usize] {
+        &self.items[..self.len]
+    }
+}
+
+/// Vose's construction with the stacks `small`, `large` and the scratch `p` (`w.len()` long).
+fn vose<S: IndexStack>(
     w: &[f64],
     threshold: &mut [f64],
     alias: &mut [u32],
-    small: &mut Vec<usize>,
-    large: &mut Vec<usize>,
-    p: &mut Vec<f64>,
+    small: &mut S,
+    large: &mut S,
+    p: &mut [f64],
 ) {
     let n = w.len();
     let total: f64 = w.iter().sum();
-    p.clear();
-    p.extend(w.iter().map(|x| x / total * n as f64));
+    for (pi, x) in p.iter_mut().zip(w) {
+        *pi = x / total * n as f64;
+    }
     small.clear();
     large.clear();
     for (i, &v) in p.iter().enumerate() {
@@ -150,7 +223,7 @@ fn fill_vec_table(
             large.push(i);
         }
     }
-    while let (Some(&s), Some(&l)) = (small.last(), large.last()) {
+    while let (Some(&s), Some(&l)) = (small.items().last(), large.items().last()) {
         small.pop();
         threshold[s] = p[s];
         alias[s] = l as u32;
@@ -160,52 +233,9 @@ fn fill_vec_table(
             small.push(l);
         }
     }
-    for &i in large.iter().chain(small.iter()) {
+    for &i in large.items().iter().chain(small.items()) {
         threshold[i] = 1.0;
         alias[i] = i as u32;
-    }
-}
-
-/// Rows up to this long are built by [`fill_small_table`], on the stack.
-const SMALL_TABLE: usize = 64;
-
-/// [`fill_table`] for a row of at most [`SMALL_TABLE`] entries, with its stacks and scaled
-/// weights in fixed arrays: the same operations in the same order, so the same table bit for
-/// bit, without the vectors' length checks and growth.
-fn fill_small_table(w: &[f64], threshold: &mut [f64], alias: &mut [u32]) {
-    let n = w.len();
-    debug_assert!(n <= SMALL_TABLE && threshold.len() == n && alias.len() == n);
-    let total: f64 = w.iter().sum();
-    let mut p = [0.0f64; SMALL_TABLE];
-    for (pi, x) in p.iter_mut().zip(w) {
-        *pi = x / total * n as f64;
-    }
-    let (mut small, mut large) = ([0u8; SMALL_TABLE], [0u8; SMALL_TABLE]);
-    let (mut ns, mut nl) = (0usize, 0usize);
-    for (i, &v) in p[..n].iter().enumerate() {
-        if v < 1.0 {
-            small[ns] = i as u8;
-            ns += 1;
-        } else {
-            large[nl] = i as u8;
-            nl += 1;
-        }
-    }
-    while ns > 0 && nl > 0 {
-        ns -= 1;
-        let (s, l) = (small[ns] as usize, large[nl - 1] as usize);
-        threshold[s] = p[s];
-        alias[s] = l as u32;
-        p[l] -= 1.0 - p[s];
-        if p[l] < 1.0 {
-            nl -= 1;
-            small[ns] = l as u8;
-            ns += 1;
-        }
-    }
-    for &i in large[..nl].iter().chain(&small[..ns]) {
-        threshold[i as usize] = 1.0;
-        alias[i as usize] = i as u32;
     }
 }
 
@@ -1232,8 +1262,11 @@ mod tests {
                 .collect();
             let (mut t1, mut a1) = (vec![0.0; n], vec![0u32; n]);
             let (mut t2, mut a2) = (vec![0.0; n], vec![0u32; n]);
-            fill_small_table(&w, &mut t1, &mut a1);
-            fill_vec_table(&w, &mut t2, &mut a2, &mut small, &mut large, &mut p);
+            let mut fixed = [0.0; SMALL_TABLE];
+            let (mut fs, mut fl) = (FixedStack::default(), FixedStack::default());
+            vose(&w, &mut t1, &mut a1, &mut fs, &mut fl, &mut fixed[..n]);
+            p.resize(n, 0.0);
+            vose(&w, &mut t2, &mut a2, &mut small, &mut large, &mut p[..n]);
             let bits = |t: &[f64]| t.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
             assert_eq!((bits(&t1), &a1), (bits(&t2), &a2), "case {case}: {w:?}");
         }
