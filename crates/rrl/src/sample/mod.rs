@@ -468,22 +468,7 @@ impl<'a> Sampler<'a> {
     /// drawn too, so `entry` always names the next state).
     #[inline]
     pub fn trajectory<R: Rng>(&mut self, rng: &mut R, len: usize, out: &mut Vec<Step>) {
-        let Sampler {
-            pattern,
-            initial,
-            policy,
-            kernel,
-            ..
-        } = self;
-        walk(
-            pattern,
-            initial,
-            rng,
-            len,
-            out,
-            |s, lo, hi, u| policy.draw(s, lo, hi, u),
-            |r, lo, hi, u| kernel.draw(r, lo, hi, u),
-        );
+        self.trajectories(std::slice::from_mut(rng), &[len], std::slice::from_mut(out));
     }
 
     /// [`Self::trajectory`] for up to [`LANES`] trajectories at once (lane `i`: `rngs[i]`,
@@ -521,43 +506,15 @@ impl<'a> Sampler<'a> {
     }
 }
 
-/// One trajectory: `action(s, lo, hi, u)` and `next(r, lo, hi, u)` draw from row `s` of the
-/// policy or row `r` of the kernel (entries `lo..hi`) with the 64-bit word `u`.
-#[inline(always)]
-fn walk<R: Rng>(
-    pattern: &Pattern,
-    initial: &AliasTables,
-    rng: &mut R,
-    len: usize,
-    out: &mut Vec<Step>,
-    mut action: impl FnMut(usize, usize, usize, u64) -> usize,
-    mut next: impl FnMut(usize, usize, usize, u64) -> usize,
-) {
-    out.clear();
-    let ns = pattern.n_states();
-    let mut s = initial.draw(0, ns, rng.next_u64());
-    let (cols, ptr, na) = (pattern.cols(), pattern.row_ptr(), pattern.n_actions());
-    for _ in 0..len {
-        let a = action(s, s * na, (s + 1) * na, rng.next_u64());
-        let r = s * na + a;
-        let (lo, hi) = (ptr[r], ptr[r + 1]);
-        let k = lo + next(r, lo, hi, rng.next_u64());
-        out.push(Step {
-            state: s as u32,
-            action: a as u32,
-            entry: k as u32,
-        });
-        s = cols[k] as usize;
-    }
-}
-
 /// Trajectories walked side by side in one loop (see [`walk_lanes`]).
 const LANES: usize = 4;
 
-/// [`walk`] for several trajectories at once, lane `i` drawing `lens[i]` steps into `outs[i]`
-/// from `rngs[i]`. Each lane takes exactly the draws [`walk`] would take alone (the lanes share
-/// nothing but the tables), so the steps are the same; walked in lockstep, the lanes' chains
-/// of dependent table lookups overlap instead of waiting on one another.
+/// Up to [`LANES`] trajectories, lane `i` drawing `lens[i]` steps `s_0, a_0, s_0→s_1, ...`
+/// into `outs[i]` from `rngs[i]`: `action(s, lo, hi, u)` and `next(r, lo, hi, u)` draw from row
+/// `s` of the policy or row `r` of the kernel (entries `lo..hi`) with the 64-bit word `u`. Each
+/// lane takes exactly the draws it would take alone (the lanes share nothing but the tables),
+/// so the steps do not depend on which trajectories walk together; walked in lockstep, the
+/// lanes' chains of dependent table lookups overlap instead of waiting on one another.
 #[inline(always)]
 fn walk_lanes<R: Rng>(
     pattern: &Pattern,
