@@ -232,12 +232,16 @@ fn transitions_in_any_pair_order_build_the_same_model() {
     let in_order = build(&[0, 1, 2, 3, 4, 5, 6, 7, 8]);
     // Pairs interleaved; within pair (0, 1) the two entries for next state 2 keep their order.
     let shuffled = build(&[8, 4, 6, 0, 2, 5, 3, 7, 1]);
+    // The first costs come after three transitions without one.
+    let late_costs = build(&[5, 3, 7, 0, 1, 2, 4, 6, 8]);
     let k = in_order.kernel();
-    assert_eq!(k.values(), shuffled.kernel().values());
-    assert_eq!(k.pattern().cols(), shuffled.kernel().pattern().cols());
-    assert_eq!(in_order.cost(), shuffled.cost());
     let tc = in_order.transition_cost().unwrap().values().to_vec();
-    assert_eq!(tc, shuffled.transition_cost().unwrap().values());
+    for other in [&shuffled, &late_costs] {
+        assert_eq!(k.values(), other.kernel().values());
+        assert_eq!(k.pattern().cols(), other.kernel().pattern().cols());
+        assert_eq!(in_order.cost(), other.cost());
+        assert_eq!(tc, other.transition_cost().unwrap().values());
+    }
     // Pair (0, 1): next 0 with 0.5 (no cost), next 2 with 0.25 + 0.25 and cost
     // (0.25·2 + 0.25·6)/0.5 = 4; pair (2, 1) is an unavailable self-loop.
     assert_eq!(k.pattern().cols()[k.pattern().row(0, 1)], [0, 2]);

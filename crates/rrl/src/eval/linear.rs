@@ -5,7 +5,7 @@ use faer::linalg::solvers::Solve;
 use faer::{MatMut, Par};
 use rayon::prelude::*;
 
-use crate::model::{row_pieces, Pattern};
+use crate::model::Pattern;
 
 /// Which linear solver evaluates occupancies and values.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -99,16 +99,15 @@ pub struct SolveReport {
     pub residual_value: f64,
 }
 
-/// `A = I − γ P_π` for a kernel over a pattern and a policy. `weights[k] = π(a|s) p_k` (and
-/// `weights_t`, the same in the transposed order of [`Pattern::transpose`]) are filled only for
-/// the sparse methods; the dense method reads the kernel directly.
+/// `A = I − γ P_π` for a kernel over a pattern and a policy. The sparse methods multiply by
+/// it straight from the kernel and the policy (each weight `π(a|s) ξ_k` is formed where it is
+/// used, in the same operations as a stored copy would be: no kernel-sized array of weights);
+/// the dense method builds its matrix from them.
 pub(crate) struct PolicyMatrix<'a> {
     pub pattern: &'a Pattern,
     pub kernel: &'a [f64],
     pub pi: &'a [f64],
     pub gamma: f64,
-    pub weights: &'a [f64],
-    pub weights_t: &'a [f64],
 }
 
 /// Rows per rayon task in matrix-vector products; fixed so results do not depend on threads.
@@ -128,75 +127,18 @@ pub(crate) fn for_row_chunks(out: &mut [f64], body: impl Fn(usize, &mut [f64]) +
     }
 }
 
-fn n_rows(p: &Pattern) -> usize {
-    p.n_states() * p.n_actions()
-}
-
 impl PolicyMatrix<'_> {
     pub fn n(&self) -> usize {
         self.pattern.n_states()
     }
 
-    /// Fills the weights `π(a|s) ξ_k` for the sparse methods: `weights` (pattern order) where
-    /// solves with `A` follow, `weights_t` (the transposed order of [`Pattern::transpose`])
-    /// where solves with `Aᵀ` do. An order not asked for is left alone: a kernel-length array
-    /// that the solves do not need.
-    pub fn fill_weights(
-        pattern: &Pattern,
-        kernel: &[f64],
-        pi: &[f64],
-        weights: Option<&mut Vec<f64>>,
-        weights_t: Option<&mut Vec<f64>>,
-    ) {
-        let na = pattern.n_actions();
-        let ptr = pattern.row_ptr();
-        if let Some(weights) = weights {
-            weights.resize(pattern.nnz(), 0.0);
-            let pieces = row_pieces(weights, ptr, n_rows(pattern), ROW_CHUNK * na);
-            let piece = |(r0, r1, out): (usize, usize, &mut [f64])| {
-                let base = ptr[r0];
-                for r in r0..r1 {
-                    let w = pi[r];
-                    for k in ptr[r]..ptr[r + 1] {
-                        out[k - base] = w * kernel[k];
-                    }
-                }
-            };
-            // One piece stays on this thread: handing it to the pool costs more than the work.
-            if pieces.len() > 1 {
-                pieces.into_par_iter().for_each(piece);
-            } else {
-                pieces.into_iter().for_each(piece);
-            }
-        }
-        let Some(weights_t) = weights_t else { return };
-        // One pass over the entries in order, each at the next free place of its column: the
-        // transposed order (the same values as `weights`, not read from it).
-        let t = pattern.transpose();
-        weights_t.resize(pattern.nnz(), 0.0);
-        let mut fill = t.ptr.clone();
-        let cols = pattern.cols();
-        for r in 0..n_rows(pattern) {
-            let w = pi[r];
-            for k in ptr[r]..ptr[r + 1] {
-                let c = cols[k] as usize;
-                weights_t[fill[c]] = w * kernel[k];
-                fill[c] += 1;
-            }
-        }
-    }
-
-    /// `y = x − γ P_π x` (sparse methods; needs `weights`).
+    /// `y = x − γ P_π x`: each state's entries summed in pattern order (states in parallel).
     pub fn apply(&self, x: &[f64], y: &mut [f64]) {
-        assert_eq!(
-            self.weights.len(),
-            self.pattern.nnz(),
-            "weights filled for solves with A"
-        );
-        let (ptr, cols, w, g) = (
+        let (ptr, cols, kernel, pi, g) = (
             self.pattern.row_ptr(),
             self.pattern.cols(),
-            self.weights,
+            self.kernel,
+            self.pi,
             self.gamma,
         );
         let na = self.pattern.n_actions();
@@ -204,33 +146,41 @@ impl PolicyMatrix<'_> {
             for (i, yi) in out.iter_mut().enumerate() {
                 let s = s0 + i;
                 let mut acc = 0.0;
-                for k in ptr[s * na]..ptr[(s + 1) * na] {
-                    acc += w[k] * x[cols[k] as usize];
+                for r in s * na..(s + 1) * na {
+                    let w = pi[r];
+                    for k in ptr[r]..ptr[r + 1] {
+                        acc += (w * kernel[k]) * x[cols[k] as usize];
+                    }
                 }
                 *yi = x[s] - g * acc;
             }
         });
     }
 
-    /// `y = x − γ P_πᵀ x` (sparse methods; needs `weights_t`).
+    /// `y = x − γ P_πᵀ x`: one pass over the entries in pattern order, each added to its next
+    /// state's sum, so that every next state sums its entries in increasing source order (the
+    /// order of the transposed pattern) without a transposed copy of the pattern or weights.
     pub fn apply_transpose(&self, x: &[f64], y: &mut [f64]) {
-        assert_eq!(
-            self.weights_t.len(),
-            self.pattern.nnz(),
-            "weights_t filled for transposed solves"
+        let (ptr, cols, kernel, pi, g) = (
+            self.pattern.row_ptr(),
+            self.pattern.cols(),
+            self.kernel,
+            self.pi,
+            self.gamma,
         );
-        let t = self.pattern.transpose();
-        let (w, g) = (self.weights_t, self.gamma);
-        for_row_chunks(y, |s0, out| {
-            for (i, yi) in out.iter_mut().enumerate() {
-                let s = s0 + i;
-                let mut acc = 0.0;
-                for j in t.ptr[s]..t.ptr[s + 1] {
-                    acc += w[j] * x[t.source[j] as usize];
+        let na = self.pattern.n_actions();
+        y.fill(0.0);
+        for (s, &xs) in x.iter().enumerate() {
+            for r in s * na..(s + 1) * na {
+                let w = pi[r];
+                for k in ptr[r]..ptr[r + 1] {
+                    y[cols[k] as usize] += (w * kernel[k]) * xs;
                 }
-                *yi = x[s] - g * acc;
             }
-        });
+        }
+        for (yi, &xi) in y.iter_mut().zip(x) {
+            *yi = xi - g * *yi;
+        }
     }
 }
 
@@ -395,14 +345,6 @@ impl LinearWorkspace {
         }
     }
 
-    /// Whether the method for a pattern works on `P_π` weights (the sparse methods).
-    pub fn needs_weights(settings: &LinearSettings, pattern: &Pattern) -> bool {
-        matches!(
-            Self::choose(settings, pattern),
-            LinearSolver::SparseLu | LinearSolver::Krylov
-        )
-    }
-
     fn build_dense(&mut self, m: &PolicyMatrix<'_>) {
         let n = m.n();
         self.dense_n = n;
@@ -494,7 +436,7 @@ impl LinearWorkspace {
             trip.push(Triplet::new(s, s, 1.0));
             for r in s * na..(s + 1) * na {
                 for k in ptr[r]..ptr[r + 1] {
-                    // The weight π(a|s) ξ_k, as `fill_weights` computes it.
+                    // The weight π(a|s) ξ_k, as the products with `A` form it.
                     let w = m.pi[r] * m.kernel[k];
                     trip.push(Triplet::new(s, cols[k] as usize, -m.gamma * w));
                 }

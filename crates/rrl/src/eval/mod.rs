@@ -175,37 +175,9 @@ impl Evaluation {
     }
 }
 
-/// `A = I − γ P_π` of `(pattern, kernel values, π, γ)`, with the weights its solves need
-/// filled: those in the transposed order always (the occupancy), those for `A` itself only
-/// `for_a` (values follow).
-fn matrix<'m>(
-    settings: &LinearSettings,
-    weights: &'m mut Vec<f64>,
-    weights_t: &'m mut Vec<f64>,
-    (p, vals, pi, gamma): (&'m Pattern, &'m [f64], &'m [f64], f64),
-    for_a: bool,
-) -> PolicyMatrix<'m> {
-    if LinearWorkspace::needs_weights(settings, p) {
-        PolicyMatrix::fill_weights(p, vals, pi, for_a.then_some(&mut *weights), Some(weights_t));
-    }
-    if !for_a {
-        weights.clear();
-    }
-    PolicyMatrix {
-        pattern: p,
-        kernel: vals,
-        pi,
-        gamma,
-        weights,
-        weights_t,
-    }
-}
-
 /// Reusable workspace for exact evaluations: call it thousands of times without allocating.
 pub struct Evaluator {
     settings: EvalSettings,
-    weights: Vec<f64>,
-    weights_t: Vec<f64>,
     rhs: Vec<f64>,
     d: Vec<f64>,
     linear: LinearWorkspace,
@@ -219,8 +191,6 @@ impl Evaluator {
     pub fn new(shape: Shape, settings: EvalSettings) -> Self {
         Evaluator {
             settings,
-            weights: Vec::new(),
-            weights_t: Vec::new(),
             rhs: vec![0.0; shape.n_states],
             d: vec![0.0; shape.n_states],
             linear: LinearWorkspace::default(),
@@ -272,8 +242,12 @@ impl Evaluator {
         let shape = self.eval.shape;
         let (ns, na) = (shape.n_states, shape.n_actions);
         self.check(p, vals, initial, pi)?;
-        let (w, wt) = (&mut self.weights, &mut self.weights_t);
-        let m = matrix(&self.settings.linear, w, wt, (p, vals, pi, gamma), false);
+        let m = PolicyMatrix {
+            pattern: p,
+            kernel: vals,
+            pi,
+            gamma,
+        };
         let scale = self.settings.occupancy.scale(gamma);
         self.linear.prepare(&m, &self.settings.linear)?;
         self.linear
@@ -346,8 +320,12 @@ impl Evaluator {
         let shape = self.eval.shape;
         let (ns, na) = (shape.n_states, shape.n_actions);
         self.check(p, vals, initial, pi)?;
-        let (w, wt) = (&mut self.weights, &mut self.weights_t);
-        let m = matrix(&self.settings.linear, w, wt, (p, vals, pi, gamma), true);
+        let m = PolicyMatrix {
+            pattern: p,
+            kernel: vals,
+            pi,
+            gamma,
+        };
         let scale = self.settings.occupancy.scale(gamma);
         let e = &mut self.eval;
         e.gamma = gamma;

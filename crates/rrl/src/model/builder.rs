@@ -4,16 +4,72 @@ use std::sync::Arc;
 
 use super::{check_gamma, check_initial, Kernel, Mdp, ModelError, Pattern, Sense, TransitionCost};
 
-/// One transition as given to the builder (24 bytes: a 100,000-state model's 4 million
-/// transitions take 96 MB until it is built). Whether it came with a cost is kept apart, in
-/// [`MdpBuilder::with_cost`].
-#[derive(Clone, Copy, Debug)]
+/// The transitions as given, in the order given: parallel lists of next states and
+/// probabilities (12 bytes a transition: a 100,000-state model's 4 million transitions take
+/// 48 MB until it is built), the pairs they belong to as runs (one run per pair for a source
+/// that adds pair by pair), and their costs, kept only once some transition comes with one.
+/// Whether a transition came with a cost is kept apart, in [`MdpBuilder::with_cost`].
+#[derive(Clone, Debug, Default)]
 struct Added {
-    /// Its pair `s·A + a`.
-    row: u32,
+    next: Vec<u32>,
+    p: Vec<f64>,
+    /// `(pair s·A + a, first transition)`: the transitions from each run's first to the
+    /// next run's belong to its pair.
+    runs: Vec<(u32, usize)>,
+    /// Each transition's cost where the source gave one (else 0); empty while none was given.
+    cost: Vec<f64>,
+}
+
+impl Added {
+    fn len(&self) -> usize {
+        self.next.len()
+    }
+
+    fn reserve_exact(&mut self, additional: usize) {
+        self.next.reserve_exact(additional);
+        self.p.reserve_exact(additional);
+    }
+
+    fn push(&mut self, r: usize, next: usize, p: f64, cost: Option<f64>) {
+        let i = self.len();
+        if self.runs.last().is_none_or(|&(row, _)| row as usize != r) {
+            self.runs.push((r as u32, i));
+        }
+        self.next.push(next as u32);
+        self.p.push(p);
+        if let Some(c) = cost {
+            if self.cost.is_empty() {
+                self.cost.reserve_exact(self.next.capacity());
+            }
+            self.cost.resize(i, 0.0);
+            self.cost.push(c);
+        }
+    }
+
+    fn cost(&self, i: usize) -> f64 {
+        self.cost.get(i).copied().unwrap_or(0.0)
+    }
+
+    /// Each run as `(pair, transitions)`.
+    fn runs(&self) -> impl Iterator<Item = (usize, std::ops::Range<usize>)> + '_ {
+        let ends = self
+            .runs
+            .iter()
+            .skip(1)
+            .map(|&(_, i)| i)
+            .chain([self.len()]);
+        self.runs
+            .iter()
+            .zip(ends)
+            .map(|(&(r, i0), i1)| (r as usize, i0..i1))
+    }
+}
+
+/// One transition as given, for merging a pair's row.
+#[derive(Clone, Copy, Debug)]
+struct Given {
     next: u32,
     p: f64,
-    /// Its cost, where the source gave one (else 0).
     cost: f64,
 }
 
@@ -47,7 +103,7 @@ pub struct MdpBuilder {
     /// The transitions as given, in the order given; a next state given several times in a
     /// row gets the sum of its probabilities and, from `Σ p · c`, `Σ c` and the count, its cost
     /// (a transition given once keeps its cost exactly; repeats average by probability).
-    added: Vec<Added>,
+    added: Added,
     /// Bit `i` set: transition `i` of `added` came with a cost.
     with_cost: Vec<u64>,
     cost: Vec<f64>,
@@ -103,7 +159,7 @@ impl MdpBuilder {
             gamma: 0.95,
             initial: None,
             row_tolerance: 1e-9,
-            added: Vec::new(),
+            added: Added::default(),
             with_cost: Vec::new(),
             cost: vec![0.0; pairs],
             has_transition_cost: false,
@@ -136,12 +192,7 @@ impl MdpBuilder {
             }
             self.with_cost[i / 64] |= 1 << (i % 64);
         }
-        self.added.push(Added {
-            row: r as u32,
-            next: next as u32,
-            p,
-            cost: cost.unwrap_or(0.0),
-        });
+        self.added.push(r, next, p, cost);
     }
 
     fn has_cost(&self, i: usize) -> bool {
@@ -281,21 +332,23 @@ impl MdpBuilder {
         // the order given).
         let pairs = ns * na;
         let mut first = vec![0usize; pairs + 1];
-        for e in &self.added {
-            first[e.row as usize + 1] += 1;
+        for (r, run) in self.added.runs() {
+            first[r + 1] += run.len();
         }
         for r in 0..pairs {
             first[r + 1] += first[r];
         }
-        let order: Option<Vec<usize>> = if self.added.is_sorted_by_key(|e| e.row) {
+        let in_order = self.added.runs.is_sorted_by(|x, y| x.0 < y.0);
+        let order: Option<Vec<usize>> = if in_order {
             None
         } else {
             let mut fill = first.clone();
             let mut o = vec![0; self.added.len()];
-            for (i, e) in self.added.iter().enumerate() {
-                let r = e.row as usize;
-                o[fill[r]] = i;
-                fill[r] += 1;
+            for (r, run) in self.added.runs() {
+                for i in run {
+                    o[fill[r]] = i;
+                    fill[r] += 1;
+                }
             }
             Some(o)
         };
@@ -306,7 +359,7 @@ impl MdpBuilder {
         let mut cols = Vec::with_capacity(room);
         let mut values = Vec::with_capacity(room);
         let mut entry_cost = Vec::with_capacity(if self.has_transition_cost { room } else { 0 });
-        let mut given: Vec<(Added, bool)> = Vec::new();
+        let mut given: Vec<(Given, bool)> = Vec::new();
         let mut merged: Vec<Merged> = Vec::new();
         let mut cost = vec![0.0; ns * na];
         let mut available = vec![true; ns * na];
@@ -357,7 +410,12 @@ impl MdpBuilder {
                 given.clear();
                 given.extend((first[r]..first[r + 1]).map(|j| {
                     let i = order.as_ref().map_or(j, |o| o[j]);
-                    (self.added[i], self.has_cost(i))
+                    let e = Given {
+                        next: self.added.next[i],
+                        p: self.added.p[i],
+                        cost: self.added.cost(i),
+                    };
+                    (e, self.has_cost(i))
                 }));
                 if !given.is_sorted_by_key(|e| e.0.next) {
                     given.sort_by_key(|e| e.0.next);

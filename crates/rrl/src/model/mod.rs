@@ -11,7 +11,7 @@ pub mod generators;
 pub mod json;
 pub mod npy;
 
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 
 pub use builder::MdpBuilder;
 
@@ -263,17 +263,6 @@ pub struct Pattern {
     n_actions: usize,
     row_ptr: Vec<usize>,
     cols: Vec<u32>,
-    transpose: OnceLock<Transpose>,
-}
-
-/// For each next state `s'`, the source states of the pattern's entries that lead to it, in
-/// the order of the entries (`ptr[s']..ptr[s' + 1]`): used for products with `P_πᵀ` without
-/// a scatter. Arrays in this order are filled by one pass over the entries, each entry at the
-/// next free place of its column.
-#[derive(Debug)]
-pub(crate) struct Transpose {
-    pub ptr: Vec<usize>,
-    pub source: Vec<u32>,
 }
 
 impl Pattern {
@@ -290,7 +279,6 @@ impl Pattern {
             n_actions,
             row_ptr,
             cols,
-            transpose: OnceLock::new(),
         }
     }
 
@@ -342,29 +330,6 @@ impl Pattern {
             .binary_search(&(next as u32))
             .ok()
             .map(|i| range.start + i)
-    }
-
-    pub(crate) fn transpose(&self) -> &Transpose {
-        self.transpose.get_or_init(|| {
-            let n = self.n_states;
-            let mut ptr = vec![0usize; n + 1];
-            for &c in &self.cols {
-                ptr[c as usize + 1] += 1;
-            }
-            for i in 0..n {
-                ptr[i + 1] += ptr[i];
-            }
-            let mut fill = ptr.clone();
-            let mut source = vec![0u32; self.cols.len()];
-            for s in 0..n {
-                for k in self.state_rows(s) {
-                    let c = self.cols[k] as usize;
-                    source[fill[c]] = s as u32;
-                    fill[c] += 1;
-                }
-            }
-            Transpose { ptr, source }
-        })
     }
 }
 

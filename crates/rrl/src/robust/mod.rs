@@ -540,17 +540,11 @@ impl<'a> RobustMdp<'a> {
                 })
                 .sum();
         }
-        if LinearWorkspace::needs_weights(&lin.settings, p) {
-            // Values only: no solve with the transpose follows.
-            PolicyMatrix::fill_weights(p, xi, pi, Some(&mut lin.weights), None);
-        }
         let m = PolicyMatrix {
             pattern: p,
             kernel: xi,
             pi,
             gamma: self.gamma(),
-            weights: &lin.weights,
-            weights_t: &[],
         };
         lin.workspace.prepare(&m, &lin.settings)?;
         lin.workspace.solve(&m, &lin.settings, false, &lin.rhs, v)?;
@@ -676,7 +670,6 @@ pub struct LinearEval {
     /// Linear-solve settings.
     pub settings: LinearSettings,
     workspace: LinearWorkspace,
-    weights: Vec<f64>,
     rhs: Vec<f64>,
 }
 
