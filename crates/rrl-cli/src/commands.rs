@@ -193,7 +193,7 @@ pub fn policy_command(
     let mut report = rrl::problem::evaluate(&built, &pi)?;
     if certify {
         report.command = rrl::problem::Command::Certify;
-        rrl::problem::certify(&built, &mut report)?;
+        rrl::problem::certify_evaluation(&built, &mut report)?;
     }
     finish(
         &report,

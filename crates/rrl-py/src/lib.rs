@@ -696,7 +696,7 @@ impl Problem {
             let mut r = rrl::problem::evaluate(b, &pi)?;
             if certify {
                 r.command = rrl::problem::Command::Certify;
-                rrl::problem::certify(b, &mut r)?;
+                rrl::problem::certify_evaluation(b, &mut r)?;
             }
             Ok::<Report, RunError>(r)
         })?

@@ -10,11 +10,13 @@ use std::sync::Arc;
 
 use common::*;
 use rrl::ambiguity::{build, Radius, Support};
-use rrl::certify::{certify, frank_wolfe, lower_bound};
+use rrl::certify::{certify, certify_evaluated, frank_wolfe, lower_bound, Evaluated};
 use rrl::eval::{EvalSettings, Evaluator, OccupancyMode};
 use rrl::model::json as model_json;
 use rrl::model::Mdp;
-use rrl::robust::{robust_evaluate, Nature, RobustEvalSettings, RobustMdp};
+use rrl::robust::{
+    robust_evaluate, BellmanWorkspace, LinearEval, Nature, RobustEvalSettings, RobustMdp,
+};
 use rrl::solve::robust_dp::{solve, DpSettings};
 use rrl::utility::*;
 
@@ -299,4 +301,89 @@ fn successive_linearization_never_decreases() {
         }
     }
     assert_eq!(checked, 4 * 6 * 4);
+}
+
+/// A certificate from a known robust evaluation equals [`certify`]'s, which evaluates again:
+/// bit for bit for convex utilities (the same successive linearization), and for a linear
+/// utility (robust values and worst kernel from robust policy evaluation) to rounding, with the
+/// upper bound equal to `ρᵀv` of the robust values.
+#[test]
+fn certifying_a_known_evaluation_agrees_with_certify() {
+    let mut checked = 0;
+    for seed in 0..3u64 {
+        let mdp = random_mdp(60 + seed, 5, 3, 0.9);
+        let pi = random_policy(70 + seed, 5, 3);
+        let eval = EvalSettings::default();
+        for set_name in ["s-rect-l1", "sa-rect-l1", "s-rect-l2", "none"] {
+            let set = build(
+                set_name,
+                mdp.kernel(),
+                &Radius::Scalar(0.2),
+                Support::Full,
+                0.0,
+            )
+            .unwrap();
+            for (name, u) in utilities(&mdp) {
+                let again = certify(&mdp, set.as_ref(), u.as_ref(), &eval, &pi, &[]).unwrap();
+                let what = format!("{name} {set_name} seed {seed}");
+                if name == "linear" {
+                    let rm = RobustMdp::new(&mdp, set.as_ref(), Nature::Adversarial);
+                    let pv = rm
+                        .policy_values(
+                            &pi,
+                            1e-14,
+                            1000,
+                            &mut BellmanWorkspace::default(),
+                            &mut LinearEval::default(),
+                        )
+                        .unwrap();
+                    let known = Evaluated {
+                        kernel: &pv.kernel,
+                        values: Some(&pv.values),
+                    };
+                    let c =
+                        certify_evaluated(&mdp, set.as_ref(), u.as_ref(), &eval, &pi, known, &[])
+                            .unwrap();
+                    let rho_v: f64 = mdp
+                        .initial()
+                        .iter()
+                        .zip(&pv.values)
+                        .map(|(a, b)| a * b)
+                        .sum();
+                    assert!(
+                        (c.upper - rho_v).abs() < 1e-9,
+                        "{what}: {} vs {rho_v}",
+                        c.upper
+                    );
+                    assert!((c.upper - again.upper).abs() < 1e-9, "{what}");
+                    assert!((c.lower - again.lower).abs() < 1e-9, "{what}");
+                    assert!(c.trouble.is_none(), "{what}: {:?}", c.trouble);
+                } else {
+                    let ev = robust_evaluate(
+                        &mdp,
+                        set.as_ref(),
+                        u.as_ref(),
+                        &pi,
+                        &RobustEvalSettings {
+                            eval: eval.clone(),
+                            ..RobustEvalSettings::default()
+                        },
+                    )
+                    .unwrap();
+                    let known = Evaluated {
+                        kernel: &ev.kernel,
+                        values: None,
+                    };
+                    let c =
+                        certify_evaluated(&mdp, set.as_ref(), u.as_ref(), &eval, &pi, known, &[])
+                            .unwrap();
+                    assert_eq!(c.upper.to_bits(), again.upper.to_bits(), "{what}");
+                    assert_eq!(c.lower.to_bits(), again.lower.to_bits(), "{what}");
+                    assert_eq!(c.trouble, again.trouble, "{what}");
+                }
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 24);
 }

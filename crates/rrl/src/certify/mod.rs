@@ -598,6 +598,73 @@ pub fn certify(
             ..RobustEvalSettings::default()
         },
     )?;
+    certify_at(
+        mdp,
+        set,
+        utility,
+        eval,
+        pi,
+        (ev.value, ev.kernel),
+        None,
+        extra,
+    )
+}
+
+/// A policy's worst case already found by a robust evaluation (`rrl evaluate`'s), for
+/// [`certify_evaluated`].
+#[derive(Clone, Copy, Debug)]
+pub struct Evaluated<'a> {
+    /// The policy's worst kernel, on the set's pattern.
+    pub kernel: &'a Kernel,
+    /// For a linear utility, the policy's robust values under it (internal cost sense), from
+    /// which the saddle kernel is found; `None` computes them.
+    pub values: Option<&'a [f64]>,
+}
+
+/// [`certify`] for a policy whose robust evaluation is known: the worst case is `f` at the
+/// given worst kernel (one exact evaluation) instead of a second robust evaluation, and the
+/// saddle kernel is found from the given robust values. The caller vouches that the kernel is
+/// the policy's worst (a kernel that is not makes the upper bound, and so the gap, too small;
+/// a kernel outside the set is reported as `trouble`).
+pub fn certify_evaluated(
+    mdp: &Mdp,
+    set: &dyn RectangularSet,
+    utility: &dyn Utility,
+    eval: &EvalSettings,
+    pi: &[f64],
+    worst: Evaluated<'_>,
+    extra: &[&[f64]],
+) -> Result<Certificate, CertifyError> {
+    let shape = Shape::new(mdp.n_states(), mdp.n_actions());
+    let value = Evaluator::new(shape, eval.clone())
+        .evaluate(mdp.gamma(), mdp.initial(), worst.kernel, pi, utility)?
+        .objective;
+    let kernel = worst.kernel.clone();
+    certify_at(
+        mdp,
+        set,
+        utility,
+        eval,
+        pi,
+        (value, kernel),
+        worst.values,
+        extra,
+    )
+}
+
+/// The bounds of [`certify`] for the worst case `(value, kernel)` of `pi`, with its robust
+/// values when known (linear utility).
+#[allow(clippy::too_many_arguments)]
+fn certify_at(
+    mdp: &Mdp,
+    set: &dyn RectangularSet,
+    utility: &dyn Utility,
+    eval: &EvalSettings,
+    pi: &[f64],
+    (upper, worst): (f64, Kernel),
+    values: Option<&[f64]>,
+    extra: &[&[f64]],
+) -> Result<Certificate, CertifyError> {
     let pattern = set.pattern().clone();
     let mut cands = Candidates {
         mdp,
@@ -607,22 +674,28 @@ pub fn certify(
         bounds: Vec::new(),
     };
     cands.consider("nominal", set.nominal().clone())?;
-    cands.consider("worst-for-policy", ev.kernel.clone())?;
+    cands.consider("worst-for-policy", worst.clone())?;
     if let Some(c) = utility.linear_cost() {
         // Saddle kernel at the robust values of π: each state's robust choice against v^π.
         let m = mdp;
         let tc = utility.transition_cost();
         let rm = RobustMdp::with_costs(m, set, Nature::Adversarial, c.to_vec(), tc);
-        let top = |c: &[f64]| c.iter().fold(1.0f64, |a, x| a.max(x.abs()));
-        let scale = (top(c) + tc.map_or(0.0, |t| top(t.values()))) / (1.0 - m.gamma());
-        let pv = rm.policy_values(
-            pi,
-            1e-13 * scale,
-            10_000,
-            &mut BellmanWorkspace::default(),
-            &mut LinearEval::new(eval.linear.clone()),
-        )?;
-        let (v, mut saddle) = (pv.values, pv.kernel);
+        let (v, mut saddle) = match values {
+            // The sweep below writes every state's rows: the buffer's start does not matter.
+            Some(v) => (v.to_vec(), vec![0.0; pattern.nnz()]),
+            None => {
+                let top = |c: &[f64]| c.iter().fold(1.0f64, |a, x| a.max(x.abs()));
+                let scale = (top(c) + tc.map_or(0.0, |t| top(t.values()))) / (1.0 - m.gamma());
+                let pv = rm.policy_values(
+                    pi,
+                    1e-13 * scale,
+                    10_000,
+                    &mut BellmanWorkspace::default(),
+                    &mut LinearEval::new(eval.linear.clone()),
+                )?;
+                (pv.values, pv.kernel.into_values())
+            }
+        };
         let (ns, na) = (m.n_states(), m.n_actions());
         let mut tv = vec![0.0; ns];
         let mut pol = vec![0.0; ns * na];
@@ -634,6 +707,7 @@ pub fn certify(
             &mut saddle,
             &mut BellmanWorkspace::default(),
         );
+        drop((v, tv, pol));
         cands.consider(
             "saddle-at-policy-values",
             Kernel::new(pattern.clone(), saddle),
@@ -642,7 +716,7 @@ pub fn certify(
     for (i, x) in extra.iter().enumerate() {
         // A kernel already bounded (a result's worst kernel is often the evaluation's own)
         // keeps its bound: the same program at the same kernel.
-        let known = [set.nominal().values(), ev.kernel.values()]
+        let known = [set.nominal().values(), worst.values()]
             .iter()
             .position(|v| *v == *x);
         match known {
@@ -655,22 +729,21 @@ pub fn certify(
     }
     let Candidates { best, bounds, .. } = cands;
     let (lower, bound_kernel, bound_policy) = best.expect("at least the nominal kernel");
-    let gap = ev.value - lower;
-    let trouble = crate::ambiguity::kernel_trouble(set, ev.kernel.values(), 1e-9)
+    let gap = upper - lower;
+    let trouble = crate::ambiguity::kernel_trouble(set, worst.values(), 1e-9)
         .map(|t| format!("the worst kernel found is invalid: {t}"))
         .or_else(|| {
-            (gap < -GAP_TOLERANCE * ev.value.abs().max(1.0) || gap.is_nan()).then(|| {
+            (gap < -GAP_TOLERANCE * upper.abs().max(1.0) || gap.is_nan()).then(|| {
                 format!(
-                    "the gap {gap:e} is negative beyond the solvers' tolerance (worst case {:e}, bound {lower:e}): the worst case is under-estimated or a bound is wrong",
-                    ev.value
+                    "the gap {gap:e} is negative beyond the solvers' tolerance (worst case {upper:e}, bound {lower:e}): the worst case is under-estimated or a bound is wrong"
                 )
             })
         });
     Ok(Certificate {
-        upper: ev.value,
+        upper,
         lower,
         gap,
-        worst_kernel: ev.kernel,
+        worst_kernel: worst,
         bound_kernel,
         bound_policy,
         bounds,

@@ -388,6 +388,10 @@ impl Kernel {
     pub fn values_mut(&mut self) -> &mut [f64] {
         Arc::make_mut(&mut self.values).as_mut_slice()
     }
+    /// The values over the pattern, owned (copied only where another kernel shares them).
+    pub fn into_values(self) -> Vec<f64> {
+        Arc::unwrap_or_clone(self.values)
+    }
     /// `p(next | s, a)`, zero off the pattern.
     pub fn prob(&self, s: usize, a: usize, next: usize) -> f64 {
         self.pattern

@@ -17,7 +17,7 @@ mod spec;
 pub use crate::solve::{History, IterRecord, JsonlLog, Limits, Observer, Status};
 pub use build::{source_name, Built, ProblemError};
 pub use report::{Certificate, Command, ObjectiveSense, Report, Settings};
-pub use run::{certify, evaluate, solve, RunError};
+pub use run::{certify, certify_evaluation, evaluate, solve, RunError};
 pub use spec::{
     Algorithm, AlgorithmName, AmbiguitySpec, ConstraintSpec, Initial, MapSpec, ModelSpec,
     Parameterization, PolicySpec, ProblemSpec, SetKind, SolverSpec, Source, SourceText, Table2,

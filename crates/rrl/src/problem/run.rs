@@ -202,7 +202,7 @@ fn solve_unguarded(
         r.kernel = b.set.nominal().clone();
         // The worst case of the returned policy, by robust policy evaluation.
         let pv = policy_worst_case(b, s.nature, &r.policy, s.tolerance)?;
-        let (v, kernel) = (pv.values, Kernel::new(b.set.pattern().clone(), pv.kernel));
+        let (v, kernel) = (pv.values, pv.kernel);
         let occ = occupancy(b, &kernel, &r.policy)?;
         let rho = b.mdp.initial();
         let worst: f64 = rho.iter().zip(&v).map(|(a, b)| a * b).sum();
@@ -505,14 +505,8 @@ fn evaluate_unguarded(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
             residual,
             status: pv_status,
         } = policy_worst_case(b, Nature::Adversarial, pi, 1e-9)?;
-        // With the nominal kernel alone, the worst kernel is the nominal one: shared, and the
-        // evaluation's copy freed before the occupancy's solve (the same values).
-        let kernel = if b.set.is_nominal_only() {
-            drop(worst);
-            b.set.nominal().clone()
-        } else {
-            Kernel::new(b.set.pattern().clone(), worst)
-        };
+        // With the nominal kernel alone, the worst kernel is the nominal one, shared.
+        let kernel = worst;
         // Stalled means the linear solver's accuracy was reached above the residual asked for
         // (the values are as exact as double precision allows): still a converged evaluation.
         let status = match pv_status {
@@ -583,7 +577,9 @@ fn evaluate_unguarded(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
 }
 
 /// Adds a certificate (lower bound and gap, SPEC §9) to a report on `b`, from the report's
-/// policy and kernel; bounds are given in the report's sense.
+/// policy and kernel; bounds are given in the report's sense. The policy's worst case is found
+/// again by robust evaluation (a solver's kernel need not be its policy's worst); for a report
+/// of [`evaluate`], [`certify_evaluation`] uses the one it holds.
 pub fn certify(b: &Built, r: &mut Report) -> Result<(), RunError> {
     let on_pattern = kernel_on_set(b, &r.kernel);
     let c = crate::certify::certify(
@@ -595,6 +591,41 @@ pub fn certify(b: &Built, r: &mut Report) -> Result<(), RunError> {
         &[on_pattern.values()],
     )
     .map_err(|e| b.error("(certificate)", e.to_string()))?;
+    drop(on_pattern);
+    add_certificate(b, r, c);
+    Ok(())
+}
+
+/// [`certify`] for a report of [`evaluate`]: its kernel is the policy's worst and, for a
+/// linear utility, its values the robust values, so neither is computed again (the worst case
+/// is `f` at that kernel).
+pub fn certify_evaluation(b: &Built, r: &mut Report) -> Result<(), RunError> {
+    let worst = kernel_on_set(b, &r.kernel);
+    // The report's values are in the model's sense; the certificate works in the cost sense.
+    let values: Option<Vec<f64>> = b
+        .is_linear()
+        .then_some(r.values.as_ref())
+        .flatten()
+        .map(|v| v.iter().map(|&x| b.mdp.to_model_sense(x)).collect());
+    let c = crate::certify::certify_evaluated(
+        &b.mdp,
+        b.set.as_ref(),
+        b.utility.as_ref(),
+        &b.eval,
+        &r.policy,
+        crate::certify::Evaluated {
+            kernel: &worst,
+            values: values.as_deref(),
+        },
+        &[],
+    )
+    .map_err(|e| b.error("(certificate)", e.to_string()))?;
+    drop((worst, values));
+    add_certificate(b, r, c);
+    Ok(())
+}
+
+fn add_certificate(b: &Built, r: &mut Report, c: crate::certify::Certificate) {
     let (upper, _) = report(b, c.upper);
     let (lower, _) = report(b, c.lower);
     r.worst_case = upper;
@@ -610,7 +641,6 @@ pub fn certify(b: &Built, r: &mut Report) -> Result<(), RunError> {
         r.status = Status::Failed;
         r.message = format!("{}; certificate failed: {t}", r.message);
     }
-    Ok(())
 }
 
 /// A kernel on the set's pattern (shared, not copied, when it is already there).

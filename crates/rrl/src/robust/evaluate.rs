@@ -71,7 +71,8 @@ pub fn robust_evaluate(
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let mut ev = Evaluator::new(shape, settings.eval.clone());
     let nominal = set.nominal().clone();
-    let mut starts = vec![nominal.values().to_vec()];
+    // The nominal start is the nominal kernel itself, shared.
+    let mut starts = vec![nominal.clone()];
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(settings.seed);
     let mut ws = BellmanWorkspace::default();
     let mut lin = LinearEval::new(settings.eval.linear.clone());
@@ -90,8 +91,7 @@ pub fn robust_evaluate(
     let mut best: Option<RobustEvaluation> = None;
     let mut iterations = 0;
     let mut converged = true;
-    for xi0 in starts {
-        let mut xi = Kernel::new(nominal.pattern().clone(), xi0);
+    for mut xi in starts {
         let mut e = ev.evaluate(mdp.gamma(), mdp.initial(), &xi, pi, utility)?;
         let mut f = e.objective;
         let mut trace = vec![f];
@@ -104,8 +104,7 @@ pub fn robust_evaluate(
                 *ri -= c;
             }
             let tc = utility.transition_cost();
-            let next = linear_oracle(mdp, set, pi, r, tc, &mut ws, &mut lin)?;
-            let cand = Kernel::new(nominal.pattern().clone(), next);
+            let cand = linear_oracle(mdp, set, pi, r, tc, &mut ws, &mut lin)?;
             let en = ev.evaluate(mdp.gamma(), mdp.initial(), &cand, pi, utility)?;
             let fn_ = en.objective;
             if fn_ <= f + settings.tolerance * f.abs().max(1e-300) {
@@ -155,7 +154,7 @@ fn linear_oracle(
     tc: Option<&TransitionCost>,
     ws: &mut BellmanWorkspace,
     lin: &mut LinearEval,
-) -> Result<Vec<f64>, EvalError> {
+) -> Result<Kernel, EvalError> {
     let top = |c: &[f64]| c.iter().fold(0.0f64, |a, c| a.max(c.abs()));
     let scale = (top(&r) + tc.map_or(0.0, |t| top(t.values()))) / (1.0 - mdp.gamma());
     let rm = RobustMdp::with_costs(mdp, set, Nature::Adversarial, r, tc);

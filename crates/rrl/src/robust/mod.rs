@@ -388,7 +388,8 @@ impl<'a> RobustMdp<'a> {
     /// Runs `body(s, π(·|s) buffer, kernel rows, locals)` for every state into `out` (and
     /// `pi`), in parallel over fixed chunks of states when the model is large: each task writes
     /// its states' rows straight into its own window of `xi`. Every state is computed alone,
-    /// so the results do not depend on the thread count.
+    /// so the results do not depend on the thread count. An empty `xi` for a nominal-only set
+    /// (see [`Self::kernel_buffer`]) gives each state a scratch window of its own rows instead.
     fn sweep(
         &self,
         out: &mut [f64],
@@ -408,11 +409,40 @@ impl<'a> RobustMdp<'a> {
                 &mut no_pi[..]
             }
         };
+        let scratch_rows = self.no_buffer(xi);
         if ns < PARALLEL_MIN_STATES || rayon::current_num_threads() == 1 {
+            if scratch_rows {
+                let mut scratch = Vec::new();
+                for s in 0..ns {
+                    let mut rows = self.state_scratch(s, &mut scratch);
+                    out[s] = body(s, &mut pi[s * na..(s + 1) * na], &mut rows, local);
+                }
+                return;
+            }
             let mut rows = KernelRows::whole(xi);
             for s in 0..ns {
                 out[s] = body(s, &mut pi[s * na..(s + 1) * na], &mut rows, local);
             }
+            return;
+        }
+        if scratch_rows {
+            let pieces: Vec<_> = out
+                .chunks_mut(STATE_CHUNK)
+                .zip(pi.chunks_mut(STATE_CHUNK * na))
+                .enumerate()
+                .collect();
+            pieces.into_par_iter().for_each(|(c, (oc, qc))| {
+                LOCAL.with(|cell| {
+                    let mut lo = cell.borrow_mut();
+                    let lo = &mut *lo;
+                    let mut scratch = Vec::new();
+                    for (i, v) in oc.iter_mut().enumerate() {
+                        let s = c * STATE_CHUNK + i;
+                        let mut rows = self.state_scratch(s, &mut scratch);
+                        *v = body(s, &mut qc[i * na..(i + 1) * na], &mut rows, lo);
+                    }
+                })
+            });
             return;
         }
         // Pieces of whole state chunks: values, policy rows and kernel entries.
@@ -434,6 +464,49 @@ impl<'a> RobustMdp<'a> {
                 }
             })
         });
+    }
+
+    /// A kernel buffer for the operators: a copy of the nominal kernel, or none (an empty
+    /// vector) for a nominal-only set, whose kernel is the nominal one whatever the values
+    /// (the operators then read the nominal kernel and write each state's rows to scratch).
+    pub fn kernel_buffer(&self) -> Vec<f64> {
+        if self.set.is_nominal_only() {
+            Vec::new()
+        } else {
+            self.set.nominal().values().to_vec()
+        }
+    }
+
+    /// The kernel that a buffer of [`Self::kernel_buffer`] stands for.
+    pub fn kernel_in<'k>(&'k self, xi: &'k [f64]) -> &'k [f64] {
+        if self.no_buffer(xi) {
+            self.set.nominal().values()
+        } else {
+            xi
+        }
+    }
+
+    /// A buffer of [`Self::kernel_buffer`] as a kernel (the nominal one shared where none).
+    pub fn kernel_of(&self, xi: Vec<f64>) -> Kernel {
+        if self.no_buffer(&xi) {
+            self.set.nominal().clone()
+        } else {
+            Kernel::new(self.set.pattern().clone(), xi)
+        }
+    }
+
+    /// Whether `xi` is no buffer at all: empty for a set that holds the nominal kernel alone.
+    fn no_buffer(&self, xi: &[f64]) -> bool {
+        xi.is_empty() && self.set.pattern().nnz() > 0 && self.set.is_nominal_only()
+    }
+
+    /// State `s`'s rows as a window over `scratch` (for a nominal-only set without a buffer).
+    fn state_scratch<'b>(&self, s: usize, scratch: &'b mut Vec<f64>) -> KernelRows<'b> {
+        let (ptr, na) = (self.set.pattern().row_ptr(), self.n_actions());
+        let (lo, hi) = (ptr[s * na], ptr[(s + 1) * na]);
+        scratch.clear();
+        scratch.resize(hi - lo, 0.0);
+        KernelRows::window(lo, &mut scratch[..])
     }
 
     /// `out = T v` (robust optimal operator), with the agent's robust choice in `pi` and
@@ -464,17 +537,26 @@ impl<'a> RobustMdp<'a> {
         let na = self.n_actions();
         ws.sort(v, self.nature, self.dense_rows);
         let mut change = 0.0f64;
-        let mut rows = KernelRows::whole(xi);
+        let scratch_rows = self.no_buffer(xi);
+        let mut scratch = Vec::new();
+        let mut whole = KernelRows::whole(xi);
         for s in 0..self.n_states() {
-            let new = self.optimal_state(
-                s,
-                v,
-                &ws.order,
-                &ws.neg,
-                &mut pi[s * na..(s + 1) * na],
-                &mut rows,
-                &mut ws.local,
-            );
+            let mut state = |rows: &mut KernelRows<'_>| {
+                self.optimal_state(
+                    s,
+                    v,
+                    &ws.order,
+                    &ws.neg,
+                    &mut pi[s * na..(s + 1) * na],
+                    rows,
+                    &mut ws.local,
+                )
+            };
+            let new = if scratch_rows {
+                state(&mut self.state_scratch(s, &mut scratch))
+            } else {
+                state(&mut whole)
+            };
             change = change.max((new - v[s]).abs());
             v[s] = new;
             ws.neg[s] = -new;
@@ -497,6 +579,7 @@ impl<'a> RobustMdp<'a> {
     /// One Jacobi sweep with the agent's policy and nature's kernel both fixed:
     /// `out = c_π + γ P_{π,ξ} v` (with costs on transitions where there are any).
     pub fn sweep_fixed(&self, pi: &[f64], xi: &[f64], v: &[f64], out: &mut [f64]) {
+        let xi = self.kernel_in(xi);
         let p = self.set.pattern();
         let na = self.n_actions();
         let (ptr, cols, g) = (p.row_ptr(), p.cols(), self.gamma());
@@ -529,6 +612,7 @@ impl<'a> RobustMdp<'a> {
         v: &mut [f64],
         lin: &mut LinearEval,
     ) -> Result<(), EvalError> {
+        let xi = self.kernel_in(xi);
         let p = self.set.pattern();
         let (ns, na) = (self.n_states(), self.n_actions());
         lin.rhs.resize(ns, 0.0);
@@ -563,12 +647,12 @@ impl<'a> RobustMdp<'a> {
         lin: &mut LinearEval,
     ) -> Result<PolicyValues, EvalError> {
         let mut v = vec![0.0; self.n_states()];
-        let mut xi = self.set.nominal().values().to_vec();
+        let mut xi = self.kernel_buffer();
         let (_, r, status) =
             self.evaluate_policy(pi, &mut v, &mut xi, residual, max_solves, ws, lin)?;
         Ok(PolicyValues {
             values: v,
-            kernel: xi,
+            kernel: self.kernel_of(xi),
             residual: r,
             status,
         })
@@ -639,8 +723,9 @@ impl<'a> RobustMdp<'a> {
 pub struct PolicyValues {
     /// Robust values `v[s]` of the policy (internal cost sense).
     pub values: Vec<f64>,
-    /// Nature's worst kernel for the policy, on the set's pattern.
-    pub kernel: Vec<f64>,
+    /// Nature's worst kernel for the policy, on the set's pattern (the nominal kernel itself,
+    /// shared, for a nominal-only set).
+    pub kernel: Kernel,
     /// The last residual `‖T_π v − v‖∞`.
     pub residual: f64,
     /// `Converged` (the residual asked for), `Stalled` (the linear solver's accuracy, above
@@ -779,6 +864,74 @@ mod tests {
                 assert_eq!(a, b, "{solver:?}, residual {residual}, {max_solves} solves");
                 assert!(a.0 >= 1, "at least one solve");
             }
+        }
+    }
+
+    /// A nominal-only set needs no kernel buffer: robust DP by every method and robust policy
+    /// evaluation give, bit for bit, what the same set gives through a buffer (a copy of the
+    /// set that does not say it is nominal-only), on one thread and on two (the parallel
+    /// sweep), and the kernel they report is the nominal one itself, shared.
+    #[test]
+    fn a_nominal_only_set_needs_no_kernel_buffer() {
+        use crate::solve::robust_dp::{self, DpMethod, DpSettings, MpiInner};
+        let mdp = crate::model::generators::garnet(200, 3, 5, 0.95, 6);
+        let marked = NoAmbiguity::new(mdp.kernel().clone());
+        let unmarked = Unmarked(NoAmbiguity::new(mdp.kernel().clone()));
+        let pi: Vec<f64> = (0..200 * 3).map(|i| [0.2, 0.3, 0.5][i % 3]).collect();
+        let bits = |x: &[f64]| x.iter().map(|a| a.to_bits()).collect::<Vec<_>>();
+        let methods = [
+            (DpMethod::ValueIteration, MpiInner::default()),
+            (DpMethod::GaussSeidel, MpiInner::default()),
+            (DpMethod::ModifiedPolicyIteration, MpiInner::FixedNature),
+            (DpMethod::ModifiedPolicyIteration, MpiInner::Adaptive),
+            (DpMethod::PartialPolicyIteration, MpiInner::default()),
+        ];
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                for (method, mpi_inner) in methods {
+                    let run = |set: &dyn RectangularSet| {
+                        let rm = RobustMdp::new(&mdp, set, Nature::Adversarial);
+                        let settings = DpSettings {
+                            method,
+                            mpi_inner,
+                            tolerance: 1e-10,
+                            ..DpSettings::default()
+                        };
+                        robust_dp::solve(rm, settings).expect("solves")
+                    };
+                    let (a, b) = (run(&marked), run(&unmarked));
+                    let what = format!("{method:?} {mpi_inner:?}, {threads} thread(s)");
+                    assert_eq!(a.status, crate::solve::Status::Converged, "{what}");
+                    assert_eq!(bits(&a.values), bits(&b.values), "{what}");
+                    assert_eq!(bits(&a.policy), bits(&b.policy), "{what}");
+                    assert_eq!(bits(a.kernel.values()), bits(b.kernel.values()), "{what}");
+                    assert_eq!((a.iterations, a.sweeps), (b.iterations, b.sweeps), "{what}");
+                    assert!(
+                        std::ptr::eq(a.kernel.values(), mdp.kernel().values()),
+                        "{what}: shared"
+                    );
+                }
+                let values = |set: &dyn RectangularSet| {
+                    RobustMdp::new(&mdp, set, Nature::Adversarial)
+                        .policy_values(
+                            &pi,
+                            1e-12,
+                            100,
+                            &mut BellmanWorkspace::default(),
+                            &mut LinearEval::default(),
+                        )
+                        .expect("evaluates")
+                };
+                let (a, b) = (values(&marked), values(&unmarked));
+                assert_eq!(bits(&a.values), bits(&b.values));
+                assert_eq!(bits(a.kernel.values()), bits(b.kernel.values()));
+                assert_eq!(a.residual.to_bits(), b.residual.to_bits());
+                assert!(std::ptr::eq(a.kernel.values(), mdp.kernel().values()));
+            });
         }
     }
 }

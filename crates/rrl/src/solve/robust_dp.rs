@@ -211,7 +211,7 @@ impl<'a> RobustDp<'a> {
         }
         rmdp.nature = settings.nature;
         let (ns, na) = (rmdp.n_states(), rmdp.n_actions());
-        let xi = rmdp.set.nominal().values().to_vec();
+        let xi = rmdp.kernel_buffer();
         let lin = LinearEval::new(settings.linear.clone());
         Ok(RobustDp {
             rmdp,
@@ -435,7 +435,7 @@ impl Solver for RobustDp<'_> {
             values,
             objective,
             policy: self.pi,
-            kernel: Kernel::new(self.rmdp.set.pattern().clone(), self.xi),
+            kernel: self.rmdp.kernel_of(self.xi),
             iterations: self.iterations,
             residual: self.residual,
             error_bound: bound,
