@@ -55,48 +55,7 @@ fn print_summary(s: &Report, to_stderr: bool) {
 /// Streams the result JSON into a staged file (never a copy of it in memory): one line per top-level
 /// key, its value compact, so that a 100,000-state kernel is not four million lines.
 fn stage_result(out: &Path, s: &Solution) -> Result<Option<output::Staged>> {
-    use serde::Serialize;
-    output::stage_stream(out, |w| {
-        let mut ser = serde_json::Serializer::with_formatter(&mut *w, TopLevelLines::default());
-        s.serialize(&mut ser).map_err(std::io::Error::other)?;
-        w.write_all(b"\n")
-    })
-}
-
-/// A JSON formatter that breaks lines between the top-level object's entries only.
-#[derive(Default)]
-struct TopLevelLines {
-    depth: usize,
-}
-
-impl serde_json::ser::Formatter for TopLevelLines {
-    fn begin_object<W: ?Sized + std::io::Write>(&mut self, w: &mut W) -> std::io::Result<()> {
-        self.depth += 1;
-        w.write_all(b"{")
-    }
-    fn end_object<W: ?Sized + std::io::Write>(&mut self, w: &mut W) -> std::io::Result<()> {
-        self.depth -= 1;
-        if self.depth == 0 {
-            w.write_all(b"\n}")
-        } else {
-            w.write_all(b"}")
-        }
-    }
-    fn begin_object_key<W: ?Sized + std::io::Write>(
-        &mut self,
-        w: &mut W,
-        first: bool,
-    ) -> std::io::Result<()> {
-        match (first, self.depth) {
-            (true, 1) => w.write_all(b"\n  "),
-            (false, 1) => w.write_all(b",\n  "),
-            (true, _) => Ok(()),
-            (false, _) => w.write_all(b", "),
-        }
-    }
-    fn begin_object_value<W: ?Sized + std::io::Write>(&mut self, w: &mut W) -> std::io::Result<()> {
-        w.write_all(b": ")
-    }
+    output::stage_stream(out, |w| s.write_json(w))
 }
 
 /// Writes the result of `report` on `built` to `out` (`-`: stdout) and prints the summary.

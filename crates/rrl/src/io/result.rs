@@ -106,6 +106,271 @@ impl Solution {
     }
 }
 
+/// A JSON formatter that breaks lines between the top-level object's entries only: each
+/// top-level value on one line, compact (a 100,000-state kernel is not four million lines).
+#[derive(Default)]
+pub struct TopLevelLines {
+    depth: usize,
+}
+
+impl serde_json::ser::Formatter for TopLevelLines {
+    fn begin_object<W: ?Sized + std::io::Write>(&mut self, w: &mut W) -> std::io::Result<()> {
+        self.depth += 1;
+        w.write_all(b"{")
+    }
+    fn end_object<W: ?Sized + std::io::Write>(&mut self, w: &mut W) -> std::io::Result<()> {
+        self.depth -= 1;
+        if self.depth == 0 {
+            w.write_all(b"\n}")
+        } else {
+            w.write_all(b"}")
+        }
+    }
+    fn begin_object_key<W: ?Sized + std::io::Write>(
+        &mut self,
+        w: &mut W,
+        first: bool,
+    ) -> std::io::Result<()> {
+        match (first, self.depth) {
+            (true, 1) => w.write_all(b"\n  "),
+            (false, 1) => w.write_all(b",\n  "),
+            (true, _) => Ok(()),
+            (false, _) => w.write_all(b", "),
+        }
+    }
+    fn begin_object_value<W: ?Sized + std::io::Write>(&mut self, w: &mut W) -> std::io::Result<()> {
+        w.write_all(b": ")
+    }
+}
+
+/// Writes one long array of a result document.
+type Fill<'s> = Box<dyn Fn(&mut dyn std::io::Write) -> std::io::Result<()> + 's>;
+
+/// States per task when the long arrays of a result are rendered.
+const RENDER_STATES: usize = 2048;
+
+/// Writes a JSON array of `n` elements, `element(i, buf)` appending element `i`'s JSON to
+/// `buf`. Runs of [`RENDER_STATES`] elements are rendered in parallel, a few runs at a time (a
+/// bounded buffer), the next group while this thread writes the last one out, in order: the
+/// bytes do not depend on the thread count.
+fn write_array<W: std::io::Write + ?Sized>(
+    w: &mut W,
+    n: usize,
+    element: impl Fn(usize, &mut Vec<u8>) -> std::io::Result<()> + Sync,
+) -> std::io::Result<()> {
+    use rayon::prelude::*;
+    w.write_all(b"[")?;
+    let runs: Vec<std::ops::Range<usize>> = (0..n)
+        .step_by(RENDER_STATES)
+        .map(|a| a..(a + RENDER_STATES).min(n))
+        .collect();
+    let render = |r: &std::ops::Range<usize>| -> std::io::Result<Vec<u8>> {
+        let mut buf = Vec::new();
+        for i in r.clone() {
+            if i > 0 {
+                buf.push(b',');
+            }
+            element(i, &mut buf)?;
+        }
+        Ok(buf)
+    };
+    let render_group = |group: &[std::ops::Range<usize>]| -> Vec<std::io::Result<Vec<u8>>> {
+        if group.len() > 1 {
+            group.par_iter().map(render).collect()
+        } else {
+            group.iter().map(render).collect()
+        }
+    };
+    let mut write_group = |parts: Vec<std::io::Result<Vec<u8>>>| -> std::io::Result<()> {
+        for part in parts {
+            w.write_all(&part?)?;
+        }
+        Ok(())
+    };
+    let mut groups = runs.chunks(2 * rayon::current_num_threads().max(1));
+    let mut ready = groups.next().map(render_group);
+    for group in groups {
+        let parts = ready.take().expect("rendered");
+        let mut next = None;
+        let written = rayon::in_place_scope(|sc| {
+            sc.spawn(|_| next = Some(render_group(group)));
+            write_group(parts)
+        });
+        written?;
+        ready = next;
+    }
+    if let Some(parts) = ready {
+        write_group(parts)?;
+    }
+    w.write_all(b"]")
+}
+
+/// Appends `x`'s compact JSON to `buf` (serde_json's own number text).
+fn json_into<T: Serialize + ?Sized>(buf: &mut Vec<u8>, x: &T) -> std::io::Result<()> {
+    serde_json::to_writer(buf, x).map_err(std::io::Error::other)
+}
+
+/// Appends `x` as serde_json writes an `f64`: its shortest round-trip text, `null` when not
+/// finite.
+fn push_f64(buf: &mut Vec<u8>, x: f64) -> std::io::Result<()> {
+    use serde_json::ser::Formatter;
+    if x.is_finite() {
+        serde_json::ser::CompactFormatter.write_f64(buf, x)?;
+    } else {
+        buf.extend_from_slice(b"null");
+    }
+    Ok(())
+}
+
+/// Appends `[x0,x1,…]` as serde_json writes a list of `f64`.
+fn push_f64s(buf: &mut Vec<u8>, xs: impl Iterator<Item = f64>) -> std::io::Result<()> {
+    buf.push(b'[');
+    for (i, x) in xs.enumerate() {
+        if i > 0 {
+            buf.push(b',');
+        }
+        push_f64(buf, x)?;
+    }
+    buf.push(b']');
+    Ok(())
+}
+
+/// Appends state `s`'s lists of a kernel's positive entries, `[[…],…]` per action: the next
+/// states (`cols`) or their probabilities, as [`Lists`] serializes them.
+fn push_state_lists(buf: &mut Vec<u8>, k: &Kernel, s: usize, cols: bool) -> std::io::Result<()> {
+    use serde_json::ser::Formatter;
+    let (pat, v) = (k.pattern(), k.values());
+    let na = pat.n_actions();
+    buf.push(b'[');
+    for a in 0..na {
+        if a > 0 {
+            buf.push(b',');
+        }
+        let r = s * na + a;
+        let keep = (pat.row_ptr()[r]..pat.row_ptr()[r + 1]).filter(|&j| v[j] > 0.0);
+        if cols {
+            buf.push(b'[');
+            for (i, j) in keep.enumerate() {
+                if i > 0 {
+                    buf.push(b',');
+                }
+                serde_json::ser::CompactFormatter.write_u32(buf, pat.cols()[j])?;
+            }
+            buf.push(b']');
+        } else {
+            push_f64s(buf, keep.map(|j| v[j]))?;
+        }
+    }
+    buf.push(b']');
+    Ok(())
+}
+
+impl Solution {
+    /// Writes the result document as [`serde_json`] would with [`TopLevelLines`] (the same
+    /// bytes), followed by a newline: the short entries through serde, the long arrays
+    /// (policy, kernel, values, occupancy) rendered a run of states per task in parallel and
+    /// streamed out in order, never the whole text in memory.
+    pub fn write_json(&self, w: &mut dyn std::io::Write) -> std::io::Result<()> {
+        // The document with empty long arrays; each `[]` is then replaced by its array.
+        let skeleton = Solution {
+            status: self.status,
+            message: self.message.clone(),
+            command: self.command,
+            algorithm: self.algorithm.clone(),
+            objective: self.objective,
+            objective_sense: self.objective_sense,
+            worst_case: self.worst_case,
+            lower_bound: self.lower_bound,
+            gap: self.gap,
+            policy: Vec::new(),
+            kernel: match &self.kernel {
+                ResultKernel::Dense(_) => ResultKernel::Dense(Vec::new()),
+                _ => ResultKernel::Sparse {
+                    format: "sparse".into(),
+                    next: Vec::new(),
+                    p: Vec::new(),
+                },
+            },
+            values: self.values.as_ref().map(|_| Vec::new()),
+            occupancy: Vec::new(),
+            iterations: self.iterations,
+            samples: self.samples,
+            seconds: self.seconds,
+            seed: self.seed,
+            settings: self.settings.clone(),
+            rrl_version: self.rrl_version.clone(),
+        };
+        let mut text = Vec::new();
+        let mut ser = serde_json::Serializer::with_formatter(&mut text, TopLevelLines::default());
+        skeleton
+            .serialize(&mut ser)
+            .map_err(std::io::Error::other)?;
+        let text = String::from_utf8(text).map_err(std::io::Error::other)?;
+        fn rows(x: &[Vec<f64>]) -> Fill<'_> {
+            Box::new(move |w: &mut dyn std::io::Write| {
+                write_array(w, x.len(), |s, b| push_f64s(b, x[s].iter().copied()))
+            })
+        }
+        // Top-level keys start lines, and no string holds a raw line break: each marker is
+        // found once, in the order of the fields.
+        let mut fills: Vec<(&str, Fill<'_>)> = vec![("\n  \"policy\": ", rows(&self.policy))];
+        match &self.kernel {
+            ResultKernel::Computed(SparseKernel(k)) => {
+                let n = k.pattern().n_states();
+                for (marker, cols) in [("\"next\": ", true), ("\"p\": ", false)] {
+                    fills.push((
+                        marker,
+                        Box::new(move |w: &mut dyn std::io::Write| {
+                            write_array(w, n, |s, b| push_state_lists(b, k, s, cols))
+                        }),
+                    ));
+                }
+            }
+            ResultKernel::Sparse { next, p, .. } => {
+                fills.push((
+                    "\"next\": ",
+                    Box::new(move |w: &mut dyn std::io::Write| {
+                        write_array(w, next.len(), |s, b| json_into(b, &next[s]))
+                    }),
+                ));
+                fills.push((
+                    "\"p\": ",
+                    Box::new(move |w: &mut dyn std::io::Write| {
+                        write_array(w, p.len(), |s, b| json_into(b, &p[s]))
+                    }),
+                ));
+            }
+            ResultKernel::Dense(d) => fills.push((
+                "\n  \"kernel\": ",
+                Box::new(move |w: &mut dyn std::io::Write| {
+                    write_array(w, d.len(), |s, b| json_into(b, &d[s]))
+                }),
+            )),
+        }
+        if let Some(v) = &self.values {
+            fills.push((
+                "\n  \"values\": ",
+                Box::new(move |w: &mut dyn std::io::Write| {
+                    write_array(w, v.len(), |s, b| push_f64(b, v[s]))
+                }),
+            ));
+        }
+        fills.push(("\n  \"occupancy\": ", rows(&self.occupancy)));
+        let mut at = 0;
+        for (marker, fill) in fills {
+            let found = text[at..]
+                .find(&format!("{marker}[]"))
+                .map(|i| at + i + marker.len())
+                .ok_or_else(|| std::io::Error::other(format!("no {marker:?} in the result")))?;
+            w.write_all(&text.as_bytes()[at..found])?;
+            fill(w)?;
+            at = found + 2;
+        }
+        w.write_all(&text.as_bytes()[at..])?;
+        w.write_all(b"\n")
+    }
+}
+
 /// `x[s*n + a]` as rows.
 pub fn rows(x: &[f64], n: usize) -> Vec<Vec<f64>> {
     x.chunks(n.max(1)).map(<[f64]>::to_vec).collect()
@@ -154,38 +419,51 @@ impl PartialEq for SparseKernel {
 }
 
 /// The lists `next[s][a]` (`true`) or `p[s][a]` of a kernel's positive entries.
+#[derive(Clone, Copy)]
 struct Lists<'a> {
     k: &'a Kernel,
     cols: bool,
 }
 
+/// The lists of one state: `next[s][a]` or `p[s][a]` for every action.
+struct StateLists<'a>(&'a Kernel, usize, bool);
+
+/// The list of one row `(s, a)`.
+struct RowList<'a>(&'a Kernel, usize, bool);
+
+impl Serialize for RowList<'_> {
+    fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
+        let (pat, v) = (self.0.pattern(), self.0.values());
+        let r = pat.row_ptr()[self.1]..pat.row_ptr()[self.1 + 1];
+        let keep = r.filter(|&j| v[j] > 0.0);
+        if self.2 {
+            ser.collect_seq(keep.map(|j| pat.cols()[j]))
+        } else {
+            ser.collect_seq(keep.map(|j| v[j]))
+        }
+    }
+}
+
+impl Serialize for StateLists<'_> {
+    fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
+        let na = self.0.pattern().n_actions();
+        ser.collect_seq((0..na).map(|a| RowList(self.0, self.1 * na + a, self.2)))
+    }
+}
+
+impl<'a> Lists<'a> {
+    fn state(&self, s: usize) -> StateLists<'a> {
+        StateLists(self.k, s, self.cols)
+    }
+}
+
 impl Serialize for Lists<'_> {
     fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
         use serde::ser::SerializeSeq;
-        struct Row<'a>(&'a Kernel, usize, bool);
-        impl Serialize for Row<'_> {
-            fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
-                let (pat, v) = (self.0.pattern(), self.0.values());
-                let r = pat.row_ptr()[self.1]..pat.row_ptr()[self.1 + 1];
-                let keep = r.filter(|&j| v[j] > 0.0);
-                if self.2 {
-                    ser.collect_seq(keep.map(|j| pat.cols()[j]))
-                } else {
-                    ser.collect_seq(keep.map(|j| v[j]))
-                }
-            }
-        }
-        struct State<'a>(&'a Kernel, usize, bool);
-        impl Serialize for State<'_> {
-            fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
-                let na = self.0.pattern().n_actions();
-                ser.collect_seq((0..na).map(|a| Row(self.0, self.1 * na + a, self.2)))
-            }
-        }
         let ns = self.k.pattern().n_states();
         let mut seq = ser.serialize_seq(Some(ns))?;
         for s in 0..ns {
-            seq.serialize_element(&State(self.k, s, self.cols))?;
+            seq.serialize_element(&self.state(s))?;
         }
         seq.end()
     }
@@ -301,4 +579,93 @@ pub fn dense_kernel(k: &Kernel) -> Vec<Vec<Vec<f64>>> {
                 .collect()
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What serde writes for a solution: the reference for [`Solution::write_json`].
+    fn by_serde(s: &Solution) -> Vec<u8> {
+        let mut out = Vec::new();
+        let mut ser = serde_json::Serializer::with_formatter(&mut out, TopLevelLines::default());
+        s.serialize(&mut ser).unwrap();
+        out.push(b'\n');
+        out
+    }
+
+    fn solution(ns: usize, kernel: ResultKernel, values: bool) -> Solution {
+        let na = 3;
+        let row =
+            |s: usize| -> Vec<f64> { (0..na).map(|a| 1.0 / (s * na + a + 7) as f64).collect() };
+        let mut occupancy: Vec<Vec<f64>> = (0..ns).map(row).collect();
+        occupancy[ns / 2][1] = f64::NAN;
+        Solution {
+            status: Status::Converged,
+            message: "a \"next\": [] and\n  \"policy\": [] in a message".into(),
+            command: Command::Certify,
+            algorithm: "robust-policy-evaluation".into(),
+            objective: 1.5,
+            objective_sense: ObjectiveSense::Reward,
+            worst_case: -0.25,
+            lower_bound: Some(-0.5),
+            gap: Some(0.25),
+            policy: (0..ns).map(|s| row(s + 1)).collect(),
+            kernel,
+            values: values.then(|| (0..ns).map(|s| (s as f64).sqrt() - 3.0).collect()),
+            occupancy,
+            iterations: 3,
+            samples: 12,
+            seconds: 0.125,
+            seed: Some(9),
+            settings: serde_json::json!({"problem": {"mdp": {"source": "\n  \"occupancy\": []"}}}),
+            rrl_version: crate::VERSION.into(),
+        }
+    }
+
+    /// The parallel writer gives serde's bytes: sparse kernels (computed, with zero entries to
+    /// leave out, and as read back from a file), dense ones, with and without values, a NaN
+    /// (`null`), markers inside strings, one state and several groups of runs (dense kernels
+    /// small only), on one thread and on three.
+    #[test]
+    fn write_json_writes_what_serde_writes() {
+        for ns in [1, 2, 5 * RENDER_STATES + 17] {
+            let mdp = crate::model::generators::garnet(ns, 3, ns.min(4), 0.9, 5);
+            let mut zeros = mdp.kernel().clone();
+            for (k, v) in zeros.values_mut().iter_mut().enumerate() {
+                if k % 5 == 0 {
+                    *v = 0.0;
+                }
+            }
+            let computed = ResultKernel::sparse(&zeros);
+            let read_back: ResultKernel =
+                serde_json::from_slice(&serde_json::to_vec(&computed).unwrap()).unwrap();
+            assert!(matches!(read_back, ResultKernel::Sparse { .. }));
+            let mut kernels = vec![
+                (computed.clone(), true),
+                (computed, false),
+                (read_back, true),
+            ];
+            if ns < 100 {
+                kernels.push((ResultKernel::Dense(dense_kernel(mdp.kernel())), false));
+            }
+            for (kernel, values) in kernels {
+                let s = solution(ns, kernel, values);
+                let want = by_serde(&s);
+                for threads in [1, 3] {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .unwrap();
+                    let mut got = Vec::new();
+                    pool.install(|| s.write_json(&mut got)).unwrap();
+                    assert!(
+                        got == want,
+                        "{ns} states, {threads} threads: {}",
+                        String::from_utf8_lossy(&got[..got.len().min(400)])
+                    );
+                }
+            }
+        }
+    }
 }
