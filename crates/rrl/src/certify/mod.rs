@@ -652,6 +652,52 @@ pub fn certify_evaluated(
     )
 }
 
+/// For a linear utility, the saddle kernel at the robust values of `pi` (from `values` when
+/// known, internal cost sense): each state's robust choice of one Bellman step against them, a
+/// candidate for a lower bound. `None` for other utilities.
+pub fn saddle_kernel(
+    mdp: &Mdp,
+    set: &dyn RectangularSet,
+    utility: &dyn Utility,
+    eval: &EvalSettings,
+    pi: &[f64],
+    values: Option<&[f64]>,
+) -> Result<Option<Kernel>, CertifyError> {
+    let Some(c) = utility.linear_cost() else {
+        return Ok(None);
+    };
+    let tc = utility.transition_cost();
+    let rm = RobustMdp::with_costs(mdp, set, Nature::Adversarial, c.to_vec(), tc);
+    let (v, mut saddle) = match values {
+        // The sweep below writes every state's rows: the buffer's start does not matter.
+        Some(v) => (v.to_vec(), vec![0.0; set.pattern().nnz()]),
+        None => {
+            let top = |c: &[f64]| c.iter().fold(1.0f64, |a, x| a.max(x.abs()));
+            let scale = (top(c) + tc.map_or(0.0, |t| top(t.values()))) / (1.0 - mdp.gamma());
+            let pv = rm.policy_values(
+                pi,
+                1e-13 * scale,
+                10_000,
+                &mut BellmanWorkspace::default(),
+                &mut LinearEval::new(eval.linear.clone()),
+            )?;
+            (pv.values, pv.kernel.into_values())
+        }
+    };
+    let (ns, na) = (mdp.n_states(), mdp.n_actions());
+    let mut tv = vec![0.0; ns];
+    let mut pol = vec![0.0; ns * na];
+    // The sweep writes every state's rows: the policy's worst kernel is only its start.
+    rm.bellman_optimal(
+        &v,
+        &mut tv,
+        &mut pol,
+        &mut saddle,
+        &mut BellmanWorkspace::default(),
+    );
+    Ok(Some(Kernel::new(set.pattern().clone(), saddle)))
+}
+
 /// The bounds of [`certify`] for the worst case `(value, kernel)` of `pi`, with its robust
 /// values when known (linear utility).
 #[allow(clippy::too_many_arguments)]
@@ -675,43 +721,8 @@ fn certify_at(
     };
     cands.consider("nominal", set.nominal().clone())?;
     cands.consider("worst-for-policy", worst.clone())?;
-    if let Some(c) = utility.linear_cost() {
-        // Saddle kernel at the robust values of π: each state's robust choice against v^π.
-        let m = mdp;
-        let tc = utility.transition_cost();
-        let rm = RobustMdp::with_costs(m, set, Nature::Adversarial, c.to_vec(), tc);
-        let (v, mut saddle) = match values {
-            // The sweep below writes every state's rows: the buffer's start does not matter.
-            Some(v) => (v.to_vec(), vec![0.0; pattern.nnz()]),
-            None => {
-                let top = |c: &[f64]| c.iter().fold(1.0f64, |a, x| a.max(x.abs()));
-                let scale = (top(c) + tc.map_or(0.0, |t| top(t.values()))) / (1.0 - m.gamma());
-                let pv = rm.policy_values(
-                    pi,
-                    1e-13 * scale,
-                    10_000,
-                    &mut BellmanWorkspace::default(),
-                    &mut LinearEval::new(eval.linear.clone()),
-                )?;
-                (pv.values, pv.kernel.into_values())
-            }
-        };
-        let (ns, na) = (m.n_states(), m.n_actions());
-        let mut tv = vec![0.0; ns];
-        let mut pol = vec![0.0; ns * na];
-        // The sweep writes every state's rows: the policy's worst kernel is only its start.
-        rm.bellman_optimal(
-            &v,
-            &mut tv,
-            &mut pol,
-            &mut saddle,
-            &mut BellmanWorkspace::default(),
-        );
-        drop((v, tv, pol));
-        cands.consider(
-            "saddle-at-policy-values",
-            Kernel::new(pattern.clone(), saddle),
-        )?;
+    if let Some(saddle) = saddle_kernel(mdp, set, utility, eval, pi, values)? {
+        cands.consider("saddle-at-policy-values", saddle)?;
     }
     for (i, x) in extra.iter().enumerate() {
         // A kernel already bounded (a result's worst kernel is often the evaluation's own)

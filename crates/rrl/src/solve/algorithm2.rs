@@ -330,6 +330,8 @@ pub struct Algorithm2<'a> {
     rows: Vec<std::ops::Range<usize>>,
     /// The best lower bound on the min-max found so far.
     lower: f64,
+    /// The worst case (its bits) of the best iterate last certified.
+    certified: Option<u64>,
 }
 
 impl<'a> Algorithm2<'a> {
@@ -400,25 +402,49 @@ impl<'a> Algorithm2<'a> {
             offered,
             rows,
             lower: f64::NEG_INFINITY,
+            certified: None,
         })
     }
 
-    /// Every `gap_every` iterations, certifies the best iterate as `rrl certify` does (lower
+    /// Every `gap_every` iterations, certifies the best iterate as `rrl certify` does: lower
     /// bounds at the nominal kernel, the iterate's worst kernel and, for a linear utility, the
-    /// saddle kernel at its robust values), keeping the best bound; the certified gap is the
-    /// best worst case found less it.
+    /// saddle kernel at its robust values, keeping the best bound; the certified gap is the
+    /// best worst case found less it. The worst kernel is the one this run's robust evaluation
+    /// found (with the default settings the one `rrl certify` finds); the nominal kernel is
+    /// bounded once, and a best iterate already certified is not certified again (its bounds
+    /// cannot change).
     fn check_gap(&mut self) {
         if self.s.gap <= 0.0 || !self.core.k.is_multiple_of(self.s.gap_every) {
             return;
         }
         let c = &self.core;
+        let best = c.best.0.to_bits();
+        if self.certified == Some(best) {
+            return;
+        }
         let pi = c.problem.policy_of(&c.best.1);
-        // Where no bound can be had (e.g. a conic solver's trouble) this check is skipped.
-        if let Ok(cert) = crate::certify::certify(c.mdp, c.set, c.utility, &c.eval.eval, &pi, &[]) {
-            if cert.lower.is_finite() {
-                self.lower = self.lower.max(cert.lower);
-                self.core.gap = Some(self.core.best.0 - self.lower);
-            }
+        let bound = |k: &Kernel| {
+            crate::certify::lower_bound(c.mdp, k, c.utility, &c.eval.eval)
+                .ok()
+                .map(|b| b.value)
+        };
+        // Where no bound can be had (e.g. a conic solver's trouble) that kernel is skipped.
+        let mut lower = Vec::new();
+        if self.certified.is_none() {
+            lower.push(bound(c.set.nominal()));
+        }
+        lower.push(bound(&c.best.2));
+        if let Ok(Some(saddle)) =
+            crate::certify::saddle_kernel(c.mdp, c.set, c.utility, &c.eval.eval, &pi, None)
+        {
+            lower.push(bound(&saddle));
+        }
+        self.certified = Some(best);
+        for l in lower.into_iter().flatten().filter(|l| l.is_finite()) {
+            self.lower = self.lower.max(l);
+        }
+        if self.lower.is_finite() {
+            self.core.gap = Some(self.core.best.0 - self.lower);
         }
     }
 
