@@ -143,10 +143,11 @@ pub fn policy_command(
     quiet: bool,
 ) -> Result<ExitCode> {
     let built = problem::load(file)?.build()?;
-    // The file's text (a result file may be 100 MB) goes before the evaluation starts.
+    // The policy file streams by (a result file may be 100 MB of kernel): only its policy stays.
     let pi = {
-        let text = output::read_input(policy)?;
-        rrl::problem::read_policy(&text, &built.mdp, &policy.display().to_string())
+        let file = std::fs::File::open(policy)
+            .map_err(|e| anyhow::anyhow!("reading {}: {e}", policy.display()))?;
+        rrl::problem::read_policy_from(file, &built.mdp, &policy.display().to_string())
             .map_err(anyhow::Error::msg)?
     };
     let mut report = rrl::problem::evaluate(&built, &pi)?;

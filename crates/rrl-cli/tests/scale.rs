@@ -68,11 +68,13 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
         dir.path().join("certify.json"),
     );
     // The bound, and a guard on what the commands reach today (the model itself takes
-    // about 52 MiB: 4 million transitions at 12 bytes, 400,000 pairs at 16).
+    // about 52 MiB: 4 million transitions at 12 bytes, 400,000 pairs at 16): `solve` and
+    // `evaluate` within 3 times that, `certify` within 4.5 times.
     let limit: f64 = 2048.0;
-    let (small, certify_small) = (320.0, 640.0);
+    let (small, certify_small) = (3.0 * 52.0, 4.5 * 52.0);
     let (code, peak) = run(&["--quiet", "solve", p, "--out", solved.to_str().unwrap()]);
     assert_eq!(code, 0, "solve");
+    eprintln!("solve peaked at {peak:.0} MiB");
     assert!(peak < limit.min(small), "solve peaked at {peak:.0} MiB");
     // Only the fields checked are read: a child's peak resident set starts from this
     // process's (it is spawned from it), so the whole result (hundreds of MB as JSON values)
@@ -93,6 +95,7 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
         evaluated.to_str().unwrap(),
     ]);
     assert_eq!(code, 0, "evaluate");
+    eprintln!("evaluate peaked at {peak:.0} MiB");
     assert!(peak < limit.min(small), "evaluate peaked at {peak:.0} MiB");
     // The robust values of the returned policy are its own (PPI's guarantee is 1e-6).
     let ve = head(&evaluated).values;
@@ -109,6 +112,7 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
         certified.to_str().unwrap(),
     ]);
     assert_eq!(code, 0, "certify");
+    eprintln!("certify peaked at {peak:.0} MiB");
     assert!(
         peak < limit.min(certify_small),
         "certify peaked at {peak:.0} MiB"

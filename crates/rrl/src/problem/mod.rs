@@ -30,18 +30,41 @@ use crate::model::Mdp;
 /// checking its shape against `mdp` and that every row is a distribution over the offered
 /// actions; `file` names the text in errors. Returns `π[s·A + a]`, each row renormalized.
 pub fn read_policy(text: &str, mdp: &Mdp, file: &str) -> Result<Vec<f64>, String> {
-    // Only the policy is kept: the other fields (a result's kernel may be 100 MB) are skipped
-    // as they are read, never built.
-    #[derive(serde::Deserialize)]
-    struct PolicyField {
-        policy: Option<serde_json::Value>,
-    }
     let v: PolicyField = serde_json::from_str(text).map_err(|e| format!("{file}: {e}"))?;
-    let p = v
+    check_policy(v, mdp, file)
+}
+
+/// [`read_policy`] from a reader (a file): the document is read as it streams by, never
+/// whole in memory (a result file may be 100 MB of kernel after its policy).
+pub fn read_policy_from(
+    reader: impl std::io::Read,
+    mdp: &Mdp,
+    file: &str,
+) -> Result<Vec<f64>, String> {
+    let reader = std::io::BufReader::with_capacity(1 << 20, reader);
+    let v: PolicyField = serde_json::from_reader(reader).map_err(|e| format!("{file}: {e}"))?;
+    check_policy(v, mdp, file)
+}
+
+/// The `policy` field of a JSON document: the other fields (a result's kernel may be 100 MB)
+/// are skipped as they are read, never built.
+#[derive(serde::Deserialize)]
+struct PolicyField {
+    #[serde(default, deserialize_with = "policy_rows")]
+    policy: Option<Vec<Vec<f64>>>,
+}
+
+fn policy_rows<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Vec<Vec<f64>>>, D::Error> {
+    use serde::de::{Deserialize, Error};
+    Vec::<Vec<f64>>::deserialize(d)
+        .map(Some)
+        .map_err(|e| D::Error::custom(format!("field policy: {e} (expected [s][a] numbers)")))
+}
+
+fn check_policy(v: PolicyField, mdp: &Mdp, file: &str) -> Result<Vec<f64>, String> {
+    let rows = v
         .policy
         .ok_or_else(|| format!("{file}: no \"policy\" field"))?;
-    let rows: Vec<Vec<f64>> = serde_json::from_value(p)
-        .map_err(|e| format!("{file}: field policy: {e} (expected [s][a] numbers)"))?;
     let (ns, na) = (mdp.n_states(), mdp.n_actions());
     if rows.len() != ns {
         return Err(format!(
