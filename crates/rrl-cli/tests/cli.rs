@@ -481,7 +481,10 @@ fn bad_policy_files_are_named() {
             r#"{"kernel": [1], "policy": [[0.5, "x"]]}"#,
             "field policy: invalid type",
         ),
-        (r#"{"policy": [[0.5, 0.5], [0.5, 0.5]]"#, "EOF while parsing"),
+        (
+            r#"{"policy": [[0.5, 0.5], [0.5, 0.5]]"#,
+            "EOF while parsing",
+        ),
     ] {
         let pol = dir.path().join("pol.json");
         std::fs::write(&pol, body).unwrap();

@@ -147,7 +147,7 @@ impl serde_json::ser::Formatter for TopLevelLines {
 type Fill<'s> = Box<dyn Fn(&mut dyn std::io::Write) -> std::io::Result<()> + 's>;
 
 /// States per task when the long arrays of a result are rendered.
-const RENDER_STATES: usize = 2048;
+const RENDER_STATES: usize = 256;
 
 /// Writes a JSON array of `n` elements, `element(i, buf)` appending element `i`'s JSON to
 /// `buf`. Runs of [`RENDER_STATES`] elements are rendered in parallel, a few runs at a time (a
