@@ -159,7 +159,8 @@ impl PolicyMatrix<'_> {
 
     /// `y = x − γ P_πᵀ x`: one pass over the entries in pattern order, each added to its next
     /// state's sum, so that every next state sums its entries in increasing source order (the
-    /// order of the transposed pattern) without a transposed copy of the pattern or weights.
+    /// order of a gather over a transposed pattern) without a transposed copy of the pattern or
+    /// of the weights. It runs on one thread: splitting it would change the order of the sums.
     pub fn apply_transpose(&self, x: &[f64], y: &mut [f64]) {
         let (ptr, cols, kernel, pi, g) = (
             self.pattern.row_ptr(),
