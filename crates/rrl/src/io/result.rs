@@ -210,61 +210,6 @@ fn json_into<T: Serialize + ?Sized>(buf: &mut Vec<u8>, x: &T) -> std::io::Result
     serde_json::to_writer(buf, x).map_err(std::io::Error::other)
 }
 
-/// Appends `x` as serde_json writes an `f64`: its shortest round-trip text, `null` when not
-/// finite.
-fn push_f64(buf: &mut Vec<u8>, x: f64) -> std::io::Result<()> {
-    use serde_json::ser::Formatter;
-    if x.is_finite() {
-        serde_json::ser::CompactFormatter.write_f64(buf, x)?;
-    } else {
-        buf.extend_from_slice(b"null");
-    }
-    Ok(())
-}
-
-/// Appends `[x0,x1,…]` as serde_json writes a list of `f64`.
-fn push_f64s(buf: &mut Vec<u8>, xs: impl Iterator<Item = f64>) -> std::io::Result<()> {
-    buf.push(b'[');
-    for (i, x) in xs.enumerate() {
-        if i > 0 {
-            buf.push(b',');
-        }
-        push_f64(buf, x)?;
-    }
-    buf.push(b']');
-    Ok(())
-}
-
-/// Appends state `s`'s lists of a kernel's positive entries, `[[…],…]` per action: the next
-/// states (`cols`) or their probabilities, as [`Lists`] serializes them.
-fn push_state_lists(buf: &mut Vec<u8>, k: &Kernel, s: usize, cols: bool) -> std::io::Result<()> {
-    use serde_json::ser::Formatter;
-    let (pat, v) = (k.pattern(), k.values());
-    let na = pat.n_actions();
-    buf.push(b'[');
-    for a in 0..na {
-        if a > 0 {
-            buf.push(b',');
-        }
-        let r = s * na + a;
-        let keep = (pat.row_ptr()[r]..pat.row_ptr()[r + 1]).filter(|&j| v[j] > 0.0);
-        if cols {
-            buf.push(b'[');
-            for (i, j) in keep.enumerate() {
-                if i > 0 {
-                    buf.push(b',');
-                }
-                serde_json::ser::CompactFormatter.write_u32(buf, pat.cols()[j])?;
-            }
-            buf.push(b']');
-        } else {
-            push_f64s(buf, keep.map(|j| v[j]))?;
-        }
-    }
-    buf.push(b']');
-    Ok(())
-}
-
 impl Solution {
     /// Writes the result document as [`serde_json`] would with [`TopLevelLines`] (the same
     /// bytes), followed by a newline: the short entries through serde, the long arrays
@@ -308,7 +253,7 @@ impl Solution {
         let text = String::from_utf8(text).map_err(std::io::Error::other)?;
         fn rows(x: &[Vec<f64>]) -> Fill<'_> {
             Box::new(move |w: &mut dyn std::io::Write| {
-                write_array(w, x.len(), |s, b| push_f64s(b, x[s].iter().copied()))
+                write_array(w, x.len(), |s, b| json_into(b, &x[s]))
             })
         }
         // Top-level keys start lines, and no string holds a raw line break: each marker is
@@ -318,10 +263,11 @@ impl Solution {
             ResultKernel::Computed(SparseKernel(k)) => {
                 let n = k.pattern().n_states();
                 for (marker, cols) in [("\"next\": ", true), ("\"p\": ", false)] {
+                    let lists = Lists { k, cols };
                     fills.push((
                         marker,
                         Box::new(move |w: &mut dyn std::io::Write| {
-                            write_array(w, n, |s, b| push_state_lists(b, k, s, cols))
+                            write_array(w, n, |s, b| json_into(b, &lists.state(s)))
                         }),
                     ));
                 }
@@ -351,7 +297,7 @@ impl Solution {
             fills.push((
                 "\n  \"values\": ",
                 Box::new(move |w: &mut dyn std::io::Write| {
-                    write_array(w, v.len(), |s, b| push_f64(b, v[s]))
+                    write_array(w, v.len(), |s, b| json_into(b, &v[s]))
                 }),
             ));
         }
@@ -419,7 +365,6 @@ impl PartialEq for SparseKernel {
 }
 
 /// The lists `next[s][a]` (`true`) or `p[s][a]` of a kernel's positive entries.
-#[derive(Clone, Copy)]
 struct Lists<'a> {
     k: &'a Kernel,
     cols: bool,
