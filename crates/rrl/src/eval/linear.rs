@@ -132,27 +132,31 @@ impl PolicyMatrix<'_> {
         self.pattern.n_states()
     }
 
-    /// `y = x − γ P_π x`: each state's entries summed in pattern order (states in parallel).
-    pub fn apply(&self, x: &[f64], y: &mut [f64]) {
-        let (ptr, cols, kernel, pi, g) = (
+    /// Calls `f(next state, π(a|s) ξ_k)` for state `s`'s entries, in pattern order: the weights
+    /// of row `s` of `P_π`, formed where they are used (no kernel-sized array of them).
+    #[inline(always)]
+    fn row_weights(&self, s: usize, mut f: impl FnMut(usize, f64)) {
+        let (ptr, cols, na) = (
             self.pattern.row_ptr(),
             self.pattern.cols(),
-            self.kernel,
-            self.pi,
-            self.gamma,
+            self.pattern.n_actions(),
         );
-        let na = self.pattern.n_actions();
+        for r in s * na..(s + 1) * na {
+            let w = self.pi[r];
+            for k in ptr[r]..ptr[r + 1] {
+                f(cols[k] as usize, w * self.kernel[k]);
+            }
+        }
+    }
+
+    /// `y = x − γ P_π x`: each state's entries summed in pattern order (states in parallel).
+    pub fn apply(&self, x: &[f64], y: &mut [f64]) {
         for_row_chunks(y, |s0, out| {
             for (i, yi) in out.iter_mut().enumerate() {
                 let s = s0 + i;
                 let mut acc = 0.0;
-                for r in s * na..(s + 1) * na {
-                    let w = pi[r];
-                    for k in ptr[r]..ptr[r + 1] {
-                        acc += (w * kernel[k]) * x[cols[k] as usize];
-                    }
-                }
-                *yi = x[s] - g * acc;
+                self.row_weights(s, |c, w| acc += w * x[c]);
+                *yi = x[s] - self.gamma * acc;
             }
         });
     }
@@ -162,25 +166,12 @@ impl PolicyMatrix<'_> {
     /// order of a gather over a transposed pattern) without a transposed copy of the pattern or
     /// of the weights. It runs on one thread: splitting it would change the order of the sums.
     pub fn apply_transpose(&self, x: &[f64], y: &mut [f64]) {
-        let (ptr, cols, kernel, pi, g) = (
-            self.pattern.row_ptr(),
-            self.pattern.cols(),
-            self.kernel,
-            self.pi,
-            self.gamma,
-        );
-        let na = self.pattern.n_actions();
         y.fill(0.0);
         for (s, &xs) in x.iter().enumerate() {
-            for r in s * na..(s + 1) * na {
-                let w = pi[r];
-                for k in ptr[r]..ptr[r + 1] {
-                    y[cols[k] as usize] += (w * kernel[k]) * xs;
-                }
-            }
+            self.row_weights(s, |c, w| y[c] += w * xs);
         }
         for (yi, &xi) in y.iter_mut().zip(x) {
-            *yi = xi - g * *yi;
+            *yi = xi - self.gamma * *yi;
         }
     }
 }
@@ -431,17 +422,11 @@ impl LinearWorkspace {
     fn factor_sparse(&mut self, m: &PolicyMatrix<'_>) -> Result<(), LinearError> {
         use faer::sparse::{SparseColMat, Triplet};
         let n = m.n();
-        let (ptr, cols, na) = (m.pattern.row_ptr(), m.pattern.cols(), m.pattern.n_actions());
         let mut trip = Vec::with_capacity(m.pattern.nnz() + n);
         for s in 0..n {
             trip.push(Triplet::new(s, s, 1.0));
-            for r in s * na..(s + 1) * na {
-                for k in ptr[r]..ptr[r + 1] {
-                    // The weight π(a|s) ξ_k, as the products with `A` form it.
-                    let w = m.pi[r] * m.kernel[k];
-                    trip.push(Triplet::new(s, cols[k] as usize, -m.gamma * w));
-                }
-            }
+            // The weights π(a|s) ξ_k, as the products with `A` form them.
+            m.row_weights(s, |c, w| trip.push(Triplet::new(s, c, -m.gamma * w)));
         }
         let fail = |message: String| LinearError::Failed {
             method: "sparse-lu",
