@@ -150,11 +150,11 @@ pub fn policy_command(
         rrl::problem::read_policy_from(file, &built.mdp, &policy.display().to_string())
             .map_err(anyhow::Error::msg)?
     };
-    let mut report = rrl::problem::evaluate(&built, &pi)?;
-    if certify {
-        report.command = rrl::problem::Command::Certify;
-        rrl::problem::certify_evaluation(&built, &mut report)?;
-    }
+    let report = if certify {
+        rrl::problem::certify_policy(&built, pi)?
+    } else {
+        rrl::problem::evaluate(&built, &pi)?
+    };
     finish(
         &report,
         &built,

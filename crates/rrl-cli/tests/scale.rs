@@ -67,11 +67,10 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
         dir.path().join("evaluate.json"),
         dir.path().join("certify.json"),
     );
-    // The bound, and a guard on what the commands reach today (the model itself takes
-    // about 52 MiB: 4 million transitions at 12 bytes, 400,000 pairs at 16): `solve` and
-    // `evaluate` within 3 times that, `certify` within 4.5 times.
+    // The bound, and its "small multiple" of the model (which takes about 52 MiB:
+    // 4 million transitions at 12 bytes, 400,000 pairs at 16): every command within 3 times.
     let limit: f64 = 2048.0;
-    let (small, certify_small) = (3.0 * 52.0, 4.5 * 52.0);
+    let small = 3.0 * 52.0;
     let (code, peak) = run(&["--quiet", "solve", p, "--out", solved.to_str().unwrap()]);
     assert_eq!(code, 0, "solve");
     eprintln!("solve peaked at {peak:.0} MiB");
@@ -113,10 +112,7 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
     ]);
     assert_eq!(code, 0, "certify");
     eprintln!("certify peaked at {peak:.0} MiB");
-    assert!(
-        peak < limit.min(certify_small),
-        "certify peaked at {peak:.0} MiB"
-    );
+    assert!(peak < limit.min(small), "certify peaked at {peak:.0} MiB");
     let c = read_json(&certified);
     let (upper, lower) = (
         c["worst_case"].as_f64().unwrap(),

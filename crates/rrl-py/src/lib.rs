@@ -693,12 +693,11 @@ impl Problem {
         let cancel = Arc::new(AtomicBool::new(false));
         let b = &built;
         let report = interruptible(py, &cancel, move || {
-            let mut r = rrl::problem::evaluate(b, &pi)?;
             if certify {
-                r.command = rrl::problem::Command::Certify;
-                rrl::problem::certify_evaluation(b, &mut r)?;
+                rrl::problem::certify_policy(b, pi)
+            } else {
+                rrl::problem::evaluate(b, &pi)
             }
-            Ok::<Report, RunError>(r)
         })?
         .map_err(run_error)?;
         report_dict(py, &report, &built, None)

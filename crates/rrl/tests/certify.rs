@@ -337,13 +337,47 @@ fn certifying_a_known_evaluation_agrees_with_certify() {
                             &mut LinearEval::default(),
                         )
                         .unwrap();
-                    let known = Evaluated {
-                        kernel: &pv.kernel,
+                    let known = |responds_to| Evaluated {
+                        kernel: pv.kernel.clone(),
                         values: Some(&pv.values),
+                        responds_to,
                     };
-                    let c =
-                        certify_evaluated(&mdp, set.as_ref(), u.as_ref(), &eval, &pi, known, &[])
-                            .unwrap();
+                    let c = certify_evaluated(
+                        &mdp,
+                        set.as_ref(),
+                        u.as_ref(),
+                        &eval,
+                        &pi,
+                        known(None),
+                        &[],
+                    )
+                    .unwrap();
+                    // Letting the worst kernel go and building it again changes no bit.
+                    let lean = certify_evaluated(
+                        &mdp,
+                        set.as_ref(),
+                        u.as_ref(),
+                        &eval,
+                        &pi,
+                        known(Some(&pv.responds_to)),
+                        &[],
+                    )
+                    .unwrap();
+                    let bits = |x: &[f64]| x.iter().map(|a| a.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(
+                        [c.upper, c.lower, c.gap].map(f64::to_bits),
+                        [lean.upper, lean.lower, lean.gap].map(f64::to_bits),
+                        "{what}"
+                    );
+                    assert_eq!(c.bounds, lean.bounds, "{what}");
+                    assert_eq!(bits(&c.bound_policy), bits(&lean.bound_policy), "{what}");
+                    for (k, l) in [
+                        (&c.worst_kernel, &lean.worst_kernel),
+                        (&c.bound_kernel, &lean.bound_kernel),
+                    ] {
+                        assert_eq!(bits(k.values()), bits(l.values()), "{what}");
+                    }
+                    assert_eq!(bits(pv.kernel.values()), bits(lean.worst_kernel.values()));
                     let rho_v: f64 = mdp
                         .initial()
                         .iter()
@@ -371,8 +405,9 @@ fn certifying_a_known_evaluation_agrees_with_certify() {
                     )
                     .unwrap();
                     let known = Evaluated {
-                        kernel: &ev.kernel,
+                        kernel: ev.kernel.clone(),
                         values: None,
+                        responds_to: None,
                     };
                     let c =
                         certify_evaluated(&mdp, set.as_ref(), u.as_ref(), &eval, &pi, known, &[])

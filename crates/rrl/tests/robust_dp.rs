@@ -480,3 +480,84 @@ fn every_mpi_inner_evaluation_reaches_the_robust_values() {
         }
     }
 }
+
+/// A random sparse model of `ns` states and 3 actions whose rows have 2-5 next states, with a
+/// cost on every transition (rows of uneven costs) and an unavailable action in every
+/// seventh state.
+fn transition_cost_model(seed: u64, ns: usize) -> Mdp {
+    let mut r = rng(seed);
+    let mut b = MdpBuilder::new(ns, 3, Sense::Cost);
+    for s in 0..ns {
+        for a in 0..3 {
+            if s % 7 == 3 && a == 1 {
+                b.mark_unavailable(s, a);
+                continue;
+            }
+            let k = 2 + (unif(&mut r) * 4.0) as usize;
+            let p = distribution(&mut r, k);
+            for (j, q) in p.into_iter().enumerate() {
+                let next = (s * 31 + a * 7 + j * 13 + (unif(&mut r) * 5.0) as usize) % ns;
+                b.add_transition_with_cost(s, a, next, q, 2.0 * unif(&mut r) - 0.5);
+            }
+            b.set_cost(s, a, unif(&mut r));
+        }
+    }
+    b.gamma(0.93).build().unwrap()
+}
+
+/// Nature's response to [`PolicyValues::responds_to`] is the worst kernel that robust policy
+/// evaluation reports, bit for bit (what `rrl certify` relies on when it lets that kernel go
+/// and builds it again): every set, both supports, with and without costs on transitions, on
+/// one thread and on two (the parallel sweep); and the kernel is not the nominal one.
+///
+/// [`PolicyValues::responds_to`]: rrl::robust::PolicyValues::responds_to
+#[test]
+fn nature_responds_to_its_values_with_the_reported_kernel() {
+    use rrl::robust::{BellmanWorkspace, LinearEval};
+    let bits = |x: &[f64]| x.iter().map(|a| a.to_bits()).collect::<Vec<_>>();
+    let models = [
+        ("dense", random_mdp(41, 6, 3, 0.9)),
+        ("transition costs", transition_cost_model(42, 300)),
+        (
+            "garnet",
+            rrl::model::generators::garnet(400, 3, 6, 0.95, 43),
+        ),
+    ];
+    let mut checked = 0;
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            for (model, mdp) in &models {
+                let pi = random_policy(44, mdp.n_states(), mdp.n_actions());
+                for set_name in SET_NAMES {
+                    for support in [Support::Full, Support::Nominal] {
+                        let set = build(set_name, mdp.kernel(), &Radius::Scalar(0.3), support, 0.0)
+                            .unwrap();
+                        let rm = RobustMdp::new(mdp, set.as_ref(), Nature::Adversarial);
+                        let pv = rm
+                            .policy_values(
+                                &pi,
+                                1e-12,
+                                1000,
+                                &mut BellmanWorkspace::default(),
+                                &mut LinearEval::default(),
+                            )
+                            .unwrap();
+                        let what = format!("{model} {set_name} {support:?}, {threads} thread(s)");
+                        let again =
+                            rm.respond(&pi, &pv.responds_to, &mut BellmanWorkspace::default());
+                        assert_eq!(bits(pv.kernel.values()), bits(again.values()), "{what}");
+                        if set_name != "none" {
+                            assert_ne!(pv.kernel.values(), mdp.kernel().values(), "{what}");
+                        }
+                        checked += 1;
+                    }
+                }
+            }
+        });
+    }
+    assert_eq!(checked, 2 * 3 * SET_NAMES.len() * 2);
+}

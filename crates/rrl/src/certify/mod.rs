@@ -290,6 +290,15 @@ fn linear_costs(form: &ConicForm) -> Option<Vec<f64>> {
     }
 }
 
+/// [`linear_costs`] of a form it consumes (a `Linear` form's own costs, not a copy), or the
+/// form back when it is not linear.
+fn into_linear_costs(form: ConicForm) -> Result<Vec<f64>, ConicForm> {
+    match form {
+        ConicForm::Linear(c) => Ok(c),
+        form => linear_costs(&form).ok_or(form),
+    }
+}
+
 /// For a linear utility `min_π ⟨c, λ_{π,ξ}⟩` is an MDP at the kernel `ξ`: solved exactly by
 /// partial policy iteration, it gives the bound `m (ρᵀv − ε)` with `ε` the solve's guaranteed
 /// value error (no conic program; linear in the model's size). `None` where the solve does not
@@ -322,13 +331,18 @@ fn mdp_bound(
     // ρᵀv in the internal (cost) sense.
     let v_rho = mdp.to_model_sense(r.objective);
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
-    let mut ev = Evaluator::new(shape, eval.clone());
-    let e = ev.evaluate(mdp.gamma(), mdp.initial(), kernel, &r.policy, utility)?;
+    let (objective, occupancy) = Evaluator::new(shape, eval.clone()).objective(
+        mdp.gamma(),
+        mdp.initial(),
+        kernel,
+        &r.policy,
+        utility,
+    )?;
     Ok(Some(LowerBound {
-        value: (mass * (v_rho - r.error_bound)).min(e.objective),
-        primal: e.objective,
+        value: (mass * (v_rho - r.error_bound)).min(objective),
+        primal: objective,
         policy: r.policy,
-        occupancy: e.occupancy.clone(),
+        occupancy,
         method: "policy iteration (exact MDP at the kernel)".into(),
         status: crate::solve::Status::Converged,
     }))
@@ -345,11 +359,18 @@ pub fn lower_bound(
         return frank_wolfe(mdp, kernel, utility, eval, 1e-9, 10_000);
     };
     let mass = eval.occupancy.scale(mdp.gamma());
-    if let Some(c) = linear_costs(&form) {
-        if let Some(b) = mdp_bound(mdp, kernel, utility, eval, c, mass)? {
-            return Ok(b);
-        }
-    }
+    // A linear form gives its costs to the exact MDP solve (the form is not kept beside it),
+    // and is formed again for the conic program if that solve does not converge.
+    let form = match into_linear_costs(form) {
+        Ok(c) => match mdp_bound(mdp, kernel, utility, eval, c, mass)? {
+            Some(b) => return Ok(b),
+            None => match form_at(utility, kernel) {
+                Some(form) => form,
+                None => return frank_wolfe(mdp, kernel, utility, eval, 1e-9, 10_000),
+            },
+        },
+        Err(form) => form,
+    };
     conic_bound(mdp, kernel, utility, eval, &form)
 }
 
@@ -550,22 +571,29 @@ pub struct Certificate {
 pub const GAP_TOLERANCE: f64 = 1e-7;
 
 /// The lower bounds at candidate kernels, each kernel bounded in turn: the best one is kept,
-/// the others go once their bound is known (a kernel-length array each).
+/// the others go once their bound is known (a kernel-length array each). The policy's worst
+/// kernel is not kept here (`None` stands for it): the certificate holds it anyway, and it
+/// may be let go while the other kernels are bounded.
 struct Candidates<'a> {
     mdp: &'a Mdp,
     utility: &'a dyn Utility,
     eval: &'a EvalSettings,
-    best: Option<(f64, Kernel, Vec<f64>)>,
+    best: Option<(f64, Option<Kernel>, Vec<f64>)>,
     bounds: Vec<(String, f64)>,
 }
 
 impl Candidates<'_> {
     fn consider(&mut self, name: &str, k: Kernel) -> Result<(), CertifyError> {
-        let lb = lower_bound(self.mdp, &k, self.utility, self.eval)?;
+        self.bound(name, &k, Some(k.clone()))
+    }
+
+    /// Bounds `k`, kept as `keep` (`None`: the worst kernel) if its bound is the best so far.
+    fn bound(&mut self, name: &str, k: &Kernel, keep: Option<Kernel>) -> Result<(), CertifyError> {
+        let lb = lower_bound(self.mdp, k, self.utility, self.eval)?;
         self.bounds
             .push((format!("{name}: {}", lb.method), lb.value));
         if self.best.as_ref().is_none_or(|b| lb.value > b.0) {
-            self.best = Some((lb.value, k, lb.policy));
+            self.best = Some((lb.value, keep, lb.policy));
         }
         Ok(())
     }
@@ -606,19 +634,27 @@ pub fn certify(
         pi,
         (ev.value, ev.kernel),
         None,
+        None,
         extra,
     )
 }
 
 /// A policy's worst case already found by a robust evaluation (`rrl evaluate`'s), for
 /// [`certify_evaluated`].
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct Evaluated<'a> {
-    /// The policy's worst kernel, on the set's pattern.
-    pub kernel: &'a Kernel,
+    /// The policy's worst kernel, on the set's pattern; it comes back as the certificate's
+    /// [`Certificate::worst_kernel`].
+    pub kernel: Kernel,
     /// For a linear utility, the policy's robust values under it (internal cost sense), from
     /// which the saddle kernel is found; `None` computes them.
     pub values: Option<&'a [f64]>,
+    /// For a linear utility, the values the kernel is nature's response to
+    /// ([`crate::robust::PolicyValues::responds_to`]). With them the kernel is let go (when
+    /// nothing else holds it) while the other kernels are bounded and built again afterwards
+    /// (one sweep, the same bits), so that no bound's solve runs beside two kernel-length
+    /// arrays. `None` keeps the kernel throughout.
+    pub responds_to: Option<&'a [f64]>,
 }
 
 /// [`certify`] for a policy whose robust evaluation is known: the worst case is `f` at the
@@ -636,18 +672,34 @@ pub fn certify_evaluated(
     extra: &[&[f64]],
 ) -> Result<Certificate, CertifyError> {
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
-    let value = Evaluator::new(shape, eval.clone())
-        .evaluate(mdp.gamma(), mdp.initial(), worst.kernel, pi, utility)?
-        .objective;
-    let kernel = worst.kernel.clone();
+    let (value, _) = Evaluator::new(shape, eval.clone()).objective(
+        mdp.gamma(),
+        mdp.initial(),
+        &worst.kernel,
+        pi,
+        utility,
+    )?;
+    // Nature's response again, as `rrl evaluate`'s robust evaluation found it (its costs).
+    let rebuild = match (worst.responds_to, utility.linear_cost()) {
+        (Some(v), Some(c)) => Some(move || {
+            let tc = utility.transition_cost();
+            RobustMdp::with_costs(mdp, set, Nature::Adversarial, c.to_vec(), tc).respond(
+                pi,
+                v,
+                &mut BellmanWorkspace::default(),
+            )
+        }),
+        _ => None,
+    };
     certify_at(
         mdp,
         set,
         utility,
         eval,
         pi,
-        (value, kernel),
+        (value, worst.kernel),
         worst.values,
+        rebuild.as_ref().map(|f| f as &dyn Fn() -> Kernel),
         extra,
     )
 }
@@ -699,7 +751,8 @@ pub fn saddle_kernel(
 }
 
 /// The bounds of [`certify`] for the worst case `(value, kernel)` of `pi`, with its robust
-/// values when known (linear utility).
+/// values when known (linear utility). With `rebuild` (which gives the worst kernel again,
+/// the same bits), the worst kernel is let go once it is bounded, and built again at the end.
 #[allow(clippy::too_many_arguments)]
 fn certify_at(
     mdp: &Mdp,
@@ -709,6 +762,7 @@ fn certify_at(
     pi: &[f64],
     (upper, worst): (f64, Kernel),
     values: Option<&[f64]>,
+    rebuild: Option<&dyn Fn() -> Kernel>,
     extra: &[&[f64]],
 ) -> Result<Certificate, CertifyError> {
     let pattern = set.pattern().clone();
@@ -720,17 +774,32 @@ fn certify_at(
         bounds: Vec::new(),
     };
     cands.consider("nominal", set.nominal().clone())?;
-    cands.consider("worst-for-policy", worst.clone())?;
+    cands.bound("worst-for-policy", &worst, None)?;
+    // What needs the worst kernel itself: its validity, and extra kernels already bounded
+    // (a result's worst kernel is often the evaluation's own), which keep their bound: the
+    // same program at the same kernel.
+    let invalid = crate::ambiguity::kernel_trouble(set, worst.values(), 1e-9);
+    let known: Vec<Option<usize>> = extra
+        .iter()
+        .map(|x| {
+            [set.nominal().values(), worst.values()]
+                .iter()
+                .position(|v| *v == *x)
+        })
+        .collect();
+    // Held (`Ok`), or let go and built again at the end (`Err`).
+    let worst = match rebuild {
+        Some(rebuild) => {
+            drop(worst);
+            Err(rebuild)
+        }
+        None => Ok(worst),
+    };
     if let Some(saddle) = saddle_kernel(mdp, set, utility, eval, pi, values)? {
         cands.consider("saddle-at-policy-values", saddle)?;
     }
     for (i, x) in extra.iter().enumerate() {
-        // A kernel already bounded (a result's worst kernel is often the evaluation's own)
-        // keeps its bound: the same program at the same kernel.
-        let known = [set.nominal().values(), worst.values()]
-            .iter()
-            .position(|v| *v == *x);
-        match known {
+        match known[i] {
             Some(j) => cands.repeat(j, &format!("extra-{i}")),
             None => cands.consider(
                 &format!("extra-{i}"),
@@ -739,9 +808,11 @@ fn certify_at(
         }
     }
     let Candidates { best, bounds, .. } = cands;
+    let worst = worst.unwrap_or_else(|rebuild| rebuild());
     let (lower, bound_kernel, bound_policy) = best.expect("at least the nominal kernel");
+    let bound_kernel = bound_kernel.unwrap_or_else(|| worst.clone());
     let gap = upper - lower;
-    let trouble = crate::ambiguity::kernel_trouble(set, worst.values(), 1e-9)
+    let trouble = invalid
         .map(|t| format!("the worst kernel found is invalid: {t}"))
         .or_else(|| {
             (gap < -GAP_TOLERANCE * upper.abs().max(1.0) || gap.is_nan()).then(|| {

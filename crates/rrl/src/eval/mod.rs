@@ -262,6 +262,45 @@ impl Evaluator {
         Ok(occ)
     }
 
+    /// `f(λ)` and `λ` of `pi` under `kernel`: what [`Self::evaluate`] reports as `objective`
+    /// and `occupancy`, bit for bit (the same floor), with one linear solve instead of two
+    /// (no values of the pseudo-cost) and no pseudo-cost or `Q` arrays.
+    pub fn objective(
+        &mut self,
+        gamma: f64,
+        initial: &[f64],
+        kernel: &Kernel,
+        pi: &[f64],
+        utility: &dyn Utility,
+    ) -> Result<(f64, Vec<f64>), EvalError> {
+        let shape = self.eval.shape;
+        let occ = self.occupancy(gamma, initial, kernel, pi)?;
+        let delta = BOUNDARY_FLOOR * self.settings.occupancy.scale(gamma) / (1.0 - gamma);
+        let (mut objective, _) = floored_value(
+            utility,
+            shape,
+            &occ,
+            BOUNDARY_FLOOR,
+            delta,
+            &mut self.floored,
+        )?;
+        if let Some(tc) = utility.transition_cost() {
+            let p = kernel.pattern();
+            let mut expected = vec![0.0; shape.len()];
+            TransitionCost::expected(p, &tc.on_pattern(p), kernel.values(), &mut expected);
+            for (c, l) in expected.iter().zip(&occ) {
+                objective += c * l;
+            }
+        }
+        if !objective.is_finite() {
+            return Err(EvalError::Utility(UtilityError::Invalid {
+                utility: utility.name(),
+                message: format!("f(λ) = {objective} is not finite"),
+            }));
+        }
+        Ok((objective, occ))
+    }
+
     fn check(
         &self,
         p: &Pattern,
@@ -344,16 +383,14 @@ impl Evaluator {
             buf.clear();
             buf.extend(occ.iter().map(|&x| x.max(delta)));
         };
-        e.floored = false;
-        match utility.value(shape, &e.occupancy) {
-            Ok(v) => e.objective = v,
-            Err(UtilityError::Domain { .. }) if floor > 0.0 => {
-                fill(&mut self.floored, &e.occupancy);
-                e.floored = true;
-                e.objective = utility.value(shape, &self.floored)?;
-            }
-            Err(err) => return Err(err.into()),
-        }
+        (e.objective, e.floored) = floored_value(
+            utility,
+            shape,
+            &e.occupancy,
+            floor,
+            delta,
+            &mut self.floored,
+        )?;
         match utility.pseudo_cost(shape, &e.occupancy, &mut e.pseudo_cost) {
             Ok(()) => {}
             Err(UtilityError::Domain { .. }) if floor > 0.0 => {
@@ -421,6 +458,26 @@ impl Evaluator {
             }));
         }
         Ok(&self.eval)
+    }
+}
+
+/// `f(λ)`, or `f(max(λ, δ))` (and `true`) where `f` is not defined at `λ` and `floor > 0`.
+fn floored_value(
+    utility: &dyn Utility,
+    shape: Shape,
+    occ: &[f64],
+    floor: f64,
+    delta: f64,
+    floored: &mut Vec<f64>,
+) -> Result<(f64, bool), EvalError> {
+    match utility.value(shape, occ) {
+        Ok(v) => Ok((v, false)),
+        Err(UtilityError::Domain { .. }) if floor > 0.0 => {
+            floored.clear();
+            floored.extend(occ.iter().map(|&x| x.max(delta)));
+            Ok((utility.value(shape, floored)?, true))
+        }
+        Err(err) => Err(err.into()),
     }
 }
 

@@ -17,7 +17,7 @@ mod spec;
 pub use crate::solve::{History, IterRecord, JsonlLog, Limits, Observer, Status};
 pub use build::{source_name, Built, ProblemError};
 pub use report::{Certificate, Command, ObjectiveSense, Report, Settings};
-pub use run::{certify, certify_evaluation, evaluate, solve, RunError};
+pub use run::{certify, certify_policy, evaluate, solve, RunError};
 pub use spec::{
     Algorithm, AlgorithmName, AmbiguitySpec, ConstraintSpec, Initial, MapSpec, ModelSpec,
     Parameterization, PolicySpec, ProblemSpec, SetKind, SolverSpec, Source, SourceText, Table2,
@@ -98,11 +98,11 @@ fn check_policy(v: PolicyField, mdp: &Mdp, file: &str) -> Result<Vec<f64>, Strin
             ));
         }
     }
-    Ok(rows
-        .into_iter()
-        .flat_map(|r| {
-            let s: f64 = r.iter().sum();
-            r.into_iter().map(move |x| x / s)
-        })
-        .collect())
+    // Sized up front: a policy the size of the model's pairs, not a doubled buffer.
+    let mut pi = Vec::with_capacity(ns * na);
+    for r in rows {
+        let s: f64 = r.iter().sum();
+        pi.extend(r.into_iter().map(|x| x / s));
+    }
+    Ok(pi)
 }

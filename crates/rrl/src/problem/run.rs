@@ -493,18 +493,21 @@ fn early_report(
 /// linearization otherwise (SPEC §9). A worst kernel outside the set makes the status
 /// `failed`.
 pub fn evaluate(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
-    Ok(guard_kernel(b, evaluate_unguarded(b, pi)?))
+    Ok(guard_kernel(b, evaluate_unguarded(b, pi.to_vec())?.0))
 }
 
-fn evaluate_unguarded(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
+/// [`evaluate`] without the kernel guard, with the values that a linear utility's worst kernel
+/// is nature's response to ([`crate::robust::PolicyValues::responds_to`]).
+fn evaluate_unguarded(b: &Built, pi: Vec<f64>) -> Result<(Report, Option<Vec<f64>>), RunError> {
     let clock = std::time::Instant::now();
     if b.is_linear() {
         let crate::robust::PolicyValues {
             values: v,
             kernel: worst,
+            responds_to,
             residual,
             status: pv_status,
-        } = policy_worst_case(b, Nature::Adversarial, pi, 1e-9)?;
+        } = policy_worst_case(b, Nature::Adversarial, &pi, 1e-9)?;
         // With the nominal kernel alone, the worst kernel is the nominal one, shared.
         let kernel = worst;
         // Stalled means the linear solver's accuracy was reached above the residual asked for
@@ -513,10 +516,10 @@ fn evaluate_unguarded(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
             Status::MaxIterations => Status::MaxIterations,
             _ => Status::Converged,
         };
-        let occ = occupancy(b, &kernel, pi)?;
+        let occ = occupancy(b, &kernel, &pi)?;
         let worst: f64 = b.mdp.initial().iter().zip(&v).map(|(a, b)| a * b).sum();
         let (w, sense) = report(b, worst);
-        return Ok(Report {
+        let report = Report {
             command: Command::Evaluate,
             status,
             message: format!(
@@ -527,7 +530,7 @@ fn evaluate_unguarded(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
             objective_sense: sense,
             worst_case: w,
             certificate: None,
-            policy: pi.to_vec(),
+            policy: pi,
             kernel,
             values: Some(v.iter().map(|&x| b.mdp.to_model_sense(x)).collect()),
             occupancy: occ,
@@ -536,16 +539,18 @@ fn evaluate_unguarded(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
             seconds: clock.elapsed().as_secs_f64(),
             seed: None,
             settings: Settings::None,
-        });
+        };
+        return Ok((report, Some(responds_to)));
     }
     let s = RobustEvalSettings {
         eval: b.eval.clone(),
         ..RobustEvalSettings::default()
     };
-    let ev = robust_evaluate(&b.mdp, b.set.as_ref(), b.utility.as_ref(), pi, &s)?;
+    let ev = robust_evaluate(&b.mdp, b.set.as_ref(), b.utility.as_ref(), &pi, &s)?;
     let status = ev.status;
     let (w, sense) = report(b, ev.value);
-    Ok(Report {
+    let values = regularized_values(b, &ev.kernel, &pi)?;
+    let report = Report {
         command: Command::Evaluate,
         status,
         message: format!(
@@ -564,8 +569,8 @@ fn evaluate_unguarded(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
         objective_sense: sense,
         worst_case: w,
         certificate: None,
-        policy: pi.to_vec(),
-        values: regularized_values(b, &ev.kernel, pi)?,
+        policy: pi,
+        values,
         kernel: ev.kernel,
         occupancy: ev.occupancy,
         iterations: ev.iterations,
@@ -573,13 +578,14 @@ fn evaluate_unguarded(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
         seconds: clock.elapsed().as_secs_f64(),
         seed: None,
         settings: Settings::Evaluation(s),
-    })
+    };
+    Ok((report, None))
 }
 
 /// Adds a certificate (lower bound and gap, SPEC §9) to a report on `b`, from the report's
 /// policy and kernel; bounds are given in the report's sense. The policy's worst case is found
-/// again by robust evaluation (a solver's kernel need not be its policy's worst); for a report
-/// of [`evaluate`], [`certify_evaluation`] uses the one it holds.
+/// again by robust evaluation (a solver's kernel need not be its policy's worst); for a given
+/// policy, [`certify_policy`] certifies the evaluation it makes.
 pub fn certify(b: &Built, r: &mut Report) -> Result<(), RunError> {
     let on_pattern = kernel_on_set(b, &r.kernel);
     let c = crate::certify::certify(
@@ -596,11 +602,19 @@ pub fn certify(b: &Built, r: &mut Report) -> Result<(), RunError> {
     Ok(())
 }
 
-/// [`certify`] for a report of [`evaluate`]: its kernel is the policy's worst and, for a
-/// linear utility, its values the robust values, so neither is computed again (the worst case
-/// is `f` at that kernel).
-pub fn certify_evaluation(b: &Built, r: &mut Report) -> Result<(), RunError> {
-    let worst = kernel_on_set(b, &r.kernel);
+/// [`evaluate`] and [`certify`] of a given policy (`rrl certify`): the evaluation's kernel is
+/// the policy's worst and, for a linear utility, its values the robust values, so neither is
+/// computed again (the worst case is `f` at that kernel). For a linear utility the worst
+/// kernel is let go while the other kernels are bounded, and built again from the values it
+/// responds to (the same bits): the peak holds one kernel besides the model's.
+pub fn certify_policy(b: &Built, pi: Vec<f64>) -> Result<Report, RunError> {
+    let (r, responds_to) = evaluate_unguarded(b, pi)?;
+    let mut r = guard_kernel(b, r);
+    r.command = Command::Certify;
+    // The report lends its kernel to the certificate, which gives it back.
+    let held = std::mem::replace(&mut r.kernel, b.set.nominal().clone());
+    let worst = kernel_on_set(b, &held);
+    drop(held);
     // The report's values are in the model's sense; the certificate works in the cost sense.
     let values: Option<Vec<f64>> = b
         .is_linear()
@@ -614,15 +628,17 @@ pub fn certify_evaluation(b: &Built, r: &mut Report) -> Result<(), RunError> {
         &b.eval,
         &r.policy,
         crate::certify::Evaluated {
-            kernel: &worst,
+            kernel: worst,
             values: values.as_deref(),
+            responds_to: responds_to.as_deref(),
         },
         &[],
     )
     .map_err(|e| b.error("(certificate)", e.to_string()))?;
-    drop((worst, values));
-    add_certificate(b, r, c);
-    Ok(())
+    drop((values, responds_to));
+    r.kernel = c.worst_kernel.clone();
+    add_certificate(b, &mut r, c);
+    Ok(r)
 }
 
 fn add_certificate(b: &Built, r: &mut Report, c: crate::certify::Certificate) {

@@ -648,14 +648,28 @@ impl<'a> RobustMdp<'a> {
     ) -> Result<PolicyValues, EvalError> {
         let mut v = vec![0.0; self.n_states()];
         let mut xi = self.kernel_buffer();
-        let (_, r, status) =
-            self.evaluate_policy(pi, &mut v, &mut xi, residual, max_solves, ws, lin)?;
+        let mut prev = vec![0.0; self.n_states()];
+        let (_, r, status) = self.evaluate_policy_to(
+            pi, &mut v, &mut xi, residual, max_solves, ws, lin, &mut prev,
+        )?;
         Ok(PolicyValues {
             values: v,
             kernel: self.kernel_of(xi),
+            responds_to: prev,
             residual: r,
             status,
         })
+    }
+
+    /// Nature's response to `v` for the policy `π` (set pattern): the kernel of one
+    /// [`Self::bellman_policy`] step, from the nominal start. [`PolicyValues::kernel`] is this
+    /// response to [`PolicyValues::responds_to`], bit for bit, so a caller may let the kernel
+    /// go and build it again from those values (one sweep).
+    pub fn respond(&self, pi: &[f64], v: &[f64], ws: &mut BellmanWorkspace) -> Kernel {
+        let mut xi = self.kernel_buffer();
+        let mut out = vec![0.0; self.n_states()];
+        self.bellman_policy(pi, v, &mut out, &mut xi, ws);
+        self.kernel_of(xi)
     }
 
     /// Robust evaluation of a fixed policy: the fixed point of `T_π`, by policy iteration for
@@ -676,9 +690,26 @@ impl<'a> RobustMdp<'a> {
         ws: &mut BellmanWorkspace,
         lin: &mut LinearEval,
     ) -> Result<(usize, f64, crate::solve::Status), EvalError> {
+        let mut prev = vec![0.0; self.n_states()];
+        self.evaluate_policy_to(pi, v, xi, residual, max_solves, ws, lin, &mut prev)
+    }
+
+    /// [`Self::evaluate_policy`], leaving in `prev` the values that the last step responded
+    /// to (`v = T_π prev`, `xi` nature's response to `prev`).
+    #[allow(clippy::too_many_arguments)]
+    fn evaluate_policy_to(
+        &self,
+        pi: &[f64],
+        v: &mut [f64],
+        xi: &mut [f64],
+        residual: f64,
+        max_solves: usize,
+        ws: &mut BellmanWorkspace,
+        lin: &mut LinearEval,
+        prev: &mut [f64],
+    ) -> Result<(usize, f64, crate::solve::Status), EvalError> {
         use crate::solve::Status;
-        let ns = self.n_states();
-        let mut tv = vec![0.0; ns];
+        let tv = prev;
         let mut solves = 0;
         let (mut best, mut flat) = (f64::INFINITY, 0);
         // With the nominal kernel alone, every solve is the same linear system (the same
@@ -686,9 +717,10 @@ impl<'a> RobustMdp<'a> {
         // one its solution is reused: the same values, residuals and count, bit for bit.
         let mut fixed_solution: Option<Vec<f64>> = None;
         loop {
-            self.bellman_policy(pi, v, &mut tv, xi, ws);
-            let r = sup_dist(&tv, v);
-            v.copy_from_slice(&tv);
+            self.bellman_policy(pi, v, tv, xi, ws);
+            let r = sup_dist(tv, v);
+            // `v` takes the step and `tv` keeps what it responded to.
+            v.swap_with_slice(tv);
             if r <= residual {
                 return Ok((solves, r, Status::Converged));
             }
@@ -726,6 +758,9 @@ pub struct PolicyValues {
     /// Nature's worst kernel for the policy, on the set's pattern (the nominal kernel itself,
     /// shared, for a nominal-only set).
     pub kernel: Kernel,
+    /// The values that `kernel` is nature's response to (the last step's start): with
+    /// [`RobustMdp::respond`] they give the kernel again, bit for bit.
+    pub responds_to: Vec<f64>,
     /// The last residual `‖T_π v − v‖∞`.
     pub residual: f64,
     /// `Converged` (the residual asked for), `Stalled` (the linear solver's accuracy, above
