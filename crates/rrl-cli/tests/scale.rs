@@ -38,6 +38,10 @@ struct Head {
     #[serde(default)]
     values: Vec<f64>,
     kernel: KernelHead,
+    #[serde(default)]
+    worst_case: f64,
+    #[serde(default)]
+    lower_bound: Option<f64>,
 }
 
 #[derive(serde::Deserialize)]
@@ -67,6 +71,7 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
         dir.path().join("evaluate.json"),
         dir.path().join("certify.json"),
     );
+    let certified_solve = dir.path().join("solve-certify.json");
     // The bound, and its "small multiple" of the model (which takes about 52 MiB:
     // 4 million transitions at 12 bytes, 400,000 pairs at 16): every command within 3 times.
     let limit: f64 = 2048.0;
@@ -75,12 +80,38 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
     assert_eq!(code, 0, "solve");
     eprintln!("solve peaked at {peak:.0} MiB");
     assert!(peak < limit.min(small), "solve peaked at {peak:.0} MiB");
+    // `--certify` too: the solve, then its certificate (a second robust evaluation, the
+    // bounds). It peaks at about 152 MiB, just under 3 times the model; the guard leaves it
+    // 10 MiB more.
+    let (code, peak) = run(&[
+        "--quiet",
+        "solve",
+        p,
+        "--certify",
+        "--out",
+        certified_solve.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "solve --certify");
+    eprintln!("solve --certify peaked at {peak:.0} MiB");
+    assert!(
+        peak < limit.min(small + 10.0),
+        "solve --certify peaked at {peak:.0} MiB"
+    );
+    let sc = head(&certified_solve);
+    let lower = sc.lower_bound.expect("a certificate");
+    assert!(
+        (sc.worst_case - lower).abs() <= 1e-5 * sc.worst_case.abs(),
+        "certificate {lower} .. {}",
+        sc.worst_case
+    );
     // Only the fields checked are read: a child's peak resident set starts from this
     // process's (it is spawned from it), so the whole result (hundreds of MB as JSON values)
     // is never built here.
     let s = head(&solved);
     assert_eq!(s.status, "converged");
     assert_eq!(s.kernel.format, "sparse");
+    // The certificate does not change the solve.
+    assert_eq!(s.values, sc.values);
     let vs = s.values;
 
     let policy = solved.to_str().unwrap();

@@ -7,9 +7,10 @@ use std::sync::Arc;
 
 use common::*;
 use rrl::ambiguity::{build, Radius, Support};
-use rrl::certify::certify;
+use rrl::certify::{certify, KernelSource};
 use rrl::eval::EvalSettings;
 use rrl::model::json as model_json;
+use rrl::model::Kernel;
 use rrl::model::Mdp;
 use rrl::policy::{Direct, PolicyParameterization};
 use rrl::robust::{Nature, RobustMdp};
@@ -97,7 +98,10 @@ fn linear_problems_reach_the_robust_optimum() {
                 u.as_ref(),
                 &EvalSettings::default(),
                 &r.policy,
-                &r.candidates.iter().map(Vec::as_slice).collect::<Vec<_>>(),
+                &held(s.pattern(), &r.candidates)
+                    .iter()
+                    .map(KernelSource::Held)
+                    .collect::<Vec<_>>(),
             )
             .unwrap();
             // Valid bounds: the worst case never below the optimum, the lower bound never above.
@@ -160,7 +164,10 @@ fn convex_utility_improves_on_the_start() {
             u.as_ref(),
             &EvalSettings::default(),
             &r.policy,
-            &r.candidates.iter().map(Vec::as_slice).collect::<Vec<_>>(),
+            &held(s.pattern(), &r.candidates)
+                .iter()
+                .map(KernelSource::Held)
+                .collect::<Vec<_>>(),
         )
         .unwrap();
         assert!(
@@ -222,4 +229,12 @@ fn algorithm2_stops_on_its_certified_gap() {
         },
     );
     assert!(bad.is_err(), "gap_every = 0 is refused");
+}
+
+/// Candidate kernels (on the set's pattern) as kernels to hand to `certify`.
+fn held(pattern: &Arc<rrl::model::Pattern>, candidates: &[Vec<f64>]) -> Vec<Kernel> {
+    candidates
+        .iter()
+        .map(|c| Kernel::new(pattern.clone(), c.clone()))
+        .collect()
 }

@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use common::*;
 use rrl::ambiguity::{build, Radius, Support};
-use rrl::certify::{certify, certify_evaluated, frank_wolfe, lower_bound, Evaluated};
+use rrl::certify::{certify, certify_evaluated, frank_wolfe, lower_bound, Evaluated, KernelSource};
 use rrl::eval::{EvalSettings, Evaluator, OccupancyMode};
 use rrl::model::json as model_json;
 use rrl::model::Mdp;
@@ -157,8 +157,16 @@ fn radius_zero_certificates_close() {
         );
         // An extra kernel equal to the worst one keeps that kernel's bound (not bounded
         // again): the same value as bounding it afresh, and the same certificate.
-        let worst = c.worst_kernel.values().to_vec();
-        let again = certify(&mdp, set.as_ref(), u.as_ref(), &eval, &lb.policy, &[&worst]).unwrap();
+        let worst = c.worst_kernel.clone();
+        let again = certify(
+            &mdp,
+            set.as_ref(),
+            u.as_ref(),
+            &eval,
+            &lb.policy,
+            &[KernelSource::Held(&worst)],
+        )
+        .unwrap();
         let (label, value) = again.bounds.last().unwrap();
         // (At radius 0 the worst kernel is the nominal one, bounded first.)
         assert!(label.starts_with("extra-0: as nominal"), "{label}");
@@ -421,4 +429,110 @@ fn certifying_a_known_evaluation_agrees_with_certify() {
         }
     }
     assert!(checked >= 24);
+}
+
+/// A kernel that an oracle gave is built again from its response, bit for bit: robust
+/// evaluation's kernel from [`rrl::robust::Response`] (every set, with costs on transitions
+/// too), and so [`certify`], which lets the worst kernel go and builds it again, reports robust
+/// evaluation's kernel; an extra kernel that is built when needed gives the certificate of the
+/// same kernel held.
+#[test]
+fn kernels_let_go_come_back_with_the_same_bits() {
+    let bits = |x: &[f64]| x.iter().map(|a| a.to_bits()).collect::<Vec<_>>();
+    let text = "idstatefrom,idaction,idstateto,probability,reward\n\
+                0,0,0,0.3,1\n0,0,1,0.7,2\n0,1,2,0.5,0\n0,1,1,0.5,3\n\
+                1,0,2,0.6,1\n1,0,0,0.4,-1\n1,1,1,1.0,0.5\n\
+                2,0,0,0.2,2\n2,0,1,0.3,1\n2,0,2,0.5,0\n2,1,0,1.0,1\n";
+    let models = [
+        random_mdp(81, 6, 3, 0.9),
+        rrl::model::craam::parse(text, 0.9).unwrap(),
+    ];
+    let eval = EvalSettings::default();
+    let mut checked = 0;
+    for mdp in &models {
+        let (ns, na) = (mdp.n_states(), mdp.n_actions());
+        let pi = random_policy(82, ns, na);
+        for set_name in rrl::ambiguity::SET_NAMES {
+            let set = build(
+                set_name,
+                mdp.kernel(),
+                &Radius::Scalar(0.3),
+                Support::Nominal,
+                0.0,
+            )
+            .unwrap();
+            let utilities: Vec<(&str, Arc<dyn Utility>)> = match mdp.transition_cost() {
+                Some(tc) => vec![(
+                    "linear",
+                    Arc::new(OnTransitions::new(
+                        Box::new(Linear::new(mdp.cost().to_vec())),
+                        tc.clone(),
+                    )),
+                )],
+                None => utilities(mdp),
+            };
+            for (name, u) in &utilities {
+                let what = format!("{name} {set_name} ({ns} states)");
+                let ev = robust_evaluate(
+                    mdp,
+                    set.as_ref(),
+                    u.as_ref(),
+                    &pi,
+                    &RobustEvalSettings {
+                        eval: eval.clone(),
+                        ..RobustEvalSettings::default()
+                    },
+                )
+                .unwrap();
+                if let Some(r) = &ev.response {
+                    let again = r.kernel(mdp, set.as_ref(), u.transition_cost(), &pi);
+                    assert_eq!(bits(again.values()), bits(ev.kernel.values()), "{what}");
+                }
+                if *name == "linear" && set_name != "none" {
+                    assert!(ev.response.is_some(), "{what}: an oracle's kernel");
+                }
+                let c = certify(mdp, set.as_ref(), u.as_ref(), &eval, &pi, &[]).unwrap();
+                assert_eq!(
+                    bits(c.worst_kernel.values()),
+                    bits(ev.kernel.values()),
+                    "{what}"
+                );
+                assert_eq!(c.upper.to_bits(), ev.value.to_bits(), "{what}");
+                // An extra kernel held, and the same kernel built when needed.
+                let other = c.bound_kernel.clone();
+                let build = || other.clone();
+                let held = certify(
+                    mdp,
+                    set.as_ref(),
+                    u.as_ref(),
+                    &eval,
+                    &pi,
+                    &[KernelSource::Held(&other)],
+                )
+                .unwrap();
+                let built = certify(
+                    mdp,
+                    set.as_ref(),
+                    u.as_ref(),
+                    &eval,
+                    &pi,
+                    &[KernelSource::Built(&build)],
+                )
+                .unwrap();
+                assert_eq!(
+                    [held.upper, held.lower, held.gap].map(f64::to_bits),
+                    [built.upper, built.lower, built.gap].map(f64::to_bits),
+                    "{what}"
+                );
+                assert_eq!(held.bounds, built.bounds, "{what}");
+                assert_eq!(
+                    bits(held.bound_kernel.values()),
+                    bits(built.bound_kernel.values()),
+                    "{what}"
+                );
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 2 * 8, "{checked}");
 }

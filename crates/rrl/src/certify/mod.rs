@@ -570,30 +570,63 @@ pub struct Certificate {
 /// rather than the conic solver's accuracy.
 pub const GAP_TOLERANCE: f64 = 1e-7;
 
-/// The lower bounds at candidate kernels, each kernel bounded in turn: the best one is kept,
-/// the others go once their bound is known (a kernel-length array each). The policy's worst
-/// kernel is not kept here (`None` stands for it): the certificate holds it anyway, and it
-/// may be let go while the other kernels are bounded.
+/// A kernel to bound besides those [`certify`] finds itself: held, or built when it is
+/// needed (e.g. nature's response to known values: one sweep, the same bits), so that it need
+/// not stay alive while the other kernels are bounded. On the set's pattern.
+#[derive(Clone, Copy)]
+pub enum KernelSource<'a> {
+    /// The kernel itself.
+    Held(&'a Kernel),
+    /// Builds the kernel (the same one each call).
+    Built(&'a dyn Fn() -> Kernel),
+}
+
+impl KernelSource<'_> {
+    fn get(&self) -> Kernel {
+        match self {
+            KernelSource::Held(k) => (*k).clone(),
+            KernelSource::Built(f) => f(),
+        }
+    }
+}
+
+/// Which kernel gave the best bound so far: kept, or found again at the end.
+enum Kept {
+    Kernel(Kernel),
+    /// The policy's worst kernel (which the certificate holds anyway).
+    Worst,
+    /// Extra kernel `i`, built again.
+    Extra(usize),
+}
+
+/// The lower bounds at candidate kernels, each kernel bounded in turn: the best one is kept
+/// (or how to find it again), the others go once their bound is known (a kernel-length array
+/// each), so that kernels may be let go while the others are bounded.
 struct Candidates<'a> {
     mdp: &'a Mdp,
     utility: &'a dyn Utility,
     eval: &'a EvalSettings,
-    best: Option<(f64, Option<Kernel>, Vec<f64>)>,
+    best: Option<(f64, Kept, Vec<f64>)>,
     bounds: Vec<(String, f64)>,
 }
 
 impl Candidates<'_> {
     fn consider(&mut self, name: &str, k: Kernel) -> Result<(), CertifyError> {
-        self.bound(name, &k, Some(k.clone()))
+        self.bound(name, &k, || Kept::Kernel(k.clone()))
     }
 
-    /// Bounds `k`, kept as `keep` (`None`: the worst kernel) if its bound is the best so far.
-    fn bound(&mut self, name: &str, k: &Kernel, keep: Option<Kernel>) -> Result<(), CertifyError> {
+    /// Bounds `k`, kept as `keep()` if its bound is the best so far.
+    fn bound(
+        &mut self,
+        name: &str,
+        k: &Kernel,
+        keep: impl FnOnce() -> Kept,
+    ) -> Result<(), CertifyError> {
         let lb = lower_bound(self.mdp, k, self.utility, self.eval)?;
         self.bounds
             .push((format!("{name}: {}", lb.method), lb.value));
         if self.best.as_ref().is_none_or(|b| lb.value > b.0) {
-            self.best = Some((lb.value, keep, lb.policy));
+            self.best = Some((lb.value, keep(), lb.policy));
         }
         Ok(())
     }
@@ -608,15 +641,23 @@ impl Candidates<'_> {
 /// Certifies `pi`: the worst case by robust evaluation, and lower bounds at the nominal kernel,
 /// the worst kernel of `pi`, the saddle kernel of one robust Bellman step at the policy's
 /// robust values (linear utility), and any `extra` kernels (e.g. an algorithm's own iterate).
+/// A worst kernel that an oracle gave is let go while the other kernels are bounded, and built
+/// again from its [`crate::robust::Response`].
 pub fn certify(
     mdp: &Mdp,
     set: &dyn RectangularSet,
     utility: &dyn Utility,
     eval: &EvalSettings,
     pi: &[f64],
-    extra: &[&[f64]],
+    extra: &[KernelSource<'_>],
 ) -> Result<Certificate, CertifyError> {
-    let ev = robust_evaluate(
+    // Only the worst case and how to build its kernel again are kept (the rest goes now).
+    let crate::robust::RobustEvaluation {
+        value,
+        kernel,
+        response,
+        ..
+    } = robust_evaluate(
         mdp,
         set,
         utility,
@@ -626,15 +667,37 @@ pub fn certify(
             ..RobustEvalSettings::default()
         },
     )?;
+    // A response at the utility's own costs (a linear utility's) does not keep a copy.
+    let own = utility.linear_cost().filter(|c| {
+        response.as_ref().is_some_and(|r| {
+            r.cost.len() == c.len()
+                && r.cost
+                    .iter()
+                    .zip(*c)
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
+        })
+    });
+    let response = response.map(|mut r| {
+        if own.is_some() {
+            r.cost = Vec::new();
+        }
+        r
+    });
+    let rebuild = response.as_ref().map(|r| {
+        move || {
+            let cost = own.unwrap_or(&r.cost);
+            r.kernel_at(cost, mdp, set, utility.transition_cost(), pi)
+        }
+    });
     certify_at(
         mdp,
         set,
         utility,
         eval,
         pi,
-        (ev.value, ev.kernel),
+        (value, kernel),
         None,
-        None,
+        rebuild.as_ref().map(|f| f as &dyn Fn() -> Kernel),
         extra,
     )
 }
@@ -669,7 +732,7 @@ pub fn certify_evaluated(
     eval: &EvalSettings,
     pi: &[f64],
     worst: Evaluated<'_>,
-    extra: &[&[f64]],
+    extra: &[KernelSource<'_>],
 ) -> Result<Certificate, CertifyError> {
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let (value, _) = Evaluator::new(shape, eval.clone()).objective(
@@ -763,9 +826,8 @@ fn certify_at(
     (upper, worst): (f64, Kernel),
     values: Option<&[f64]>,
     rebuild: Option<&dyn Fn() -> Kernel>,
-    extra: &[&[f64]],
+    extra: &[KernelSource<'_>],
 ) -> Result<Certificate, CertifyError> {
-    let pattern = set.pattern().clone();
     let mut cands = Candidates {
         mdp,
         utility,
@@ -774,7 +836,7 @@ fn certify_at(
         bounds: Vec::new(),
     };
     cands.consider("nominal", set.nominal().clone())?;
-    cands.bound("worst-for-policy", &worst, None)?;
+    cands.bound("worst-for-policy", &worst, || Kept::Worst)?;
     // What needs the worst kernel itself: its validity, and extra kernels already bounded
     // (a result's worst kernel is often the evaluation's own), which keep their bound: the
     // same program at the same kernel.
@@ -782,9 +844,10 @@ fn certify_at(
     let known: Vec<Option<usize>> = extra
         .iter()
         .map(|x| {
+            let x = x.get();
             [set.nominal().values(), worst.values()]
                 .iter()
-                .position(|v| *v == *x)
+                .position(|v| *v == x.values())
         })
         .collect();
     // Held (`Ok`), or let go and built again at the end (`Err`).
@@ -799,18 +862,22 @@ fn certify_at(
         cands.consider("saddle-at-policy-values", saddle)?;
     }
     for (i, x) in extra.iter().enumerate() {
-        match known[i] {
-            Some(j) => cands.repeat(j, &format!("extra-{i}")),
-            None => cands.consider(
-                &format!("extra-{i}"),
-                Kernel::new(pattern.clone(), x.to_vec()),
-            )?,
+        match (known[i], x) {
+            (Some(j), _) => cands.repeat(j, &format!("extra-{i}")),
+            (None, KernelSource::Held(k)) => cands.consider(&format!("extra-{i}"), (*k).clone())?,
+            (None, KernelSource::Built(_)) => {
+                cands.bound(&format!("extra-{i}"), &x.get(), || Kept::Extra(i))?
+            }
         }
     }
     let Candidates { best, bounds, .. } = cands;
     let worst = worst.unwrap_or_else(|rebuild| rebuild());
     let (lower, bound_kernel, bound_policy) = best.expect("at least the nominal kernel");
-    let bound_kernel = bound_kernel.unwrap_or_else(|| worst.clone());
+    let bound_kernel = match bound_kernel {
+        Kept::Kernel(k) => k,
+        Kept::Worst => worst.clone(),
+        Kept::Extra(i) => extra[i].get(),
+    };
     let gap = upper - lower;
     let trouble = invalid
         .map(|t| format!("the worst kernel found is invalid: {t}"))

@@ -208,6 +208,12 @@ pub(crate) struct LinearWorkspace {
 }
 
 impl LinearWorkspace {
+    /// Frees GMRES's Krylov vectors (kept between solves otherwise; the next solve allocates
+    /// them again, and its results do not depend on them).
+    pub fn release_krylov(&mut self) {
+        self.gmres = Gmres::default();
+    }
+
     /// Chooses the method for `m` and factors `A` when the method is direct.
     pub fn prepare(
         &mut self,

@@ -199,6 +199,25 @@ impl Evaluator {
         }
     }
 
+    /// Frees what is kept for the next evaluation: the linear solver's Krylov vectors (up to
+    /// `restart + 1` state-length vectors) and the last evaluation's arrays (occupancy,
+    /// pseudo-cost, values, `Q`: [`Self::last`] is empty until the next evaluation, which
+    /// allocates them again). Results do not depend on it.
+    pub fn release(&mut self) {
+        self.linear.release_krylov();
+        let e = &mut self.eval;
+        for buf in [
+            &mut e.state_occupancy,
+            &mut e.occupancy,
+            &mut e.pseudo_cost,
+            &mut e.v,
+            &mut e.q,
+            &mut e.expected_cost,
+        ] {
+            *buf = Vec::new();
+        }
+    }
+
     /// The settings.
     pub fn settings(&self) -> &EvalSettings {
         &self.settings
@@ -368,6 +387,16 @@ impl Evaluator {
         let scale = self.settings.occupancy.scale(gamma);
         let e = &mut self.eval;
         e.gamma = gamma;
+        // Sized again after [`Self::release`] (every entry is written below; `Q` only once
+        // the linear solves are done, so that it is not held beside their Krylov vectors).
+        for (buf, n) in [
+            (&mut e.state_occupancy, ns),
+            (&mut e.occupancy, shape.len()),
+            (&mut e.pseudo_cost, shape.len()),
+            (&mut e.v, ns),
+        ] {
+            buf.resize(n, 0.0);
+        }
         self.linear.prepare(&m, &self.settings.linear)?;
         let (it_d, res_d) =
             self.linear
@@ -439,6 +468,7 @@ impl Evaluator {
             residual_occupancy: res_d,
             residual_value: res_v,
         };
+        e.q.resize(shape.len(), 0.0);
         let (v, r) = (&e.v, &e.pseudo_cost);
         linear::for_row_chunks(&mut e.q, |r0, out| {
             for (i, qi) in out.iter_mut().enumerate() {

@@ -93,4 +93,26 @@ pub struct Report {
     pub seed: Option<u64>,
     /// The settings used besides the problem.
     pub settings: Settings,
+    /// What `kernel` is nature's response to, when robust policy evaluation gave it (linear
+    /// utility): a certificate lets the kernel go while it bounds others, and builds it again.
+    pub(crate) kernel_response: Option<KernelResponse>,
+}
+
+/// The values a report's kernel is nature's response to, for the report's policy and the
+/// problem's linear costs, with a fingerprint of the kernel and policy they were found for
+/// (a report whose kernel or policy was changed since holds its kernel instead).
+#[derive(Clone, Debug)]
+pub(crate) struct KernelResponse {
+    pub nature: crate::robust::Nature,
+    pub values: Vec<f64>,
+    pub fingerprint: u64,
+}
+
+/// A hash of the bits of a kernel's values and a policy (FNV-1a over 64-bit words).
+pub(crate) fn fingerprint(kernel: &Kernel, policy: &[f64]) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for x in kernel.values().iter().chain(policy) {
+        h = (h ^ x.to_bits()).wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
 }

@@ -4,7 +4,9 @@
 
 use std::sync::Arc;
 
-use super::report::{Certificate, Command, ObjectiveSense, Report, Settings};
+use super::report::{
+    fingerprint, Certificate, Command, KernelResponse, ObjectiveSense, Report, Settings,
+};
 use super::spec::Algorithm;
 use super::Built;
 use crate::eval::{Evaluator, Problem};
@@ -126,6 +128,7 @@ impl Common {
             seconds,
             seed: self.seed,
             settings: Settings::Solver(self.algorithm),
+            kernel_response: None,
         }
     }
 }
@@ -206,11 +209,16 @@ fn solve_unguarded(
         let occ = occupancy(b, &kernel, &r.policy)?;
         let rho = b.mdp.initial();
         let worst: f64 = rho.iter().zip(&v).map(|(a, b)| a * b).sum();
+        let response = KernelResponse {
+            nature: s.nature,
+            values: pv.responds_to,
+            fingerprint: fingerprint(&kernel, &r.policy),
+        };
         let common = Common {
             algorithm: Algorithm::from_dp(name, s),
             seed,
         };
-        return Ok(common.report(
+        let mut report = common.report(
             r.status,
             r.message,
             report(b, r.objective * b.mdp.sense().sign()),
@@ -220,7 +228,9 @@ fn solve_unguarded(
             Some(v.iter().map(|&x| b.mdp.to_model_sense(x)).collect()),
             occ,
             (r.iterations, 0, r.seconds),
-        ));
+        );
+        report.kernel_response = Some(response);
+        return Ok(report);
     }
     match algorithm {
         Algorithm::Algorithm1(mut s) => {
@@ -493,12 +503,11 @@ fn early_report(
 /// linearization otherwise (SPEC §9). A worst kernel outside the set makes the status
 /// `failed`.
 pub fn evaluate(b: &Built, pi: &[f64]) -> Result<Report, RunError> {
-    Ok(guard_kernel(b, evaluate_unguarded(b, pi.to_vec())?.0))
+    Ok(guard_kernel(b, evaluate_unguarded(b, pi.to_vec())?))
 }
 
-/// [`evaluate`] without the kernel guard, with the values that a linear utility's worst kernel
-/// is nature's response to ([`crate::robust::PolicyValues::responds_to`]).
-fn evaluate_unguarded(b: &Built, pi: Vec<f64>) -> Result<(Report, Option<Vec<f64>>), RunError> {
+/// [`evaluate`] without the kernel guard.
+fn evaluate_unguarded(b: &Built, pi: Vec<f64>) -> Result<Report, RunError> {
     let clock = std::time::Instant::now();
     if b.is_linear() {
         let crate::robust::PolicyValues {
@@ -518,6 +527,11 @@ fn evaluate_unguarded(b: &Built, pi: Vec<f64>) -> Result<(Report, Option<Vec<f64
         };
         let occ = occupancy(b, &kernel, &pi)?;
         let worst: f64 = b.mdp.initial().iter().zip(&v).map(|(a, b)| a * b).sum();
+        let response = KernelResponse {
+            nature: Nature::Adversarial,
+            values: responds_to,
+            fingerprint: fingerprint(&kernel, &pi),
+        };
         let (w, sense) = report(b, worst);
         let report = Report {
             command: Command::Evaluate,
@@ -539,8 +553,9 @@ fn evaluate_unguarded(b: &Built, pi: Vec<f64>) -> Result<(Report, Option<Vec<f64
             seconds: clock.elapsed().as_secs_f64(),
             seed: None,
             settings: Settings::None,
+            kernel_response: Some(response),
         };
-        return Ok((report, Some(responds_to)));
+        return Ok(report);
     }
     let s = RobustEvalSettings {
         eval: b.eval.clone(),
@@ -578,28 +593,72 @@ fn evaluate_unguarded(b: &Built, pi: Vec<f64>) -> Result<(Report, Option<Vec<f64
         seconds: clock.elapsed().as_secs_f64(),
         seed: None,
         settings: Settings::Evaluation(s),
+        kernel_response: None,
     };
-    Ok((report, None))
+    Ok(report)
 }
 
 /// Adds a certificate (lower bound and gap, SPEC §9) to a report on `b`, from the report's
 /// policy and kernel; bounds are given in the report's sense. The policy's worst case is found
 /// again by robust evaluation (a solver's kernel need not be its policy's worst); for a given
-/// policy, [`certify_policy`] certifies the evaluation it makes.
+/// policy, [`certify_policy`] certifies the evaluation it makes. A kernel that robust policy
+/// evaluation gave (a linear utility's) is let go while the others are bounded and built
+/// again from the values it responds to (the same bits).
 pub fn certify(b: &Built, r: &mut Report) -> Result<(), RunError> {
-    let on_pattern = kernel_on_set(b, &r.kernel);
-    let c = crate::certify::certify(
-        &b.mdp,
-        b.set.as_ref(),
-        b.utility.as_ref(),
-        &b.eval,
-        &r.policy,
-        &[on_pattern.values()],
-    )
-    .map_err(|e| b.error("(certificate)", e.to_string()))?;
-    drop(on_pattern);
-    add_certificate(b, r, c);
+    let response = response_of(r);
+    let lent = std::mem::replace(&mut r.kernel, b.set.nominal().clone());
+    let policy = std::mem::take(&mut r.policy);
+    // The certificate's own kernels go as soon as it is found (only its numbers are kept).
+    let certify_with = |extra: crate::certify::KernelSource<'_>| {
+        crate::certify::certify(
+            &b.mdp,
+            b.set.as_ref(),
+            b.utility.as_ref(),
+            &b.eval,
+            &policy,
+            &[extra],
+        )
+        .map(Found::from)
+        .map_err(|e| b.error("(certificate)", e.to_string()))
+    };
+    let (found, kernel) = match &response {
+        Some(resp) => {
+            drop(lent);
+            let again = || build_again(b, &policy, resp);
+            let found = certify_with(crate::certify::KernelSource::Built(&again));
+            (found, again())
+        }
+        None => {
+            let on_pattern = kernel_on_set(b, &lent);
+            let found = certify_with(crate::certify::KernelSource::Held(&on_pattern));
+            drop(on_pattern);
+            (found, lent)
+        }
+    };
+    (r.policy, r.kernel) = (policy, kernel);
+    let found = found?;
+    give_back(r, response);
+    add_certificate(b, r, found);
     Ok(())
+}
+
+/// What a report keeps of a certificate: its numbers, and what makes it unusable if anything.
+struct Found {
+    upper: f64,
+    lower: f64,
+    gap: f64,
+    trouble: Option<String>,
+}
+
+impl From<crate::certify::Certificate> for Found {
+    fn from(c: crate::certify::Certificate) -> Self {
+        Found {
+            upper: c.upper,
+            lower: c.lower,
+            gap: c.gap,
+            trouble: c.trouble,
+        }
+    }
 }
 
 /// [`evaluate`] and [`certify`] of a given policy (`rrl certify`): the evaluation's kernel is
@@ -608,9 +667,9 @@ pub fn certify(b: &Built, r: &mut Report) -> Result<(), RunError> {
 /// kernel is let go while the other kernels are bounded, and built again from the values it
 /// responds to (the same bits): the peak holds one kernel besides the model's.
 pub fn certify_policy(b: &Built, pi: Vec<f64>) -> Result<Report, RunError> {
-    let (r, responds_to) = evaluate_unguarded(b, pi)?;
-    let mut r = guard_kernel(b, r);
+    let mut r = guard_kernel(b, evaluate_unguarded(b, pi)?);
     r.command = Command::Certify;
+    let response = response_of(&mut r);
     // The report lends its kernel to the certificate, which gives it back.
     let held = std::mem::replace(&mut r.kernel, b.set.nominal().clone());
     let worst = kernel_on_set(b, &held);
@@ -630,18 +689,45 @@ pub fn certify_policy(b: &Built, pi: Vec<f64>) -> Result<Report, RunError> {
         crate::certify::Evaluated {
             kernel: worst,
             values: values.as_deref(),
-            responds_to: responds_to.as_deref(),
+            responds_to: response.as_ref().map(|k| &k.values[..]),
         },
         &[],
     )
     .map_err(|e| b.error("(certificate)", e.to_string()))?;
-    drop((values, responds_to));
+    drop(values);
     r.kernel = c.worst_kernel.clone();
-    add_certificate(b, &mut r, c);
+    give_back(&mut r, response);
+    add_certificate(b, &mut r, c.into());
     Ok(r)
 }
 
-fn add_certificate(b: &Built, r: &mut Report, c: crate::certify::Certificate) {
+/// The report's kernel response, if it still describes the report's kernel and policy.
+fn response_of(r: &mut Report) -> Option<KernelResponse> {
+    let k = r.kernel_response.take()?;
+    (k.fingerprint == fingerprint(&r.kernel, &r.policy)).then_some(k)
+}
+
+/// A report's kernel again from its response (as [`policy_worst_case`] found it).
+fn build_again(b: &Built, pi: &[f64], k: &KernelResponse) -> Kernel {
+    linear_rmdp(b, k.nature).respond(pi, &k.values, &mut BellmanWorkspace::default())
+}
+
+/// Puts the response back with the kernel built again, which must be the kernel lent: if it
+/// is not (which would be a bug, never an answer), the report is marked failed.
+fn give_back(r: &mut Report, response: Option<KernelResponse>) {
+    let Some(k) = response else { return };
+    if k.fingerprint == fingerprint(&r.kernel, &r.policy) {
+        r.kernel_response = Some(k);
+    } else {
+        r.status = Status::Failed;
+        r.message = format!(
+            "{}; failed: the worst kernel built again differs from the one found (internal error)",
+            r.message
+        );
+    }
+}
+
+fn add_certificate(b: &Built, r: &mut Report, c: Found) {
     let (upper, _) = report(b, c.upper);
     let (lower, _) = report(b, c.lower);
     r.worst_case = upper;

@@ -58,6 +58,54 @@ pub struct RobustEvaluation {
     /// `Converged` when every start stopped on its tolerance, `MaxIterations` when some start
     /// hit the step limit.
     pub status: crate::solve::Status,
+    /// What `kernel` is nature's response to, when an oracle gave it (`None` for the nominal
+    /// start): the kernel can be let go and built again from it.
+    pub response: Option<Response>,
+}
+
+/// What a kernel is nature's response to: one robust Bellman step of the policy with these
+/// per-pair costs (and the utility's costs on transitions, when `transition`) at these
+/// values. [`Response::kernel`] gives the kernel again, bit for bit.
+#[derive(Clone, Debug)]
+pub struct Response {
+    /// The per-pair costs `r[s·A + a]` of the step (internal cost sense).
+    pub cost: Vec<f64>,
+    /// Whether the utility's costs on transitions were part of the step.
+    pub transition: bool,
+    /// The values the step responded to ([`super::PolicyValues::responds_to`]).
+    pub values: Vec<f64>,
+}
+
+impl Response {
+    /// The kernel again: nature's response (adversarial) for `pi` on `set`, with the costs on
+    /// transitions `tc` of the utility that gave it.
+    pub fn kernel(
+        &self,
+        mdp: &Mdp,
+        set: &dyn RectangularSet,
+        tc: Option<&TransitionCost>,
+        pi: &[f64],
+    ) -> Kernel {
+        self.kernel_at(&self.cost, mdp, set, tc, pi)
+    }
+
+    /// [`Self::kernel`] with the per-pair costs given (equal to `cost`, which a caller that
+    /// holds them elsewhere may have let go).
+    pub fn kernel_at(
+        &self,
+        cost: &[f64],
+        mdp: &Mdp,
+        set: &dyn RectangularSet,
+        tc: Option<&TransitionCost>,
+        pi: &[f64],
+    ) -> Kernel {
+        let tc = tc.filter(|_| self.transition);
+        RobustMdp::with_costs(mdp, set, Nature::Adversarial, cost.to_vec(), tc).respond(
+            pi,
+            &self.values,
+            &mut BellmanWorkspace::default(),
+        )
+    }
 }
 
 /// `Φ(π)` by successive linearization; see the module documentation.
@@ -72,7 +120,7 @@ pub fn robust_evaluate(
     let mut ev = Evaluator::new(shape, settings.eval.clone());
     let nominal = set.nominal().clone();
     // The nominal start is the nominal kernel itself, shared.
-    let mut starts = vec![nominal.clone()];
+    let mut starts = vec![(nominal.clone(), None)];
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(settings.seed);
     let mut ws = BellmanWorkspace::default();
     let mut lin = LinearEval::new(settings.eval.linear.clone());
@@ -86,16 +134,27 @@ pub fn robust_evaluate(
         let dir: Vec<f64> = (0..shape.len())
             .map(|_| crate::model::generators::uniform(&mut rng) - 0.5)
             .collect();
-        starts.push(linear_oracle(mdp, set, pi, dir, None, &mut ws, &mut lin)?);
+        let (xi, values) = linear_oracle(mdp, set, pi, &dir, None, &mut ws, &mut lin)?;
+        let response = Response {
+            cost: dir,
+            transition: false,
+            values,
+        };
+        starts.push((xi, Some(response)));
     }
     let mut best: Option<RobustEvaluation> = None;
     let mut iterations = 0;
     let mut converged = true;
-    for mut xi in starts {
+    for (mut xi, mut response) in starts {
         let mut e = ev.evaluate(mdp.gamma(), mdp.initial(), &xi, pi, utility)?;
         let mut f = e.objective;
         let mut trace = vec![f];
         let mut stopped = false;
+        // The oracle is a function of its cost (π, the set and the costs on transitions stay
+        // the same): the cost that gave `xi` gives `xi` again, and `f` there.
+        let tc = utility.transition_cost();
+        // Whether the evaluator's last evaluation is the one at `xi` (reused, not repeated).
+        let mut at_xi = true;
         for _ in 0..settings.max_iterations {
             iterations += 1;
             // Linearize f; a cost on transitions is linear in (λ, ξ) jointly and stays as is.
@@ -103,13 +162,34 @@ pub fn robust_evaluate(
             for (ri, c) in r.iter_mut().zip(&e.expected_cost) {
                 *ri -= c;
             }
-            let tc = utility.transition_cost();
-            let cand = linear_oracle(mdp, set, pi, r, tc, &mut ws, &mut lin)?;
+            let gave_xi = |p: &Response| {
+                (p.transition || tc.is_none())
+                    && p.cost.len() == r.len()
+                    && p.cost
+                        .iter()
+                        .zip(&r)
+                        .all(|(x, y)| x.to_bits() == y.to_bits())
+            };
+            if response.as_ref().is_some_and(gave_xi) {
+                stopped = true;
+                break;
+            }
+            // The evaluator's buffers are freed while the oracle solves its own systems.
+            ev.release();
+            let (cand, values) = linear_oracle(mdp, set, pi, &r, tc, &mut ws, &mut lin)?;
+            lin.release_krylov();
+            let cand_response = Response {
+                cost: r,
+                transition: true,
+                values,
+            };
             let en = ev.evaluate(mdp.gamma(), mdp.initial(), &cand, pi, utility)?;
             let fn_ = en.objective;
             if fn_ <= f + settings.tolerance * f.abs().max(1e-300) {
+                at_xi = fn_ > f;
                 if fn_ > f {
                     xi = cand;
+                    response = Some(cand_response);
                     f = fn_;
                     trace.push(f);
                 }
@@ -117,12 +197,17 @@ pub fn robust_evaluate(
                 break;
             }
             xi = cand;
+            response = Some(cand_response);
             f = fn_;
             trace.push(f);
-            e = ev.evaluate(mdp.gamma(), mdp.initial(), &xi, pi, utility)?;
+            e = en;
         }
         converged &= stopped;
-        let e = ev.evaluate(mdp.gamma(), mdp.initial(), &xi, pi, utility)?;
+        let e = if at_xi {
+            ev.last()
+        } else {
+            ev.evaluate(mdp.gamma(), mdp.initial(), &xi, pi, utility)?
+        };
         if best.as_ref().is_none_or(|b| e.objective > b.value) {
             best = Some(RobustEvaluation {
                 value: e.objective,
@@ -131,6 +216,7 @@ pub fn robust_evaluate(
                 trace,
                 iterations: 0,
                 status: crate::solve::Status::Converged,
+                response,
             });
         }
     }
@@ -145,20 +231,19 @@ pub fn robust_evaluate(
 }
 
 /// `argmax_ξ ⟨r + c_ξ, λ_{π,ξ}⟩` over the set: robust policy evaluation of `π` with cost `r`
-/// per pair plus the costs `tc` on transitions.
+/// per pair plus the costs `tc` on transitions; with the values the kernel responds to.
 fn linear_oracle(
     mdp: &Mdp,
     set: &dyn RectangularSet,
     pi: &[f64],
-    r: Vec<f64>,
+    r: &[f64],
     tc: Option<&TransitionCost>,
     ws: &mut BellmanWorkspace,
     lin: &mut LinearEval,
-) -> Result<Kernel, EvalError> {
+) -> Result<(Kernel, Vec<f64>), EvalError> {
     let top = |c: &[f64]| c.iter().fold(0.0f64, |a, c| a.max(c.abs()));
-    let scale = (top(&r) + tc.map_or(0.0, |t| top(t.values()))) / (1.0 - mdp.gamma());
-    let rm = RobustMdp::with_costs(mdp, set, Nature::Adversarial, r, tc);
-    Ok(rm
-        .policy_values(pi, 1e-13 * scale.max(1e-300), 1000, ws, lin)?
-        .kernel)
+    let scale = (top(r) + tc.map_or(0.0, |t| top(t.values()))) / (1.0 - mdp.gamma());
+    let rm = RobustMdp::with_costs(mdp, set, Nature::Adversarial, r.to_vec(), tc);
+    let pv = rm.policy_values(pi, 1e-13 * scale.max(1e-300), 1000, ws, lin)?;
+    Ok((pv.kernel, pv.responds_to))
 }

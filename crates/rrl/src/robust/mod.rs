@@ -6,7 +6,7 @@
 
 pub mod evaluate;
 
-pub use evaluate::{robust_evaluate, RobustEvalSettings, RobustEvaluation};
+pub use evaluate::{robust_evaluate, Response, RobustEvalSettings, RobustEvaluation};
 
 use crate::ambiguity::{KernelRows, Objective, OracleScratch, RectangularSet};
 use crate::eval::linear::{for_row_chunks, LinearSettings, LinearWorkspace, PolicyMatrix};
@@ -800,6 +800,11 @@ impl LinearEval {
             settings,
             ..LinearEval::default()
         }
+    }
+
+    /// Frees the Krylov vectors kept between solves; results do not depend on it.
+    pub fn release_krylov(&mut self) {
+        self.workspace.release_krylov();
     }
 }
 
