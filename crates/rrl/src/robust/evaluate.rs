@@ -119,8 +119,6 @@ pub fn robust_evaluate(
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let mut ev = Evaluator::new(shape, settings.eval.clone());
     let nominal = set.nominal().clone();
-    // The nominal start is the nominal kernel itself, shared.
-    let mut starts = vec![(nominal.clone(), None)];
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(settings.seed);
     let mut ws = BellmanWorkspace::default();
     let mut lin = LinearEval::new(settings.eval.linear.clone());
@@ -130,22 +128,31 @@ pub fn robust_evaluate(
     } else {
         settings.extra_starts
     };
-    for _ in 0..extra {
-        let dir: Vec<f64> = (0..shape.len())
-            .map(|_| crate::model::generators::uniform(&mut rng) - 0.5)
-            .collect();
-        let (xi, values) = linear_oracle(mdp, set, pi, &dir, None, &mut ws, &mut lin)?;
-        let response = Response {
-            cost: dir,
-            transition: false,
-            values,
-        };
-        starts.push((xi, Some(response)));
-    }
     let mut best: Option<RobustEvaluation> = None;
+    // Whether the best kernel was let go (while later starts ran), to build again at the end.
+    let mut best_let_go = false;
     let mut iterations = 0;
     let mut converged = true;
-    for (mut xi, mut response) in starts {
+    for start in 0..=extra {
+        // The nominal start is the nominal kernel itself, shared; the others are the oracle's
+        // vertices for seeded random directions, each made when its turn comes (the same
+        // directions, in the same order, as drawing them all first).
+        let (mut xi, mut response) = if start == 0 {
+            (nominal.clone(), None)
+        } else {
+            let dir: Vec<f64> = (0..shape.len())
+                .map(|_| crate::model::generators::uniform(&mut rng) - 0.5)
+                .collect();
+            ev.release();
+            let (xi, values) = linear_oracle(mdp, set, pi, &dir, None, &mut ws, &mut lin)?;
+            lin.release_krylov();
+            let response = Response {
+                cost: dir,
+                transition: false,
+                values,
+            };
+            (xi, Some(response))
+        };
         let mut e = ev.evaluate(mdp.gamma(), mdp.initial(), &xi, pi, utility)?;
         let mut f = e.objective;
         let mut trace = vec![f];
@@ -209,10 +216,13 @@ pub fn robust_evaluate(
             ev.evaluate(mdp.gamma(), mdp.initial(), &xi, pi, utility)?
         };
         if best.as_ref().is_none_or(|b| e.objective > b.value) {
+            // A kernel that an oracle gave goes while the other starts run, and comes back
+            // from its response at the end.
+            best_let_go = start < extra && response.is_some();
             best = Some(RobustEvaluation {
                 value: e.objective,
                 occupancy: e.occupancy.clone(),
-                kernel: xi,
+                kernel: if best_let_go { nominal.clone() } else { xi },
                 trace,
                 iterations: 0,
                 status: crate::solve::Status::Converged,
@@ -221,6 +231,9 @@ pub fn robust_evaluate(
         }
     }
     let mut best = best.expect("at least the nominal start");
+    if let (true, Some(r)) = (best_let_go, &best.response) {
+        best.kernel = r.kernel(mdp, set, utility.transition_cost(), pi);
+    }
     best.iterations = iterations;
     best.status = if converged {
         crate::solve::Status::Converged
