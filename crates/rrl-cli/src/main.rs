@@ -159,10 +159,15 @@ enum Command {
     },
 }
 
-/// Large buffers (a kernel-length array is 32 MB at 100,000 states) go straight to the
-/// system and back when freed. glibc otherwise raises its mmap threshold to the size of the
-/// largest block freed (up to 32 MiB), after which such buffers come from the heap and their
-/// pages stay resident after use: the peak memory a user sees grows by whatever was freed.
+/// Large buffers (a kernel-length array is 32 MB at 100,000 states, a state-length one
+/// 800 kB) go straight to the system and back when freed. glibc otherwise raises its mmap
+/// threshold to the size of the largest block freed (up to 32 MiB), after which such buffers
+/// come from the heap and their pages stay resident after use: the peak memory a user sees
+/// grows by whatever was freed. At 256 KiB, state-length buffers from 32,768 states up
+/// (GMRES's Krylov vectors among them) are mapped too: `solve --certify` at 100,000 states
+/// peaked at 186 MB with 1 MiB, 157 MB with 256 KiB, in the same time. (Algorithm 1's
+/// estimators keep their kernel-length accumulators between calls, so they are not mapped and
+/// faulted in again every call.)
 /// A fixed mmap threshold also fixes the trim threshold at 128 KiB, so a solver step that
 /// frees and reallocates a few hundred kilobytes (Algorithm 1 at 1,000 states: 450,000 page
 /// faults, 8% of its time) hands them to the system and faults them back in every time; the
@@ -172,7 +177,7 @@ fn keep_large_buffers_out_of_the_heap() {
     // SAFETY: mallopt only changes tuning parameters of the allocator, before any thread
     // starts.
     unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 20);
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 10);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 16 << 20);
     }
 }

@@ -81,9 +81,8 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
     eprintln!("solve peaked at {peak:.0} MiB");
     assert!(peak < limit.min(small), "solve peaked at {peak:.0} MiB");
     // `--certify` too: the solve, then its certificate (a second robust evaluation, the
-    // bounds). Its live data stays under 3 times the model (about 145 MiB at the peak), but
-    // the process peaks at about 181 MiB (3.5 times): freed state-length buffers stay in the
-    // heap. The guard holds it to 4 times (it was at 4.5).
+    // bounds). It peaks at about 152 MiB, just under 3 times the model; the guard leaves it
+    // 10 MiB more.
     let (code, peak) = run(&[
         "--quiet",
         "solve",
@@ -95,7 +94,7 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
     assert_eq!(code, 0, "solve --certify");
     eprintln!("solve --certify peaked at {peak:.0} MiB");
     assert!(
-        peak < limit.min(4.0 * 52.0),
+        peak < limit.min(small + 10.0),
         "solve --certify peaked at {peak:.0} MiB"
     );
     let sc = head(&certified_solve);

@@ -376,6 +376,22 @@ pub struct Sampler<'a> {
     entry_cost: Option<std::sync::Arc<[f64]>>,
     /// Trajectories drawn ahead for coming estimator calls ([`Self::predraw`]).
     drawn: Vec<Drawn>,
+    /// Buffers for the estimators' accumulators, kept between calls ([`Self::recycle`]).
+    buffers: Vec<Vec<f64>>,
+}
+
+/// How many accumulator buffers a sampler keeps between estimator calls.
+const KEPT_BUFFERS: usize = 64;
+
+/// A zeroed buffer of length `len` from `pool` (one with room for it), or a new one.
+fn zeroed_from(pool: &mut Vec<Vec<f64>>, len: usize) -> Vec<f64> {
+    let mut v = match pool.iter().rposition(|b| b.capacity() >= len) {
+        Some(i) => pool.swap_remove(i),
+        None => Vec::new(),
+    };
+    v.clear();
+    v.resize(len, 0.0);
+    v
 }
 
 impl<'a> Sampler<'a> {
@@ -391,6 +407,16 @@ impl<'a> Sampler<'a> {
             kernel: LazyTables::new(pattern.row_ptr().into(), kernel),
             entry_cost: None,
             drawn: Vec::new(),
+            buffers: Vec::new(),
+        }
+    }
+
+    /// Takes back an estimate it returned (or any buffer) once the caller is done with it:
+    /// the next estimates reuse it instead of allocating, which for a large kernel saves
+    /// mapping fresh pages in every call. Results do not depend on it.
+    pub fn recycle(&mut self, buffer: Vec<f64>) {
+        if self.buffers.len() < KEPT_BUFFERS {
+            self.buffers.push(buffer);
         }
     }
 
@@ -624,21 +650,31 @@ fn batch<F>(
 where
     F: Fn(&[Step], &mut Vec<f64>, &mut [f64]) + Sync,
 {
+    // The groups' accumulators come from the sampler's buffers, and go back to them.
+    let pool = std::sync::Mutex::new(std::mem::take(&mut sampler.buffers));
     let (parts, count) = batch_groups(
         sampler,
         seed,
         call,
         b,
         s,
-        || vec![0.0; dim],
+        || match pool.lock() {
+            Ok(mut pool) => zeroed_from(&mut pool, dim),
+            Err(_) => vec![0.0; dim],
+        },
         |steps, scratch, acc: &mut Vec<f64>| visit(steps, scratch, acc),
     );
-    let mut total = vec![0.0; dim];
+    let mut pool = pool.into_inner().unwrap_or_default();
+    let mut total = zeroed_from(&mut pool, dim);
     for p in parts {
         for (t, x) in total.iter_mut().zip(&p) {
             *t += x;
         }
+        if pool.len() < KEPT_BUFFERS {
+            pool.push(p);
+        }
     }
+    sampler.buffers = pool;
     let factor = s.scale / b.trajectories as f64;
     total.iter_mut().for_each(|x| *x *= factor);
     (total, count)

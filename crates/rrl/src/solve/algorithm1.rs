@@ -550,6 +550,7 @@ impl<'a> Algorithm1<'a> {
                 Estimator::Baseline => sample::scalar_baseline(&lam, &r_hat),
                 _ => 0.0,
             };
+            sampler.recycle(lam);
             let (grad, n2) = if theta_side {
                 sample::policy_gradient_estimate(
                     sampler,
@@ -600,6 +601,7 @@ impl<'a> Algorithm1<'a> {
         for (t, gi) in self.theta.iter_mut().zip(&g) {
             *t -= step * gi;
         }
+        self.sampler.recycle(g);
         self.problem.policy.project(&mut self.theta);
         if self.problem.utility.needs_interior_policy()
             && self
@@ -619,6 +621,7 @@ impl<'a> Algorithm1<'a> {
             let pull = prox.map_or(0.0, |l| 2.0 * l * (*x - h));
             *x += step * (gi - pull);
         }
+        self.sampler.recycle(g);
         project_in_halves(self.set, &mut self.xi, self.duo.as_mut());
         self.kernel_stale = true;
         Ok(())
