@@ -667,26 +667,22 @@ pub fn certify(
             ..RobustEvalSettings::default()
         },
     )?;
-    // A response at the utility's own costs (a linear utility's) does not keep a copy.
-    let own = utility.linear_cost().filter(|c| {
-        response.as_ref().is_some_and(|r| {
-            r.cost.len() == c.len()
-                && r.cost
-                    .iter()
-                    .zip(*c)
-                    .all(|(a, b)| a.to_bits() == b.to_bits())
-        })
-    });
-    let response = response.map(|mut r| {
+    let rebuild = response.map(|mut r| {
+        // A response at the utility's own costs (a linear utility's) does not keep a copy.
+        let own = utility
+            .linear_cost()
+            .filter(|c| crate::robust::same_bits(c, &r.cost));
         if own.is_some() {
             r.cost = Vec::new();
         }
-        r
-    });
-    let rebuild = response.as_ref().map(|r| {
         move || {
-            let cost = own.unwrap_or(&r.cost);
-            r.kernel_at(cost, mdp, set, utility.transition_cost(), pi)
+            r.kernel_at(
+                own.unwrap_or(&r.cost),
+                mdp,
+                set,
+                utility.transition_cost(),
+                pi,
+            )
         }
     });
     certify_at(
@@ -744,14 +740,9 @@ pub fn certify_evaluated(
     )?;
     // Nature's response again, as `rrl evaluate`'s robust evaluation found it (its costs).
     let rebuild = match (worst.responds_to, utility.linear_cost()) {
-        (Some(v), Some(c)) => Some(move || {
-            let tc = utility.transition_cost();
-            RobustMdp::with_costs(mdp, set, Nature::Adversarial, c.to_vec(), tc).respond(
-                pi,
-                v,
-                &mut BellmanWorkspace::default(),
-            )
-        }),
+        (Some(v), Some(c)) => {
+            Some(move || crate::robust::respond_with(mdp, set, c, utility.transition_cost(), pi, v))
+        }
         _ => None,
     };
     certify_at(

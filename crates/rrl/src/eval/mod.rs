@@ -408,10 +408,6 @@ impl Evaluator {
             }
         }
         let delta = floor * scale / (1.0 - gamma);
-        let fill = |buf: &mut Vec<f64>, occ: &[f64]| {
-            buf.clear();
-            buf.extend(occ.iter().map(|&x| x.max(delta)));
-        };
         (e.objective, e.floored) = floored_value(
             utility,
             shape,
@@ -423,7 +419,7 @@ impl Evaluator {
         match utility.pseudo_cost(shape, &e.occupancy, &mut e.pseudo_cost) {
             Ok(()) => {}
             Err(UtilityError::Domain { .. }) if floor > 0.0 => {
-                fill(&mut self.floored, &e.occupancy);
+                fill_floored(&mut self.floored, &e.occupancy, delta);
                 e.floored = true;
                 utility.pseudo_cost(shape, &self.floored, &mut e.pseudo_cost)?;
             }
@@ -503,12 +499,17 @@ fn floored_value(
     match utility.value(shape, occ) {
         Ok(v) => Ok((v, false)),
         Err(UtilityError::Domain { .. }) if floor > 0.0 => {
-            floored.clear();
-            floored.extend(occ.iter().map(|&x| x.max(delta)));
+            fill_floored(floored, occ, delta);
             Ok((utility.value(shape, floored)?, true))
         }
         Err(err) => Err(err.into()),
     }
+}
+
+/// `buf = max(occ, δ)` entry by entry.
+fn fill_floored(buf: &mut Vec<f64>, occ: &[f64], delta: f64) {
+    buf.clear();
+    buf.extend(occ.iter().map(|&x| x.max(delta)));
 }
 
 /// The floor `δ` (a fraction of the total mass, SPEC §4's default) at which exact evaluations

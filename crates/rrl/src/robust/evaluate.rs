@@ -100,12 +100,26 @@ impl Response {
         pi: &[f64],
     ) -> Kernel {
         let tc = tc.filter(|_| self.transition);
-        RobustMdp::with_costs(mdp, set, Nature::Adversarial, cost.to_vec(), tc).respond(
-            pi,
-            &self.values,
-            &mut BellmanWorkspace::default(),
-        )
+        respond_with(mdp, set, cost, tc, pi, &self.values)
     }
+}
+
+/// Nature's (adversarial) response to `values` for `pi` on `set`, with per-pair costs `cost`
+/// and costs on transitions `tc`: [`RobustMdp::respond`] on that model, so the kernel a robust
+/// policy evaluation with these costs reported for its [`super::PolicyValues::responds_to`].
+pub fn respond_with(
+    mdp: &Mdp,
+    set: &dyn RectangularSet,
+    cost: &[f64],
+    tc: Option<&TransitionCost>,
+    pi: &[f64],
+    values: &[f64],
+) -> Kernel {
+    RobustMdp::with_costs(mdp, set, Nature::Adversarial, cost.to_vec(), tc).respond(
+        pi,
+        values,
+        &mut BellmanWorkspace::default(),
+    )
 }
 
 /// `Φ(π)` by successive linearization; see the module documentation.
@@ -169,14 +183,8 @@ pub fn robust_evaluate(
             for (ri, c) in r.iter_mut().zip(&e.expected_cost) {
                 *ri -= c;
             }
-            let gave_xi = |p: &Response| {
-                (p.transition || tc.is_none())
-                    && p.cost.len() == r.len()
-                    && p.cost
-                        .iter()
-                        .zip(&r)
-                        .all(|(x, y)| x.to_bits() == y.to_bits())
-            };
+            let gave_xi =
+                |p: &Response| (p.transition || tc.is_none()) && super::same_bits(&p.cost, &r);
             if response.as_ref().is_some_and(gave_xi) {
                 stopped = true;
                 break;

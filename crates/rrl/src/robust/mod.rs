@@ -6,7 +6,7 @@
 
 pub mod evaluate;
 
-pub use evaluate::{robust_evaluate, Response, RobustEvalSettings, RobustEvaluation};
+pub use evaluate::{respond_with, robust_evaluate, Response, RobustEvalSettings, RobustEvaluation};
 
 use crate::ambiguity::{KernelRows, Objective, OracleScratch, RectangularSet};
 use crate::eval::linear::{for_row_chunks, LinearSettings, LinearWorkspace, PolicyMatrix};
@@ -806,6 +806,11 @@ impl LinearEval {
     pub fn release_krylov(&mut self) {
         self.workspace.release_krylov();
     }
+}
+
+/// Whether `a` and `b` hold the same bits entry by entry (and have one length).
+pub(crate) fn same_bits(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
 }
 
 /// `max_i |a_i − b_i|`.
