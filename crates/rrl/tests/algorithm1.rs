@@ -241,6 +241,29 @@ fn model_based_and_baseline_estimators_approach_the_exact_run() {
     );
 }
 
+/// Everything a solve's log and result hold, as bits, from a run on `threads` threads.
+type RunBits = (Vec<(u32, usize, u64, Vec<u64>)>, Vec<u64>, Vec<u64>, u64);
+
+fn run_on_threads(built: &rrl::problem::Built, threads: usize) -> RunBits {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
+    pool.install(|| {
+        let mut h = History::default();
+        let r = rrl::problem::solve(built, &mut [&mut h], Limits::default()).unwrap();
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let log: Vec<_> =
+            h.0.iter()
+                .map(|a| {
+                    let m = [a.objective, a.grad_map_theta, a.grad_map_xi];
+                    (a.phase, a.iteration, a.samples, bits(&m))
+                })
+                .collect();
+        (log, bits(&r.policy), bits(r.kernel.values()), r.samples)
+    })
+}
+
 /// Small models run each step's projection, alias tables and two batches in halves on a
 /// helper thread when there are two threads: the log and the result are the same bits as on
 /// one thread, for every set the helper splits (L1 and L∞ boxes, L2 and KL balls, no set),
@@ -292,30 +315,78 @@ seed = 7
             .unwrap()
             .build()
             .unwrap();
-        let go = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            pool.install(|| {
-                let mut h = History::default();
-                let r = rrl::problem::solve(&built, &mut [&mut h], Limits::default()).unwrap();
-                let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                let log: Vec<_> =
-                    h.0.iter()
-                        .map(|a| {
-                            let m = [a.objective, a.grad_map_theta, a.grad_map_xi];
-                            (a.phase, a.iteration, a.samples, bits(&m))
-                        })
-                        .collect();
-                (log, bits(&r.policy), bits(r.kernel.values()), r.samples)
-            })
-        };
+        let go = |threads| run_on_threads(&built, threads);
         let (one, two) = (go(1), go(2));
         assert!(one.3 > 0, "{set}: sampled");
         assert_eq!(
             one, two,
             "{set} {estimator} {horizon}: 1 and 2 threads differ"
         );
+    }
+}
+
+/// The helper thread's gradient batch pays the costs on transitions as the one-thread
+/// estimator does: a CRAAM model whose rewards depend on the next state, with a state that
+/// offers one action, under state entropy plus its linear cost, gives the same bits on 1 and
+/// 2 threads for each estimator.
+#[test]
+fn the_helper_thread_pays_costs_on_transitions_as_one_thread_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("costs.csv");
+    let mut rows = String::from("idstatefrom,idaction,idstateto,probability,reward\n");
+    for s in 0..12 {
+        let actions = if s == 11 { 1 } else { 2 };
+        for a in 0..actions {
+            for (j, p) in [0.5, 0.3, 0.2].iter().enumerate() {
+                let to = (s + a + 3 * j + 1) % 12;
+                let reward = ((s * 7 + a * 3 + to * 5) % 11) as f64 - 4.0;
+                rows.push_str(&format!("{s},{a},{to},{p},{reward}\n"));
+            }
+        }
+    }
+    std::fs::write(&csv, rows).unwrap();
+    for estimator in ["score", "baseline"] {
+        let text = format!(
+            r#"
+[mdp]
+source = "craam"
+path = "{path}"
+gamma = 0.9
+
+[ambiguity]
+set = "sa-rect-l1"
+radius = 0.1
+support = "nominal"
+
+[utility]
+kind = "sum"
+occupancy = "normalized"
+terms = [
+  {{ kind = "state-entropy", weight = 1.0 }},
+  {{ kind = "linear", weight = 0.1 }},
+]
+
+[solver]
+algorithm = "algorithm1"
+k = 3
+t = 4
+k2 = 3
+t2 = 4
+estimator = "{estimator}"
+seed = 11
+"#,
+            path = csv.display()
+        );
+        let built = rrl::io::problem::from_toml(&text, "costs.toml")
+            .unwrap()
+            .build()
+            .unwrap();
+        assert!(
+            built.utility.transition_cost().is_some(),
+            "the model's costs sit on its transitions"
+        );
+        let (one, two) = (run_on_threads(&built, 1), run_on_threads(&built, 2));
+        assert!(one.3 > 0, "sampled");
+        assert_eq!(one, two, "{estimator}: 1 and 2 threads differ");
     }
 }

@@ -378,6 +378,10 @@ pub struct Sampler<'a> {
     drawn: Vec<Drawn>,
     /// Buffers for the estimators' accumulators, kept between calls ([`Self::recycle`]).
     buffers: Vec<Vec<f64>>,
+    /// This thread's trajectory buffers in [`two_sided_gradient`].
+    steps: Vec<Vec<Step>>,
+    /// The helper's tables and buffers in [`two_sided_gradient`], once it has run.
+    helper: Option<Box<HelperSide<'a>>>,
 }
 
 /// How many accumulator buffers a sampler keeps between estimator calls.
@@ -408,6 +412,8 @@ impl<'a> Sampler<'a> {
             entry_cost: None,
             drawn: Vec::new(),
             buffers: Vec::new(),
+            steps: Vec::new(),
+            helper: None,
         }
     }
 
@@ -435,12 +441,18 @@ impl<'a> Sampler<'a> {
     /// Replaces the policy `π(a|s)` (same shape).
     pub fn set_policy(&mut self, pi: &[f64]) {
         self.policy.set(pi);
+        if let Some(h) = &mut self.helper {
+            h.policy.set(pi);
+        }
         self.drawn.clear();
     }
 
     /// Replaces the kernel's values (same pattern).
     pub fn set_kernel(&mut self, kernel: &[f64]) {
         self.kernel.set(kernel);
+        if let Some(h) = &mut self.helper {
+            h.kernel.set(kernel);
+        }
         self.drawn.clear();
     }
 
@@ -520,16 +532,48 @@ impl<'a> Sampler<'a> {
 
     /// [`Self::trajectories`] once every table is built (shared between threads).
     fn trajectories_built<R: Rng>(&self, rngs: &mut [R], lens: &[usize], outs: &mut [Vec<Step>]) {
-        walk_lanes(
+        walk_built(
             self.pattern,
             &self.initial,
+            &self.policy,
+            &self.kernel,
             rngs,
             lens,
             outs,
-            |s, lo, hi, u| self.policy.draw_built(s, lo, hi, u),
-            |r, lo, hi, u| self.kernel.draw_built(r, lo, hi, u),
         );
     }
+}
+
+/// [`walk_lanes`] with built tables `policy` and `kernel`.
+fn walk_built<R: Rng>(
+    pattern: &Pattern,
+    initial: &AliasTables,
+    policy: &LazyTables<'_>,
+    kernel: &LazyTables<'_>,
+    rngs: &mut [R],
+    lens: &[usize],
+    outs: &mut [Vec<Step>],
+) {
+    walk_lanes(
+        pattern,
+        initial,
+        rngs,
+        lens,
+        outs,
+        |s, lo, hi, u| policy.draw_built(s, lo, hi, u),
+        |r, lo, hi, u| kernel.draw_built(r, lo, hi, u),
+    );
+}
+
+/// The helper thread's side of [`two_sided_gradient`]: its own copies of the alias tables
+/// (built from the same weights, so the same tables) and its own buffers, so that what it
+/// writes stays in its own cache.
+#[derive(Clone, Debug)]
+struct HelperSide<'a> {
+    policy: LazyTables<'a>,
+    kernel: LazyTables<'a>,
+    steps: Vec<Vec<Step>>,
+    buffers: Vec<Vec<f64>>,
 }
 
 /// Trajectories walked side by side in one loop (see [`walk_lanes`]).
@@ -665,7 +709,15 @@ where
         |steps, scratch, acc: &mut Vec<f64>| visit(steps, scratch, acc),
     );
     let mut pool = pool.into_inner().unwrap_or_default();
-    let mut total = zeroed_from(&mut pool, dim);
+    let total = sum_parts(&mut pool, parts, dim, s.scale / b.trajectories as f64);
+    sampler.buffers = pool;
+    (total, count)
+}
+
+/// `factor` times the sum of the groups' accumulators `parts`, added in order into a zeroed
+/// buffer from `pool` (the parts go back to it).
+fn sum_parts(pool: &mut Vec<Vec<f64>>, parts: Vec<Vec<f64>>, dim: usize, factor: f64) -> Vec<f64> {
+    let mut total = zeroed_from(pool, dim);
     for p in parts {
         for (t, x) in total.iter_mut().zip(&p) {
             *t += x;
@@ -674,10 +726,59 @@ where
             pool.push(p);
         }
     }
-    sampler.buffers = pool;
-    let factor = s.scale / b.trajectories as f64;
     total.iter_mut().for_each(|x| *x *= factor);
-    (total, count)
+    total
+}
+
+/// [`batch`] of trajectories already drawn (all `b.trajectories` of the call, in order):
+/// the same groups, accumulators and sums, so the same bits.
+fn fold_batch<F>(
+    pool: &mut Vec<Vec<f64>>,
+    trajectories: &[Vec<Step>],
+    b: Batch,
+    s: &EstimatorSettings,
+    dim: usize,
+    visit: F,
+) -> (Vec<f64>, u64)
+where
+    F: Fn(&[Step], &mut Vec<f64>, &mut [f64]),
+{
+    let mut count = 0;
+    let parts: Vec<Vec<f64>> = trajectories
+        .chunks(GROUP)
+        .map(|group| {
+            let (acc, n) = fold_group(
+                group,
+                b,
+                || zeroed_from(pool, dim),
+                |st, sc, acc| visit(st, sc, acc),
+            );
+            count += n;
+            acc
+        })
+        .collect();
+    (
+        sum_parts(pool, parts, dim, s.scale / b.trajectories as f64),
+        count,
+    )
+}
+
+/// One group's trajectories folded in order into `new_acc()` by `visit(steps, scratch, acc)`;
+/// returns the accumulator and the transitions visited.
+fn fold_group<A>(
+    trajectories: &[Vec<Step>],
+    b: Batch,
+    new_acc: impl FnOnce() -> A,
+    visit: impl Fn(&[Step], &mut Vec<f64>, &mut A),
+) -> (A, u64) {
+    let mut acc = new_acc();
+    let mut scratch = Vec::with_capacity(b.horizon + 1);
+    let mut count = 0u64;
+    for steps in trajectories {
+        count += steps.len() as u64;
+        visit(steps, &mut scratch, &mut acc);
+    }
+    (acc, count)
 }
 
 /// The length of a trajectory (steps kept) from its own stream: `H` truncated, `1 + H` with
@@ -712,16 +813,21 @@ fn draw_range(
     out: &mut [Vec<Step>],
     draw: &mut Draw<'_>,
 ) -> u64 {
-    let (mut rngs, mut lens) = (Vec::with_capacity(LANES), Vec::with_capacity(LANES));
     let mut count = 0;
     for (i, lanes) in out.chunks_mut(LANES).enumerate() {
         let first = t0 + i * LANES;
-        rngs.clear();
-        rngs.extend((first..first + lanes.len()).map(|t| stream(seed, call, t as u64)));
-        lens.clear();
-        lens.extend(rngs.iter_mut().map(|rng| trajectory_length(s, b, rng)));
-        draw(&mut rngs, &lens, lanes);
-        count += lens.iter().map(|&l| l as u64).sum::<u64>();
+        let n = lanes.len();
+        // On the stack, not the heap: a stream's state is written at every draw, and a heap
+        // block can share its cache lines with another thread's (the unused lanes' streams are
+        // made but never drawn from).
+        let mut rngs: [ChaCha8Rng; LANES] =
+            std::array::from_fn(|j| stream(seed, call, (first + j.min(n - 1)) as u64));
+        let mut lens = [0usize; LANES];
+        for (l, rng) in lens.iter_mut().zip(&mut rngs[..n]) {
+            *l = trajectory_length(s, b, rng);
+        }
+        draw(&mut rngs[..n], &lens[..n], lanes);
+        count += lens[..n].iter().map(|&l| l as u64).sum::<u64>();
     }
     count
 }
@@ -755,16 +861,7 @@ where
     let groups = b.trajectories.div_ceil(GROUP);
     let group_range = |g: usize| g * GROUP..((g + 1) * GROUP).min(b.trajectories);
     // Visits a group's trajectories in order.
-    let fold = |trajectories: &[Vec<Step>]| {
-        let mut acc = new_acc();
-        let mut scratch = Vec::with_capacity(b.horizon + 1);
-        let mut count = 0u64;
-        for steps in trajectories {
-            count += steps.len() as u64;
-            visit(steps, &mut scratch, &mut acc);
-        }
-        (acc, count)
-    };
+    let fold = |trajectories: &[Vec<Step>]| fold_group(trajectories, b, &new_acc, &visit);
     // One group of trajectories, drawn by `draw`, then visited.
     let group = |g: usize, draw: &mut Draw<'_>| {
         let range = group_range(g);
@@ -827,12 +924,17 @@ pub fn occupancy_estimate(
     s: &EstimatorSettings,
     shape: Shape,
 ) -> (Vec<f64>, u64) {
-    let na = shape.n_actions;
     batch(sampler, seed, call, b, s, shape.len(), |steps, _, acc| {
-        for (st, w) in steps.iter().zip(weights(s, steps.len())) {
-            acc[st.state as usize * na + st.action as usize] += w;
-        }
+        visit_occupancy(s, shape.n_actions, steps, acc)
     })
+}
+
+/// Adds one trajectory's `Σ_h w_h e_{(s_h,a_h)}` to `acc`.
+#[inline]
+fn visit_occupancy(s: &EstimatorSettings, na: usize, steps: &[Step], acc: &mut [f64]) {
+    for (st, w) in steps.iter().zip(weights(s, steps.len())) {
+        acc[st.state as usize * na + st.action as usize] += w;
+    }
 }
 
 /// `r̂ = ∇f(max(λ̂, δ))` with `δ = floor × total mass` (SPEC §4).
@@ -955,12 +1057,23 @@ pub fn policy_gradient_estimate(
         r_hat,
         baseline,
         na,
-        |steps, ret, acc| {
-            for (st, &gj) in steps.iter().zip(ret) {
-                policy.add_score(theta, pi, st.state as usize, st.action as usize, gj, acc);
-            }
-        },
+        |steps, ret, acc| add_policy_score(policy, theta, pi, steps, ret, acc),
     )
+}
+
+/// Adds one trajectory's `Σ_j ∇log π(a_j|s_j) G_j` to `acc` (`ret` its rewards-to-go).
+#[inline]
+fn add_policy_score(
+    policy: &dyn PolicyParameterization,
+    theta: &[f64],
+    pi: &[f64],
+    steps: &[Step],
+    ret: &[f64],
+    acc: &mut [f64],
+) {
+    for (st, &gj) in steps.iter().zip(ret) {
+        policy.add_score(theta, pi, st.state as usize, st.action as usize, gj, acc);
+    }
 }
 
 /// `ĝ_ξ = (1/m) Σ_i Σ_j ∇log p(s_{j+1}|s_j,a_j) Σ_{h≥j+1} w_h (r̂(s_h,a_h) − b)`, scaled to
@@ -991,21 +1104,196 @@ pub fn kernel_gradient_estimate(
         r_hat,
         baseline,
         na,
-        |steps, ret, acc| match entry_cost.as_deref() {
-            None => {
-                for j in 0..steps.len().saturating_sub(1) {
-                    kernel.add_score(xi, steps[j].entry as usize, ret[j + 1], acc);
-                }
-            }
-            Some(c) => {
-                for (j, w) in weights(s, steps.len()).enumerate() {
-                    let k = steps[j].entry as usize;
-                    let later = ret.get(j + 1).copied().unwrap_or(0.0);
-                    kernel.add_score(xi, k, later + w * c[k], acc);
-                }
-            }
-        },
+        |steps, ret, acc| add_kernel_score(kernel, xi, entry_cost.as_deref(), s, steps, ret, acc),
     )
+}
+
+/// Adds one trajectory's `Σ_j ∇log p(s_{j+1}|s_j,a_j) (G_{j+1} + w_j c_j)` to `acc` (`ret`
+/// its rewards-to-go, `c` the costs on transitions if any).
+#[inline]
+fn add_kernel_score(
+    kernel: &dyn KernelParameterization,
+    xi: &[f64],
+    entry_cost: Option<&[f64]>,
+    s: &EstimatorSettings,
+    steps: &[Step],
+    ret: &[f64],
+    acc: &mut [f64],
+) {
+    match entry_cost {
+        None => {
+            for j in 0..steps.len().saturating_sub(1) {
+                kernel.add_score(xi, steps[j].entry as usize, ret[j + 1], acc);
+            }
+        }
+        Some(c) => {
+            for (j, w) in weights(s, steps.len()).enumerate() {
+                let k = steps[j].entry as usize;
+                let later = ret.get(j + 1).copied().unwrap_or(0.0);
+                kernel.add_score(xi, k, later + w * c[k], acc);
+            }
+        }
+    }
+}
+
+/// Which score-function gradient [`two_sided_gradient`] estimates: `∇_θ` of a policy or
+/// `∇_ξ` of a kernel, at the parameters the sampler draws from.
+#[derive(Clone, Copy)]
+pub(crate) enum ScoreOf<'x> {
+    /// [`policy_gradient_estimate`]'s `ĝ_θ` (`pi` the policy at `theta`).
+    Policy {
+        policy: &'x dyn PolicyParameterization,
+        theta: &'x [f64],
+        pi: &'x [f64],
+    },
+    /// [`kernel_gradient_estimate`]'s `ĝ_ξ`.
+    Kernel {
+        kernel: &'x dyn KernelParameterization,
+        xi: &'x [f64],
+    },
+}
+
+impl ScoreOf<'_> {
+    fn dim(&self) -> usize {
+        match self {
+            ScoreOf::Policy { policy, .. } => policy.n_params(),
+            ScoreOf::Kernel { kernel, .. } => kernel.n_params(),
+        }
+    }
+}
+
+/// An estimate and the transitions sampled for it.
+pub(crate) type Estimate = (Vec<f64>, u64);
+
+/// What one side of [`two_sided_gradient`] gives the other: `r̂` and the baseline, or
+/// `None` when the occupancy side failed (or unwound) before it had them.
+type Handoff = std::sync::OnceLock<Option<(Vec<f64>, f64)>>;
+
+/// Publishes `None` on drop unless a value was published first, so the side waiting on it
+/// never waits for ever.
+struct Publish<'h>(&'h Handoff);
+
+impl Drop for Publish<'_> {
+    fn drop(&mut self) {
+        let _ = self.0.set(None);
+    }
+}
+
+/// Waits, spinning, for the other side's hand-off.
+fn wait_for(handoff: &Handoff) -> &Option<(Vec<f64>, f64)> {
+    let mut spins = 0u32;
+    loop {
+        if let Some(v) = handoff.get() {
+            return v;
+        }
+        spins = spins.wrapping_add(1);
+        if spins.is_multiple_of(4096) {
+            std::thread::yield_now();
+        } else {
+            std::hint::spin_loop();
+        }
+    }
+}
+
+/// One score-function gradient estimate of Algorithm 1 (an occupancy batch, then a
+/// gradient batch weighted by the pseudo-cost at its `λ̂`) on two threads: this thread draws
+/// the occupancy batch `calls[0]`, folds `λ̂` and hands it to `cost`, which returns `r̂` and
+/// the baseline; meanwhile `duo`'s helper draws the gradient batch `calls[1]` from its own
+/// copy of the alias tables and, once `r̂` is there, folds the gradient of `score`. Each side
+/// draws and folds what [`occupancy_estimate`] and [`policy_gradient_estimate`] or
+/// [`kernel_gradient_estimate`] do on one thread, so the results are the same bits; only `r̂`
+/// and the gradient cross between the threads. Returns `λ̂` and the gradient, each with the
+/// transitions sampled for it, or `cost`'s error. Meant for batches and models too small for
+/// the rayon pool.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn two_sided_gradient<E>(
+    sampler: &mut Sampler<'_>,
+    duo: &mut crate::duo::Duo,
+    seed: u64,
+    s: &EstimatorSettings,
+    calls: [(u64, Batch); 2],
+    shape: Shape,
+    cost: impl FnOnce(&[f64]) -> Result<(Vec<f64>, f64), E>,
+    score: ScoreOf<'_>,
+) -> Result<(Estimate, Estimate), E> {
+    let Sampler {
+        pattern,
+        initial,
+        policy,
+        kernel,
+        entry_cost,
+        buffers,
+        steps,
+        helper,
+        ..
+    } = sampler;
+    let (pattern, initial): (&Pattern, &AliasTables) = (pattern, initial);
+    let helper = helper.get_or_insert_with(|| {
+        Box::new(HelperSide {
+            policy: policy.clone(),
+            kernel: kernel.clone(),
+            steps: Vec::new(),
+            buffers: Vec::new(),
+        })
+    });
+    let entry_cost = entry_cost.as_deref();
+    let na = shape.n_actions;
+    let handoff = Handoff::new();
+    let occupancy_side = || {
+        let publish = Publish(&handoff);
+        policy.build_all();
+        kernel.build_all();
+        let (call, b) = calls[0];
+        steps.resize_with(b.trajectories, Vec::new);
+        draw_range(seed, call, b, s, 0, steps, &mut |rngs, lens, outs| {
+            walk_built(pattern, initial, policy, kernel, rngs, lens, outs)
+        });
+        let (lam, n) = fold_batch(buffers, steps, b, s, shape.len(), |st, _, acc| {
+            visit_occupancy(s, na, st, acc)
+        });
+        let (r_hat, baseline) = cost(&lam)?;
+        let _ = publish.0.set(Some((r_hat, baseline)));
+        Ok((lam, n))
+    };
+    let gradient_side = || {
+        let HelperSide {
+            policy: h_policy,
+            kernel: h_kernel,
+            steps: h_steps,
+            buffers: h_buffers,
+        } = &mut **helper;
+        h_policy.build_all();
+        h_kernel.build_all();
+        let (call, b) = calls[1];
+        h_steps.resize_with(b.trajectories, Vec::new);
+        draw_range(seed, call, b, s, 0, h_steps, &mut |rngs, lens, outs| {
+            walk_built(pattern, initial, h_policy, h_kernel, rngs, lens, outs)
+        });
+        let (r_hat, baseline) = wait_for(&handoff).as_ref()?;
+        Some(fold_batch(
+            h_buffers,
+            h_steps,
+            b,
+            s,
+            score.dim(),
+            |st, ret, acc| {
+                returns_to_go(st, r_hat, entry_cost, na, s, *baseline, ret);
+                match score {
+                    ScoreOf::Policy { policy, theta, pi } => {
+                        add_policy_score(policy, theta, pi, st, ret, acc)
+                    }
+                    ScoreOf::Kernel { kernel, xi } => {
+                        add_kernel_score(kernel, xi, entry_cost, s, st, ret, acc)
+                    }
+                }
+            },
+        ))
+    };
+    let (occupancy, gradient) = duo.join(occupancy_side, gradient_side);
+    let occupancy = occupancy?;
+    // The occupancy side published `r̂` (it returned `Ok`), so the helper folded.
+    let gradient = gradient.expect("the gradient side folds once r̂ is published");
+    Ok((occupancy, gradient))
 }
 
 /// Sampled transitions counted per pattern entry, stored sparsely: the visited entries in

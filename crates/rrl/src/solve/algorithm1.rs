@@ -515,13 +515,55 @@ impl<'a> Algorithm1<'a> {
             trajectories: g.m_grad,
             horizon: g.h_grad,
         };
-        if let Some(duo) = &mut self.duo {
-            if sample::small_batch(b1) && sample::small_batch(b2) {
-                let calls = [(call, b1), (call + 1, b2)];
+        let calls = [(call, b1), (call + 1, b2)];
+        let duo =
+            (self.duo.as_mut()).filter(|_| sample::small_batch(b1) && sample::small_batch(b2));
+        let mut grad = if let (Some(duo), false) = (duo, self.s.estimator == Estimator::ModelBased)
+        {
+            // Both batches at once, one on each thread (the same bits as below).
+            let (est, estimator, utility) = (&self.est, self.s.estimator, p.utility.as_ref());
+            let cost = |lam: &[f64]| {
+                let mut r_hat = vec![0.0; shape.len()];
+                sample::pseudo_cost_estimate(utility, shape, lam, est, &mut r_hat)?;
+                let baseline = match estimator {
+                    Estimator::Baseline => sample::scalar_baseline(lam, &r_hat),
+                    _ => 0.0,
+                };
+                Ok::<_, SolveError>((r_hat, baseline))
+            };
+            let score = if theta_side {
+                sample::ScoreOf::Policy {
+                    policy: p.policy.as_ref(),
+                    theta: &self.theta,
+                    pi: &self.pi,
+                }
+            } else {
+                sample::ScoreOf::Kernel {
+                    kernel: p.kernel.as_ref(),
+                    xi: &self.xi,
+                }
+            };
+            let ((lam, n1), (grad, n2)) = sample::two_sided_gradient(
+                &mut self.sampler,
+                duo,
+                seed,
+                est,
+                calls,
+                shape,
+                cost,
+                score,
+            )?;
+            self.sampler.recycle(lam);
+            self.samples += n1 + n2;
+            grad
+        } else if self.s.estimator == Estimator::ModelBased {
+            if let Some(duo) = self
+                .duo
+                .as_mut()
+                .filter(|_| sample::small_batch(b1) && sample::small_batch(b2))
+            {
                 self.sampler.predraw(duo, seed, &self.est, calls);
             }
-        }
-        let mut grad = if self.s.estimator == Estimator::ModelBased {
             let (c1, n1) = sample::transition_counts(&mut self.sampler, seed, call, b1, &self.est);
             let (c2, n2) =
                 sample::transition_counts(&mut self.sampler, seed, call + 1, b2, &self.est);
