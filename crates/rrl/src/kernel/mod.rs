@@ -3,6 +3,7 @@
 use std::sync::Arc;
 
 use crate::model::{Kernel, Pattern};
+use crate::sample::Step;
 
 /// A differentiable kernel `p_ξ(s'|s,a)` over a fixed pattern.
 pub trait KernelParameterization: Send + Sync {
@@ -25,6 +26,13 @@ pub trait KernelParameterization: Send + Sync {
     fn gradient(&self, xi: &[f64], direct: &[f64], out: &mut [f64]);
     /// `out += w ∇_ξ log p_ξ(s'|s,a)` for pattern entry `k`.
     fn add_score(&self, xi: &[f64], k: usize, w: f64, out: &mut [f64]);
+    /// [`Self::add_score`] for each sampled step `steps[j]`'s transition (its pattern entry)
+    /// with weight `w[j]`, in order: the same sums, in one call.
+    fn add_transition_scores(&self, xi: &[f64], steps: &[Step], w: &[f64], out: &mut [f64]) {
+        for (st, &wj) in steps.iter().zip(w) {
+            self.add_score(xi, st.entry as usize, wj, out);
+        }
+    }
     /// For the direct parameterization, `ξ` is the kernel: its values, without a copy.
     fn direct_values<'a>(&self, _xi: &'a [f64]) -> Option<&'a [f64]> {
         None
@@ -62,6 +70,12 @@ impl KernelParameterization for DirectKernel {
     }
     fn add_score(&self, xi: &[f64], k: usize, w: f64, out: &mut [f64]) {
         out[k] += w / xi[k];
+    }
+    fn add_transition_scores(&self, xi: &[f64], steps: &[Step], w: &[f64], out: &mut [f64]) {
+        for (st, &wj) in steps.iter().zip(w) {
+            let k = st.entry as usize;
+            out[k] += wj / xi[k];
+        }
     }
     fn direct_values<'a>(&self, xi: &'a [f64]) -> Option<&'a [f64]> {
         Some(xi)

@@ -24,6 +24,20 @@ pub trait PolicyParameterization: Send + Sync {
     fn gradient(&self, theta: &[f64], pi: &[f64], grad: GradientInputs<'_>, out: &mut [f64]);
     /// `out += w ∇_θ log π_θ(a|s)`.
     fn add_score(&self, theta: &[f64], pi: &[f64], s: usize, a: usize, w: f64, out: &mut [f64]);
+    /// [`Self::add_score`] for each sampled step `steps[j]`'s state and action with weight
+    /// `w[j]`, in order: the same sums, in one call.
+    fn add_action_scores(
+        &self,
+        theta: &[f64],
+        pi: &[f64],
+        steps: &[crate::sample::Step],
+        w: &[f64],
+        out: &mut [f64],
+    ) {
+        for (st, &wj) in steps.iter().zip(w) {
+            self.add_score(theta, pi, st.state as usize, st.action as usize, wj, out);
+        }
+    }
     /// The actions each state offers.
     fn mask(&self) -> &ActionMask;
     /// The floor on `π` that `Θ` imposes (direct policies), 0 otherwise.
@@ -156,6 +170,20 @@ impl PolicyParameterization for Direct {
     fn add_score(&self, theta: &[f64], _pi: &[f64], s: usize, a: usize, w: f64, out: &mut [f64]) {
         let i = s * self.shape.n_actions + a;
         out[i] += w / theta[i];
+    }
+    fn add_action_scores(
+        &self,
+        theta: &[f64],
+        _pi: &[f64],
+        steps: &[crate::sample::Step],
+        w: &[f64],
+        out: &mut [f64],
+    ) {
+        let na = self.shape.n_actions;
+        for (st, &wj) in steps.iter().zip(w) {
+            let i = st.state as usize * na + st.action as usize;
+            out[i] += wj / theta[i];
+        }
     }
     fn mask(&self) -> &ActionMask {
         &self.mask

@@ -964,25 +964,28 @@ fn returns_to_go(
     baseline: f64,
     out: &mut Vec<f64>,
 ) {
-    out.clear();
     let step_cost = |st: &Step| {
         r[st.state as usize * na + st.action as usize]
             + entry_cost.map_or(0.0, |c| c[st.entry as usize])
     };
+    // `w_h` as [`weights`] makes them (the same products in the same order).
+    let g = match s.horizon_mode {
+        HorizonMode::Truncated => s.gamma,
+        HorizonMode::Random => 1.0,
+    };
+    out.clear();
+    out.resize(steps.len(), 0.0);
+    let mut w = 1.0;
     if baseline == 0.0 {
-        out.extend(
-            steps
-                .iter()
-                .zip(weights(s, steps.len()))
-                .map(|(st, w)| w * step_cost(st)),
-        );
+        for (o, st) in out.iter_mut().zip(steps) {
+            *o = w * step_cost(st);
+            w *= g;
+        }
     } else {
-        out.extend(
-            steps
-                .iter()
-                .zip(weights(s, steps.len()))
-                .map(|(st, w)| w * (step_cost(st) - baseline)),
-        );
+        for (o, st) in out.iter_mut().zip(steps) {
+            *o = w * (step_cost(st) - baseline);
+            w *= g;
+        }
     }
     for j in (0..out.len().saturating_sub(1)).rev() {
         out[j] += out[j + 1];
@@ -1071,9 +1074,7 @@ fn add_policy_score(
     ret: &[f64],
     acc: &mut [f64],
 ) {
-    for (st, &gj) in steps.iter().zip(ret) {
-        policy.add_score(theta, pi, st.state as usize, st.action as usize, gj, acc);
-    }
+    policy.add_action_scores(theta, pi, steps, ret, acc);
 }
 
 /// `ĝ_ξ = (1/m) Σ_i Σ_j ∇log p(s_{j+1}|s_j,a_j) Σ_{h≥j+1} w_h (r̂(s_h,a_h) − b)`, scaled to
@@ -1122,9 +1123,8 @@ fn add_kernel_score(
 ) {
     match entry_cost {
         None => {
-            for j in 0..steps.len().saturating_sub(1) {
-                kernel.add_score(xi, steps[j].entry as usize, ret[j + 1], acc);
-            }
+            let n = steps.len().saturating_sub(1);
+            kernel.add_transition_scores(xi, &steps[..n], ret.get(1..).unwrap_or_default(), acc);
         }
         Some(c) => {
             for (j, w) in weights(s, steps.len()).enumerate() {
