@@ -574,6 +574,7 @@ struct HelperSide<'a> {
     kernel: LazyTables<'a>,
     steps: Vec<Vec<Step>>,
     buffers: Vec<Vec<f64>>,
+    weights: StepWeights,
 }
 
 /// Trajectories walked side by side in one loop (see [`walk_lanes`]).
@@ -901,6 +902,37 @@ where
     (parts.into_iter().map(|p| p.0).collect(), count)
 }
 
+/// The weights `w_h` of a batch's steps, made once (each trajectory of a batch shares them).
+#[derive(Clone, Debug, Default)]
+struct StepWeights {
+    /// `w_0, w_1, ...` as [`weights`] makes them, as far as the batch's trajectories go;
+    /// `None` when every weight is 1 (a random horizon).
+    table: Option<Vec<f64>>,
+}
+
+impl StepWeights {
+    /// Remakes the weights for batch `b` (kept when they are already those).
+    fn set(&mut self, s: &EstimatorSettings, b: Batch) {
+        match s.horizon_mode {
+            HorizonMode::Random => self.table = None,
+            HorizonMode::Truncated => {
+                let t = self.table.get_or_insert_with(Vec::new);
+                // A longer table of the same γ starts with the same products.
+                if t.len() < b.horizon || t.get(1) != Some(&s.gamma) {
+                    t.clear();
+                    t.extend(weights(s, b.horizon));
+                }
+            }
+        }
+    }
+
+    /// The first `len` weights, or `None` if every weight is 1. A truncated trajectory is
+    /// never longer than its batch's horizon.
+    fn table(&self, len: usize) -> Option<&[f64]> {
+        self.table.as_ref().map(|t| &t[..len])
+    }
+}
+
 /// Weight of step `h`: `γ^h` truncated, 1 with a random horizon.
 fn weights(s: &EstimatorSettings, len: usize) -> impl Iterator<Item = f64> + '_ {
     let g = match s.horizon_mode {
@@ -960,7 +992,7 @@ fn returns_to_go(
     r: &[f64],
     entry_cost: Option<&[f64]>,
     na: usize,
-    s: &EstimatorSettings,
+    w: &StepWeights,
     baseline: f64,
     out: &mut Vec<f64>,
 ) {
@@ -968,23 +1000,29 @@ fn returns_to_go(
         r[st.state as usize * na + st.action as usize]
             + entry_cost.map_or(0.0, |c| c[st.entry as usize])
     };
-    // `w_h` as [`weights`] makes them (the same products in the same order).
-    let g = match s.horizon_mode {
-        HorizonMode::Truncated => s.gamma,
-        HorizonMode::Random => 1.0,
-    };
     out.clear();
     out.resize(steps.len(), 0.0);
-    let mut w = 1.0;
-    if baseline == 0.0 {
-        for (o, st) in out.iter_mut().zip(steps) {
-            *o = w * step_cost(st);
-            w *= g;
+    match w.table(steps.len()) {
+        // `w_h · (cost − b)`, with `w_h = 1` where every weight is 1.
+        Some(w) if baseline == 0.0 => {
+            for ((o, st), wh) in out.iter_mut().zip(steps).zip(w) {
+                *o = wh * step_cost(st);
+            }
         }
-    } else {
-        for (o, st) in out.iter_mut().zip(steps) {
-            *o = w * (step_cost(st) - baseline);
-            w *= g;
+        Some(w) => {
+            for ((o, st), wh) in out.iter_mut().zip(steps).zip(w) {
+                *o = wh * (step_cost(st) - baseline);
+            }
+        }
+        None if baseline == 0.0 => {
+            for (o, st) in out.iter_mut().zip(steps) {
+                *o = step_cost(st);
+            }
+        }
+        None => {
+            for (o, st) in out.iter_mut().zip(steps) {
+                *o = step_cost(st) - baseline;
+            }
         }
     }
     for j in (0..out.len().saturating_sub(1)).rev() {
@@ -1027,8 +1065,10 @@ where
     F: Fn(&[Step], &[f64], &mut [f64]) + Sync,
 {
     let entry_cost = sampler.entry_cost.clone();
+    let mut w = StepWeights::default();
+    w.set(s, b);
     batch(sampler, seed, call, b, s, dim, |steps, ret, acc| {
-        returns_to_go(steps, r_hat, entry_cost.as_deref(), na, s, baseline, ret);
+        returns_to_go(steps, r_hat, entry_cost.as_deref(), na, &w, baseline, ret);
         add(steps, ret, acc);
     })
 }
@@ -1234,6 +1274,7 @@ pub(crate) fn two_sided_gradient<E>(
             kernel: kernel.clone(),
             steps: Vec::new(),
             buffers: Vec::new(),
+            weights: StepWeights::default(),
         })
     });
     let entry_cost = entry_cost.as_deref();
@@ -1261,10 +1302,13 @@ pub(crate) fn two_sided_gradient<E>(
             kernel: h_kernel,
             steps: h_steps,
             buffers: h_buffers,
+            weights: h_weights,
         } = &mut **helper;
         h_policy.build_all();
         h_kernel.build_all();
         let (call, b) = calls[1];
+        h_weights.set(s, b);
+        let h_weights = &*h_weights;
         h_steps.resize_with(b.trajectories, Vec::new);
         draw_range(seed, call, b, s, 0, h_steps, &mut |rngs, lens, outs| {
             walk_built(pattern, initial, h_policy, h_kernel, rngs, lens, outs)
@@ -1277,7 +1321,7 @@ pub(crate) fn two_sided_gradient<E>(
             s,
             score.dim(),
             |st, ret, acc| {
-                returns_to_go(st, r_hat, entry_cost, na, s, *baseline, ret);
+                returns_to_go(st, r_hat, entry_cost, na, h_weights, *baseline, ret);
                 match score {
                     ScoreOf::Policy { policy, theta, pi } => {
                         add_policy_score(policy, theta, pi, st, ret, acc)
