@@ -124,89 +124,63 @@ fn fill_table(
 ) {
     let n = w.len();
     if n <= SMALL_TABLE {
-        let mut p = [0.0f64; SMALL_TABLE];
-        let (mut small, mut large) = (FixedStack::default(), FixedStack::default());
-        vose(w, threshold, alias, &mut small, &mut large, &mut p[..n]);
+        vose_small(w, threshold, alias);
     } else {
         p.resize(n, 0.0);
         vose(w, threshold, alias, small, large, &mut p[..n]);
     }
 }
 
-/// Rows up to this long build their tables with [`FixedStack`]s.
+/// Rows up to this long build their tables with [`vose_small`].
 const SMALL_TABLE: usize = 64;
 
-/// A stack of indices for [`vose`]: a vector, or a fixed array for short rows (no length
-/// checks or growth); both hold the same indices in the same order.
-trait IndexStack {
-    fn clear(&mut self);
-    fn push(&mut self, i: usize);
-    fn pop(&mut self) -> Option<usize>;
-    fn items(&self) -> &[usize];
-}
-
-impl IndexStack for Vec<usize> {
-    #[inline(always)]
-    fn clear(&mut self) {
-        Vec::clear(self)
+/// [`vose`] for a row of at most [`SMALL_TABLE`] entries, its stacks on the stack and without
+/// data-dependent branches (whether an entry is small is a coin flip to the branch predictor):
+/// the same stacks, pops and pushes, so the same table.
+fn vose_small(w: &[f64], threshold: &mut [f64], alias: &mut [u32]) {
+    let n = w.len();
+    debug_assert!(n <= SMALL_TABLE);
+    let mut p = [0.0f64; SMALL_TABLE];
+    let total: f64 = w.iter().sum();
+    for (pi, x) in p.iter_mut().zip(w) {
+        *pi = x / total * n as f64;
     }
-    #[inline(always)]
-    fn push(&mut self, i: usize) {
-        Vec::push(self, i)
+    // Each stack's top is at its length − 1; a slot past the top may hold anything.
+    let (mut small, mut large) = ([0u8; SMALL_TABLE + 1], [0u8; SMALL_TABLE + 1]);
+    let (mut ns, mut nl) = (0usize, 0usize);
+    for (i, &v) in p[..n].iter().enumerate() {
+        small[ns] = i as u8;
+        large[nl] = i as u8;
+        let is_small = (v < 1.0) as usize;
+        ns += is_small;
+        nl += 1 - is_small;
     }
-    #[inline(always)]
-    fn pop(&mut self) -> Option<usize> {
-        Vec::pop(self)
+    while ns > 0 && nl > 0 {
+        let s = small[ns - 1] as usize;
+        let l = large[nl - 1] as usize;
+        ns -= 1;
+        threshold[s] = p[s];
+        alias[s] = l as u32;
+        p[l] -= 1.0 - p[s];
+        // `l` moves from the large stack to the small one when it has dropped below 1.
+        let moved = (p[l] < 1.0) as usize;
+        small[ns] = l as u8;
+        ns += moved;
+        nl -= moved;
     }
-    #[inline(always)]
-    fn items(&self) -> &[usize] {
-        self
-    }
-}
-
-/// At most [`SMALL_TABLE`] indices.
-struct FixedStack {
-    items: [usize; SMALL_TABLE],
-    len: usize,
-}
-
-impl Default for FixedStack {
-    fn default() -> Self {
-        FixedStack {
-            items: [0; SMALL_TABLE],
-            len: 0,
-        }
-    }
-}
-
-impl IndexStack for FixedStack {
-    #[inline(always)]
-    fn clear(&mut self) {
-        self.len = 0;
-    }
-    #[inline(always)]
-    fn push(&mut self, i: usize) {
-        self.items[self.len] = i;
-        self.len += 1;
-    }
-    #[inline(always)]
-    fn pop(&mut self) -> Option<usize> {
-        self.len = self.len.checked_sub(1)?;
-        Some(self.items[self.len])
-    }
-    #[inline(always)]
-    fn items(&self) -> &[usize] {
-        &self.items[..self.len]
+    for &i in large[..nl].iter().chain(&small[..ns]) {
+        threshold[i as usize] = 1.0;
+        alias[i as usize] = i as u32;
     }
 }
 
 /// Vose's construction with the stacks `small`, `large` and the scratch `p` (`w.len()` long).
-fn vose<S: IndexStack>(
+fn vose(
     w: &[f64],
     threshold: &mut [f64],
     alias: &mut [u32],
-    small: &mut S,
-    large: &mut S,
+    small: &mut Vec<usize>,
+    large: &mut Vec<usize>,
     p: &mut [f64],
 ) {
     let n = w.len();
@@ -223,7 +197,7 @@ fn vose<S: IndexStack>(
             large.push(i);
         }
     }
-    while let (Some(&s), Some(&l)) = (small.items().last(), large.items().last()) {
+    while let (Some(&s), Some(&l)) = (small.last(), large.last()) {
         small.pop();
         threshold[s] = p[s];
         alias[s] = l as u32;
@@ -233,7 +207,7 @@ fn vose<S: IndexStack>(
             small.push(l);
         }
     }
-    for &i in large.items().iter().chain(small.items()) {
+    for &i in large.iter().chain(small.iter()) {
         threshold[i] = 1.0;
         alias[i] = i as u32;
     }
@@ -1569,7 +1543,7 @@ mod tests {
         assert_eq!(k, vec![0.5, 0.5, 1.0]);
     }
 
-    /// The fixed-array construction of short rows gives the vector construction's table bit
+    /// The branchless construction of short rows gives the vector construction's table bit
     /// for bit: rows of 1 to 64 entries with zeros, ties and uniform weights.
     #[test]
     fn small_tables_equal_vector_tables() {
@@ -1587,9 +1561,7 @@ mod tests {
                 .collect();
             let (mut t1, mut a1) = (vec![0.0; n], vec![0u32; n]);
             let (mut t2, mut a2) = (vec![0.0; n], vec![0u32; n]);
-            let mut fixed = [0.0; SMALL_TABLE];
-            let (mut fs, mut fl) = (FixedStack::default(), FixedStack::default());
-            vose(&w, &mut t1, &mut a1, &mut fs, &mut fl, &mut fixed[..n]);
+            vose_small(&w, &mut t1, &mut a1);
             p.resize(n, 0.0);
             vose(&w, &mut t2, &mut a2, &mut small, &mut large, &mut p[..n]);
             let bits = |t: &[f64]| t.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
