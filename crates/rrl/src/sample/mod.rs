@@ -580,27 +580,41 @@ fn walk_lanes<R: Rng>(
         outs[i].reserve(lens[i]);
         s[i] = initial.draw(0, ns, rngs[i].next_u64());
     }
-    let mut step = |s: &mut usize, rng: &mut R, out: &mut Vec<Step>| {
-        let a = action(*s, *s * na, (*s + 1) * na, rng.next_u64());
-        let r = *s * na + a;
-        let (lo, hi) = (ptr[r], ptr[r + 1]);
-        let k = lo + next(r, lo, hi, rng.next_u64());
-        out.push(Step {
-            state: *s as u32,
-            action: a as u32,
-            entry: k as u32,
-        });
-        *s = cols[k] as usize;
-    };
+    // Lane `i`'s next step (a macro, not a closure: the lanes' steps must inline into one
+    // loop body for their lookups to overlap).
+    macro_rules! step {
+        ($i:expr) => {{
+            let i = $i;
+            let si = s[i];
+            let a = action(si, si * na, (si + 1) * na, rngs[i].next_u64());
+            let r = si * na + a;
+            let (lo, hi) = (ptr[r], ptr[r + 1]);
+            let k = lo + next(r, lo, hi, rngs[i].next_u64());
+            outs[i].push(Step {
+                state: si as u32,
+                action: a as u32,
+                entry: k as u32,
+            });
+            s[i] = cols[k] as usize;
+        }};
+    }
     let common = lens.iter().copied().min().unwrap_or(0);
-    for _ in 0..common {
-        for i in 0..lanes {
-            step(&mut s[i], &mut rngs[i], &mut outs[i]);
+    if lanes == LANES {
+        for _ in 0..common {
+            for i in 0..LANES {
+                step!(i);
+            }
+        }
+    } else {
+        for _ in 0..common {
+            for i in 0..lanes {
+                step!(i);
+            }
         }
     }
     for i in 0..lanes {
         for _ in common..lens[i] {
-            step(&mut s[i], &mut rngs[i], &mut outs[i]);
+            step!(i);
         }
     }
 }
