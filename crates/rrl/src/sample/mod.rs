@@ -415,8 +415,8 @@ impl<'a> Sampler<'a> {
     /// Replaces the policy `π(a|s)` (same shape).
     pub fn set_policy(&mut self, pi: &[f64]) {
         self.policy.set(pi);
-        if let Some(h) = &mut self.helper {
-            h.policy.set(pi);
+        if let Some((policy, _)) = self.helper.as_mut().and_then(|h| h.tables.as_mut()) {
+            policy.set(pi);
         }
         self.drawn.clear();
     }
@@ -424,8 +424,8 @@ impl<'a> Sampler<'a> {
     /// Replaces the kernel's values (same pattern).
     pub fn set_kernel(&mut self, kernel: &[f64]) {
         self.kernel.set(kernel);
-        if let Some(h) = &mut self.helper {
-            h.kernel.set(kernel);
+        if let Some((_, k)) = self.helper.as_mut().and_then(|h| h.tables.as_mut()) {
+            k.set(kernel);
         }
         self.drawn.clear();
     }
@@ -539,13 +539,13 @@ fn walk_built<R: Rng>(
     );
 }
 
-/// The helper thread's side of [`two_sided_gradient`]: its own copies of the alias tables
-/// (built from the same weights, so the same tables) and its own buffers, so that what it
-/// writes stays in its own cache.
+/// The helper thread's side of [`two_sided_gradient`]: its own buffers and, for a kernel of
+/// fewer than [`SPLIT_ALIAS_ENTRIES`] entries, its own copies of the policy's and the kernel's
+/// alias tables (built from the same weights, so the same tables), so that what it writes
+/// stays in its own cache. Larger kernels share one set of tables, built in halves.
 #[derive(Clone, Debug)]
 struct HelperSide<'a> {
-    policy: LazyTables<'a>,
-    kernel: LazyTables<'a>,
+    tables: Option<(LazyTables<'a>, LazyTables<'a>)>,
     steps: Vec<Vec<Step>>,
     buffers: Vec<Vec<f64>>,
     weights: StepWeights,
@@ -1256,22 +1256,44 @@ pub(crate) fn two_sided_gradient<E>(
         ..
     } = sampler;
     let (pattern, initial): (&Pattern, &AliasTables) = (pattern, initial);
-    let helper = helper.get_or_insert_with(|| {
+    // A large kernel's tables are built once, in halves, and read by both threads (a copy
+    // each would cost each thread the whole build); a small one's are built by each thread
+    // into its own copy (its build is short, and what a thread writes stays in its cache).
+    let shared = kernel.weights.len() >= SPLIT_ALIAS_ENTRIES;
+    let HelperSide {
+        tables: h_tables,
+        steps: h_steps,
+        buffers: h_buffers,
+        weights: h_weights,
+    } = &mut **helper.get_or_insert_with(|| {
         Box::new(HelperSide {
-            policy: policy.clone(),
-            kernel: kernel.clone(),
+            tables: (!shared).then(|| (policy.clone(), kernel.clone())),
             steps: Vec::new(),
             buffers: Vec::new(),
             weights: StepWeights::default(),
         })
     });
+    let (mut this_tables, mut helper_tables) = match h_tables {
+        Some((h_policy, h_kernel)) if !shared => (
+            SideTables::Builds(policy, kernel),
+            SideTables::Builds(h_policy, h_kernel),
+        ),
+        _ => {
+            kernel.build_all_split(duo);
+            policy.build_all();
+            let (policy, kernel) = (&*policy, &*kernel);
+            (
+                SideTables::Reads(policy, kernel),
+                SideTables::Reads(policy, kernel),
+            )
+        }
+    };
     let entry_cost = entry_cost.as_deref();
     let na = shape.n_actions;
     let handoff = Handoff::new();
     let occupancy_side = || {
         let publish = Publish(&handoff);
-        policy.build_all();
-        kernel.build_all();
+        let (policy, kernel) = this_tables.ready();
         let (call, b) = calls[0];
         steps.resize_with(b.trajectories, Vec::new);
         draw_range(seed, call, b, s, 0, steps, &mut |rngs, lens, outs| {
@@ -1285,15 +1307,7 @@ pub(crate) fn two_sided_gradient<E>(
         Ok((lam, n))
     };
     let gradient_side = || {
-        let HelperSide {
-            policy: h_policy,
-            kernel: h_kernel,
-            steps: h_steps,
-            buffers: h_buffers,
-            weights: h_weights,
-        } = &mut **helper;
-        h_policy.build_all();
-        h_kernel.build_all();
+        let (h_policy, h_kernel) = helper_tables.ready();
         let (call, b) = calls[1];
         h_weights.set(s, b);
         let h_weights = &*h_weights;
@@ -1326,6 +1340,27 @@ pub(crate) fn two_sided_gradient<E>(
     // The occupancy side published `r̂` (it returned `Ok`), so the helper folded.
     let gradient = gradient.expect("the gradient side folds once r̂ is published");
     Ok((occupancy, gradient))
+}
+
+/// The alias tables one side of [`two_sided_gradient`] draws from: its own, which it brings
+/// up to date itself, or tables both sides read.
+enum SideTables<'t, 'a> {
+    Builds(&'t mut LazyTables<'a>, &'t mut LazyTables<'a>),
+    Reads(&'t LazyTables<'a>, &'t LazyTables<'a>),
+}
+
+impl<'a> SideTables<'_, 'a> {
+    /// The policy's and the kernel's tables, every row built.
+    fn ready(&mut self) -> (&LazyTables<'a>, &LazyTables<'a>) {
+        match self {
+            SideTables::Builds(policy, kernel) => {
+                policy.build_all();
+                kernel.build_all();
+                (policy, kernel)
+            }
+            SideTables::Reads(policy, kernel) => (policy, kernel),
+        }
+    }
 }
 
 /// Sampled transitions counted per pattern entry, stored sparsely: the visited entries in
