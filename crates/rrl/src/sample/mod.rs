@@ -60,7 +60,14 @@ impl AliasTables {
     pub fn build_rows(weights: &[f64], ptr: &[usize]) -> Self {
         let rows = ptr.len().saturating_sub(1);
         if weights.len() < PARALLEL_ALIAS_ENTRIES || rows < 2 {
-            return Self::build(weights, (0..rows).map(|r| ptr[r]..ptr[r + 1]));
+            let mut t = AliasTables {
+                threshold: vec![0.0; weights.len()],
+                alias: vec![0; weights.len()],
+            };
+            if rows > 0 {
+                fill_rows(weights, ptr, 0..rows, &mut t.threshold, &mut t.alias);
+            }
+            return t;
         }
         let mut t = AliasTables {
             threshold: vec![0.0; weights.len()],
@@ -99,7 +106,23 @@ fn fill_rows(
 ) {
     let base = ptr[rows.start];
     let (mut small, mut large, mut p) = (Vec::new(), Vec::new(), Vec::new());
-    for r in rows {
+    let mut r = rows.start;
+    // Four short rows at a time, side by side (the same tables as one at a time).
+    while r + ROW_LANES <= rows.end && ptr[r + ROW_LANES] - ptr[r] <= ROW_LANES * SMALL_TABLE {
+        let lens: [usize; ROW_LANES] = std::array::from_fn(|i| ptr[r + i + 1] - ptr[r + i]);
+        if lens.iter().any(|&n| n > SMALL_TABLE) {
+            break;
+        }
+        let (lo, hi) = (ptr[r] - base, ptr[r + ROW_LANES] - base);
+        vose_rows(
+            &weights[ptr[r]..ptr[r + ROW_LANES]],
+            lens,
+            &mut threshold[lo..hi],
+            &mut alias[lo..hi],
+        );
+        r += ROW_LANES;
+    }
+    for r in r..rows.end {
         let (lo, hi) = (ptr[r], ptr[r + 1]);
         fill_table(
             &weights[lo..hi],
@@ -133,6 +156,66 @@ fn fill_table(
 
 /// Rows up to this long build their tables with [`vose_small`].
 const SMALL_TABLE: usize = 64;
+
+/// Rows built side by side in [`vose_rows`].
+const ROW_LANES: usize = 4;
+
+/// [`vose_small`] for [`ROW_LANES`] consecutive rows of `lens[i]` (at most [`SMALL_TABLE`])
+/// entries each, stored back to back in `w` and in the table slices: their pops and pushes
+/// taken in lockstep, so that one row's chain of dependent steps overlaps the others'. Each
+/// row's steps are its own, so its table is the one [`vose_small`] builds.
+fn vose_rows(w: &[f64], lens: [usize; ROW_LANES], threshold: &mut [f64], alias: &mut [u32]) {
+    let mut start = [0usize; ROW_LANES];
+    for i in 1..ROW_LANES {
+        start[i] = start[i - 1] + lens[i - 1];
+    }
+    let mut p = [[0.0f64; SMALL_TABLE]; ROW_LANES];
+    let mut small = [[0u8; SMALL_TABLE + 1]; ROW_LANES];
+    let mut large = [[0u8; SMALL_TABLE + 1]; ROW_LANES];
+    let (mut ns, mut nl) = ([0usize; ROW_LANES], [0usize; ROW_LANES]);
+    for i in 0..ROW_LANES {
+        let (n, wi) = (lens[i], &w[start[i]..start[i] + lens[i]]);
+        let total: f64 = wi.iter().sum();
+        for (pj, x) in p[i].iter_mut().zip(wi) {
+            *pj = x / total * n as f64;
+        }
+        for (j, &v) in p[i][..n].iter().enumerate() {
+            small[i][ns[i]] = j as u8;
+            large[i][nl[i]] = j as u8;
+            let is_small = (v < 1.0) as usize;
+            ns[i] += is_small;
+            nl[i] += 1 - is_small;
+        }
+    }
+    loop {
+        let mut busy = false;
+        for i in 0..ROW_LANES {
+            if ns[i] == 0 || nl[i] == 0 {
+                continue;
+            }
+            busy = true;
+            let sj = small[i][ns[i] - 1] as usize;
+            let l = large[i][nl[i] - 1] as usize;
+            ns[i] -= 1;
+            threshold[start[i] + sj] = p[i][sj];
+            alias[start[i] + sj] = l as u32;
+            p[i][l] -= 1.0 - p[i][sj];
+            let moved = (p[i][l] < 1.0) as usize;
+            small[i][ns[i]] = l as u8;
+            ns[i] += moved;
+            nl[i] -= moved;
+        }
+        if !busy {
+            break;
+        }
+    }
+    for i in 0..ROW_LANES {
+        for &j in large[i][..nl[i]].iter().chain(&small[i][..ns[i]]) {
+            threshold[start[i] + j as usize] = 1.0;
+            alias[start[i] + j as usize] = j as u32;
+        }
+    }
+}
 
 /// [`vose`] for a row of at most [`SMALL_TABLE`] entries, its stacks on the stack and without
 /// data-dependent branches (whether an entry is small is a coin flip to the branch predictor):
@@ -302,7 +385,22 @@ impl<'a> LazyTables<'a> {
         if self.stamp.iter().all(|&t| t == self.generation) {
             return;
         }
-        self.tables = AliasTables::build_rows(&self.weights, &self.ptr);
+        let rows = self.stamp.len();
+        if self.weights.len() < PARALLEL_ALIAS_ENTRIES {
+            // In place: the same tables without a fresh allocation each time.
+            if rows > 0 {
+                let t = &mut self.tables;
+                fill_rows(
+                    &self.weights,
+                    &self.ptr,
+                    0..rows,
+                    &mut t.threshold,
+                    &mut t.alias,
+                );
+            }
+        } else {
+            self.tables = AliasTables::build_rows(&self.weights, &self.ptr);
+        }
         self.stamp.iter_mut().for_each(|t| *t = self.generation);
     }
 
@@ -1013,8 +1111,14 @@ fn returns_to_go(
             }
         }
     }
-    for j in (0..out.len().saturating_sub(1)).rev() {
-        out[j] += out[j + 1];
+    // `G_j = term_j + G_{j+1}` from the end back, the running sum kept in a register rather
+    // than read back from the slot just written.
+    if let Some((last, rest)) = out.split_last_mut() {
+        let mut acc = *last;
+        for o in rest.iter_mut().rev() {
+            acc += *o;
+            *o = acc;
+        }
     }
 }
 
@@ -1615,6 +1719,59 @@ mod tests {
             vose(&w, &mut t2, &mut a2, &mut small, &mut large, &mut p[..n]);
             let bits = |t: &[f64]| t.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
             assert_eq!((bits(&t1), &a1), (bits(&t2), &a2), "case {case}: {w:?}");
+        }
+    }
+
+    /// Rows built four at a time side by side get the tables each row gets alone: patterns
+    /// of short rows, with a long row (built alone) among them, zeros and ties.
+    #[test]
+    fn rows_built_side_by_side_equal_rows_built_alone() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for case in 0..300 {
+            let rows = 1 + case % 23;
+            let mut ptr = vec![0usize];
+            for r in 0..rows {
+                let len = if case % 7 == 3 && r == rows / 2 {
+                    SMALL_TABLE + 5
+                } else {
+                    1 + (uniform(&mut rng) * 12.0) as usize
+                };
+                ptr.push(ptr[r] + len);
+            }
+            let mut w: Vec<f64> = (0..ptr[rows])
+                .map(|i| match (case + i) % 5 {
+                    0 => 0.0,
+                    1 => 0.5,
+                    _ => uniform(&mut rng),
+                })
+                .collect();
+            for r in 0..rows {
+                // A row of zeros is no distribution: give it one positive weight.
+                if w[ptr[r]..ptr[r + 1]].iter().all(|&x| x == 0.0) {
+                    w[ptr[r]] = 1.0;
+                }
+            }
+            let built = AliasTables::build_rows(&w, &ptr);
+            let (mut small, mut large, mut p) = (Vec::new(), Vec::new(), Vec::new());
+            let (mut t, mut a) = (vec![0.0; w.len()], vec![0u32; w.len()]);
+            for r in 0..rows {
+                let (lo, hi) = (ptr[r], ptr[r + 1]);
+                p.resize(hi - lo, 0.0);
+                vose(
+                    &w[lo..hi],
+                    &mut t[lo..hi],
+                    &mut a[lo..hi],
+                    &mut small,
+                    &mut large,
+                    &mut p,
+                );
+            }
+            let bits = |t: &[f64]| t.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                (bits(&built.threshold), &built.alias),
+                (bits(&t), &a),
+                "case {case}: rows {ptr:?}"
+            );
         }
     }
 
