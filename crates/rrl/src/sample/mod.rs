@@ -450,8 +450,9 @@ pub struct Sampler<'a> {
     drawn: Vec<Drawn>,
     /// Buffers for the estimators' accumulators, kept between calls ([`Self::recycle`]).
     buffers: Vec<Vec<f64>>,
-    /// This thread's trajectory buffers in [`two_sided_gradient`].
+    /// This thread's trajectory buffers and step weights in [`two_sided_gradient`].
     steps: Vec<Vec<Step>>,
+    step_weights: StepWeights,
     /// The helper's tables and buffers in [`two_sided_gradient`], once it has run.
     helper: Option<Box<HelperSide<'a>>>,
 }
@@ -485,6 +486,7 @@ impl<'a> Sampler<'a> {
             drawn: Vec::new(),
             buffers: Vec::new(),
             steps: Vec::new(),
+            step_weights: StepWeights::default(),
             helper: None,
         }
     }
@@ -1042,16 +1044,27 @@ pub fn occupancy_estimate(
     s: &EstimatorSettings,
     shape: Shape,
 ) -> (Vec<f64>, u64) {
+    let mut w = StepWeights::default();
+    w.set(s, b);
     batch(sampler, seed, call, b, s, shape.len(), |steps, _, acc| {
-        visit_occupancy(s, shape.n_actions, steps, acc)
+        visit_occupancy(&w, shape.n_actions, steps, acc)
     })
 }
 
 /// Adds one trajectory's `Σ_h w_h e_{(s_h,a_h)}` to `acc`.
 #[inline]
-fn visit_occupancy(s: &EstimatorSettings, na: usize, steps: &[Step], acc: &mut [f64]) {
-    for (st, w) in steps.iter().zip(weights(s, steps.len())) {
-        acc[st.state as usize * na + st.action as usize] += w;
+fn visit_occupancy(w: &StepWeights, na: usize, steps: &[Step], acc: &mut [f64]) {
+    match w.table(steps.len()) {
+        Some(w) => {
+            for (st, &wh) in steps.iter().zip(w) {
+                acc[st.state as usize * na + st.action as usize] += wh;
+            }
+        }
+        None => {
+            for st in steps {
+                acc[st.state as usize * na + st.action as usize] += 1.0;
+            }
+        }
     }
 }
 
@@ -1356,6 +1369,7 @@ pub(crate) fn two_sided_gradient<E>(
         entry_cost,
         buffers,
         steps,
+        step_weights: this_weights,
         helper,
         ..
     } = sampler;
@@ -1399,12 +1413,14 @@ pub(crate) fn two_sided_gradient<E>(
         let publish = Publish(&handoff);
         let (policy, kernel) = this_tables.ready();
         let (call, b) = calls[0];
+        this_weights.set(s, b);
+        let this_weights = &*this_weights;
         steps.resize_with(b.trajectories, Vec::new);
         draw_range(seed, call, b, s, 0, steps, &mut |rngs, lens, outs| {
             walk_built(pattern, initial, policy, kernel, rngs, lens, outs)
         });
         let (lam, n) = fold_batch(buffers, steps, b, s, shape.len(), |st, _, acc| {
-            visit_occupancy(s, na, st, acc)
+            visit_occupancy(this_weights, na, st, acc)
         });
         let (r_hat, baseline) = cost(&lam)?;
         let _ = publish.0.set(Some((r_hat, baseline)));
