@@ -108,6 +108,34 @@ fn same_seed_is_bit_identical_on_one_and_two_threads() {
         assert_eq!(a.xi, b.xi, "{estimator:?}");
         assert_ne!(a.xi, r3.xi, "{estimator:?}");
     }
+    // Small batches of three and six groups of trajectories (the helper thread folds the
+    // first half of a gradient batch's groups, this thread the rest) give the same bits too.
+    for batch in [20, 44] {
+        let p = PaperAppendixA::new().quick().with_batch(batch);
+        let mut s = p.settings.clone();
+        (s.k, s.k2, s.seed) = (3, 3, 9);
+        let go = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let (r, h) = solve(
+                    &p.problem,
+                    &p.set,
+                    s.clone(),
+                    p.theta0.clone(),
+                    p.xi0.clone(),
+                );
+                let log: Vec<_> = h
+                    .iter()
+                    .map(|a| (a.objective.to_bits(), a.samples))
+                    .collect();
+                (r.theta, r.xi, log)
+            })
+        };
+        assert_eq!(go(1), go(2), "batch {batch}");
+    }
 }
 
 /// A small problem where the kernel gradient's signal is strong: 4 states, 2 actions,

@@ -646,7 +646,10 @@ fn walk_built<R: Rng>(
 #[derive(Clone, Debug)]
 struct HelperSide<'a> {
     tables: Option<(LazyTables<'a>, LazyTables<'a>)>,
+    /// The gradient batch's first group of trajectories, and its later ones (which this
+    /// thread lends to the other).
     steps: Vec<Vec<Step>>,
+    later: Vec<Vec<Step>>,
     buffers: Vec<Vec<f64>>,
     weights: StepWeights,
 }
@@ -807,6 +810,13 @@ where
 /// buffer from `pool` (the parts go back to it).
 fn sum_parts(pool: &mut Vec<Vec<f64>>, parts: Vec<Vec<f64>>, dim: usize, factor: f64) -> Vec<f64> {
     let mut total = zeroed_from(pool, dim);
+    add_parts(&mut total, pool, parts);
+    total.iter_mut().for_each(|x| *x *= factor);
+    total
+}
+
+/// Adds `parts` to `total` in order; the parts go back to `pool`.
+fn add_parts(total: &mut [f64], pool: &mut Vec<Vec<f64>>, parts: Vec<Vec<f64>>) {
     for p in parts {
         for (t, x) in total.iter_mut().zip(&p) {
             *t += x;
@@ -815,8 +825,6 @@ fn sum_parts(pool: &mut Vec<Vec<f64>>, parts: Vec<Vec<f64>>, dim: usize, factor:
             pool.push(p);
         }
     }
-    total.iter_mut().for_each(|x| *x *= factor);
-    total
 }
 
 /// [`batch`] of trajectories already drawn (all `b.trajectories` of the call, in order):
@@ -830,26 +838,38 @@ fn fold_batch<F>(
     visit: F,
 ) -> (Vec<f64>, u64)
 where
-    F: Fn(&[Step], &mut Vec<f64>, &mut [f64]),
+    F: Fn(&[Step], &mut Vec<f64>, &mut Vec<f64>),
 {
-    let mut count = 0;
-    let parts: Vec<Vec<f64>> = trajectories
-        .chunks(GROUP)
-        .map(|group| {
-            let (acc, n) = fold_group(
-                group,
-                b,
-                || zeroed_from(pool, dim),
-                |st, sc, acc| visit(st, sc, acc),
-            );
-            count += n;
-            acc
-        })
-        .collect();
+    let (parts, count) = fold_groups(pool, trajectories, b, dim, visit);
     (
         sum_parts(pool, parts, dim, s.scale / b.trajectories as f64),
         count,
     )
+}
+
+/// Trajectories that start a batch's group, folded group by group ([`GROUP`] at a time)
+/// into zeroed accumulators from `pool`; returns the groups' accumulators in order and the
+/// transitions visited.
+fn fold_groups<F>(
+    pool: &mut Vec<Vec<f64>>,
+    trajectories: &[Vec<Step>],
+    b: Batch,
+    dim: usize,
+    visit: F,
+) -> (Vec<Vec<f64>>, u64)
+where
+    F: Fn(&[Step], &mut Vec<f64>, &mut Vec<f64>),
+{
+    let mut count = 0;
+    let parts = trajectories
+        .chunks(GROUP)
+        .map(|group| {
+            let (acc, n) = fold_group(group, b, || zeroed_from(pool, dim), &visit);
+            count += n;
+            acc
+        })
+        .collect();
+    (parts, count)
 }
 
 /// One group's trajectories folded in order into `new_acc()` by `visit(steps, scratch, acc)`;
@@ -1310,22 +1330,23 @@ impl ScoreOf<'_> {
 /// An estimate and the transitions sampled for it.
 pub(crate) type Estimate = (Vec<f64>, u64);
 
-/// What one side of [`two_sided_gradient`] gives the other: `r̂` and the baseline, or
-/// `None` when the occupancy side failed (or unwound) before it had them.
-type Handoff = std::sync::OnceLock<Option<(Vec<f64>, f64)>>;
+/// What one side of [`two_sided_gradient`] gives the other (`r̂` and the baseline; the
+/// gradient batch's later trajectories), or `None` when the giving side failed (or unwound)
+/// before it had it.
+type Handoff<T> = std::sync::OnceLock<Option<T>>;
 
 /// Publishes `None` on drop unless a value was published first, so the side waiting on it
 /// never waits for ever.
-struct Publish<'h>(&'h Handoff);
+struct Publish<'h, T>(&'h Handoff<T>);
 
-impl Drop for Publish<'_> {
+impl<T> Drop for Publish<'_, T> {
     fn drop(&mut self) {
         let _ = self.0.set(None);
     }
 }
 
 /// Waits, spinning, for the other side's hand-off.
-fn wait_for(handoff: &Handoff) -> &Option<(Vec<f64>, f64)> {
+fn wait_for<T>(handoff: &Handoff<T>) -> &Option<T> {
     let mut spins = 0u32;
     loop {
         if let Some(v) = handoff.get() {
@@ -1381,12 +1402,14 @@ pub(crate) fn two_sided_gradient<E>(
     let HelperSide {
         tables: h_tables,
         steps: h_steps,
+        later: h_later,
         buffers: h_buffers,
         weights: h_weights,
     } = &mut **helper.get_or_insert_with(|| {
         Box::new(HelperSide {
             tables: (!shared).then(|| (policy.clone(), kernel.clone())),
             steps: Vec::new(),
+            later: Vec::new(),
             buffers: Vec::new(),
             weights: StepWeights::default(),
         })
@@ -1408,58 +1431,107 @@ pub(crate) fn two_sided_gradient<E>(
     };
     let entry_cost = entry_cost.as_deref();
     let na = shape.n_actions;
-    let handoff = Handoff::new();
+    let ((c1, b1), (c2, b2)) = (calls[0], calls[1]);
+    this_weights.set(s, b1);
+    h_weights.set(s, b2);
+    let (this_weights, h_weights) = (&*this_weights, &*h_weights);
+    let dim = score.dim();
+    // The gradient batch's first groups (half of them, rounded up) stay with the helper; its
+    // later ones go to this thread, which folds them once it has `r̂`.
+    let first = (b2.trajectories.div_ceil(GROUP).div_ceil(2) * GROUP).min(b2.trajectories);
+    let handoff: Handoff<(Vec<f64>, f64)> = Handoff::new();
+    let later: Handoff<Vec<Vec<Step>>> = Handoff::new();
+    let mut later_buffers = std::mem::take(h_later);
     let occupancy_side = || {
         let publish = Publish(&handoff);
         let (policy, kernel) = this_tables.ready();
-        let (call, b) = calls[0];
-        this_weights.set(s, b);
-        let this_weights = &*this_weights;
-        steps.resize_with(b.trajectories, Vec::new);
-        draw_range(seed, call, b, s, 0, steps, &mut |rngs, lens, outs| {
+        steps.resize_with(b1.trajectories, Vec::new);
+        draw_range(seed, c1, b1, s, 0, steps, &mut |rngs, lens, outs| {
             walk_built(pattern, initial, policy, kernel, rngs, lens, outs)
         });
-        let (lam, n) = fold_batch(buffers, steps, b, s, shape.len(), |st, _, acc| {
+        let (lam, n) = fold_batch(buffers, steps, b1, s, shape.len(), |st, _, acc| {
             visit_occupancy(this_weights, na, st, acc)
         });
         let (r_hat, baseline) = cost(&lam)?;
         let _ = publish.0.set(Some((r_hat, baseline)));
-        Ok((lam, n))
+        let Some((r_hat, baseline)) = handoff.get().and_then(Option::as_ref) else {
+            unreachable!("just published")
+        };
+        let second = match wait_for(&later) {
+            Some(trajectories) => fold_groups(
+                buffers,
+                trajectories,
+                b2,
+                dim,
+                score_visit(score, entry_cost, na, s, h_weights, r_hat, *baseline),
+            ),
+            None => (Vec::new(), 0),
+        };
+        Ok((lam, n, second))
     };
     let gradient_side = || {
+        let publish = Publish(&later);
         let (h_policy, h_kernel) = helper_tables.ready();
-        let (call, b) = calls[1];
-        h_weights.set(s, b);
-        let h_weights = &*h_weights;
-        h_steps.resize_with(b.trajectories, Vec::new);
-        draw_range(seed, call, b, s, 0, h_steps, &mut |rngs, lens, outs| {
-            walk_built(pattern, initial, h_policy, h_kernel, rngs, lens, outs)
-        });
+        let draw = |t0: usize, out: &mut [Vec<Step>]| {
+            draw_range(seed, c2, b2, s, t0, out, &mut |rngs, lens, outs| {
+                walk_built(pattern, initial, h_policy, h_kernel, rngs, lens, outs)
+            })
+        };
+        // The second group first, so this thread can fold it while the first is drawn.
+        later_buffers.resize_with(b2.trajectories - first, Vec::new);
+        draw(first, &mut later_buffers);
+        let _ = publish.0.set(Some(std::mem::take(&mut later_buffers)));
+        h_steps.resize_with(first, Vec::new);
+        draw(0, h_steps);
         let (r_hat, baseline) = wait_for(&handoff).as_ref()?;
-        Some(fold_batch(
+        Some(fold_groups(
             h_buffers,
             h_steps,
-            b,
-            s,
-            score.dim(),
-            |st, ret, acc| {
-                returns_to_go(st, r_hat, entry_cost, na, h_weights, *baseline, ret);
-                match score {
-                    ScoreOf::Policy { policy, theta, pi } => {
-                        add_policy_score(policy, theta, pi, st, ret, acc)
-                    }
-                    ScoreOf::Kernel { kernel, xi } => {
-                        add_kernel_score(kernel, xi, entry_cost, s, st, ret, acc)
-                    }
-                }
-            },
+            b2,
+            dim,
+            score_visit(score, entry_cost, na, s, h_weights, r_hat, *baseline),
         ))
     };
     let (occupancy, gradient) = duo.join(occupancy_side, gradient_side);
-    let occupancy = occupancy?;
+    if let Some(Some(trajectories)) = later.into_inner() {
+        *h_later = trajectories;
+    }
+    let (lam, n1, second) = occupancy?;
     // The occupancy side published `r̂` (it returned `Ok`), so the helper folded.
-    let gradient = gradient.expect("the gradient side folds once r̂ is published");
-    Ok((occupancy, gradient))
+    let (parts, n2) = gradient.expect("the gradient side folds once r̂ is published");
+    let (later_parts, n3) = second;
+    // The groups' sum in order, as [`sum_parts`] adds them; each side's accumulators go back
+    // to its own pool.
+    let mut grad = zeroed_from(buffers, dim);
+    add_parts(&mut grad, h_buffers, parts);
+    add_parts(&mut grad, buffers, later_parts);
+    let factor = s.scale / b2.trajectories as f64;
+    grad.iter_mut().for_each(|x| *x *= factor);
+    Ok(((lam, n1), (grad, n2 + n3)))
+}
+
+/// Folds one trajectory into a score-function gradient: its rewards-to-go at the pseudo-cost
+/// `r_hat` (less `baseline`), then the scores of `score` weighted by them.
+fn score_visit<'v>(
+    score: ScoreOf<'v>,
+    entry_cost: Option<&'v [f64]>,
+    na: usize,
+    s: &'v EstimatorSettings,
+    w: &'v StepWeights,
+    r_hat: &'v [f64],
+    baseline: f64,
+) -> impl Fn(&[Step], &mut Vec<f64>, &mut Vec<f64>) + 'v {
+    move |st, ret, acc| {
+        returns_to_go(st, r_hat, entry_cost, na, w, baseline, ret);
+        match score {
+            ScoreOf::Policy { policy, theta, pi } => {
+                add_policy_score(policy, theta, pi, st, ret, acc)
+            }
+            ScoreOf::Kernel { kernel, xi } => {
+                add_kernel_score(kernel, xi, entry_cost, s, st, ret, acc)
+            }
+        }
+    }
 }
 
 /// The alias tables one side of [`two_sided_gradient`] draws from: its own, which it brings
