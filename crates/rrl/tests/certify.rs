@@ -304,6 +304,19 @@ fn successive_linearization_never_decreases() {
                     .objective;
                 assert!(ev.value >= f0 - 1e-12);
                 assert!(set.contains(ev.kernel.values(), 1e-9));
+                // The value is the utility at the kernel it reports (a kernel let go while the
+                // oracle ran comes back as the one that was evaluated).
+                let at_kernel = e
+                    .evaluate(mdp.gamma(), mdp.initial(), &ev.kernel, &pi, u.as_ref())
+                    .unwrap()
+                    .objective;
+                assert_eq!(
+                    ev.value.to_bits(),
+                    at_kernel.to_bits(),
+                    "{name} {set_name}: {} at its kernel, {} reported",
+                    at_kernel,
+                    ev.value
+                );
                 checked += 1;
             }
         }

@@ -176,6 +176,9 @@ pub fn robust_evaluate(
         let tc = utility.transition_cost();
         // Whether the evaluator's last evaluation is the one at `xi` (reused, not repeated).
         let mut at_xi = true;
+        // Whether `xi` (an oracle's kernel) was let go while the next oracle and evaluation
+        // ran, to be built again from its response if it is kept.
+        let mut xi_let_go = false;
         for _ in 0..settings.max_iterations {
             iterations += 1;
             // Linearize f; a cost on transitions is linear in (λ, ξ) jointly and stays as is.
@@ -189,8 +192,13 @@ pub fn robust_evaluate(
                 stopped = true;
                 break;
             }
-            // The evaluator's buffers are freed while the oracle solves its own systems.
+            // The evaluator's buffers are freed while the oracle solves its own systems, and so
+            // is `xi` when its response can build it again (only `f` and `e` are needed).
             ev.release();
+            if response.is_some() {
+                xi = nominal.clone();
+                xi_let_go = true;
+            }
             let (cand, values) = linear_oracle(mdp, set, pi, &r, tc, &mut ws, &mut lin)?;
             lin.release_krylov();
             let cand_response = Response {
@@ -204,6 +212,7 @@ pub fn robust_evaluate(
                 at_xi = fn_ > f;
                 if fn_ > f {
                     xi = cand;
+                    xi_let_go = false;
                     response = Some(cand_response);
                     f = fn_;
                     trace.push(f);
@@ -212,21 +221,26 @@ pub fn robust_evaluate(
                 break;
             }
             xi = cand;
+            xi_let_go = false;
             response = Some(cand_response);
             f = fn_;
             trace.push(f);
             e = en;
         }
         converged &= stopped;
+        // A kernel that an oracle gave goes while the other starts run (if it is the best so
+        // far), and comes back from its response at the end.
+        let goes = start < extra && response.is_some();
+        if let (true, Some(r)) = (xi_let_go && (!at_xi || !goes), &response) {
+            xi = r.kernel(mdp, set, tc, pi);
+        }
         let e = if at_xi {
             ev.last()
         } else {
             ev.evaluate(mdp.gamma(), mdp.initial(), &xi, pi, utility)?
         };
         if best.as_ref().is_none_or(|b| e.objective > b.value) {
-            // A kernel that an oracle gave goes while the other starts run, and comes back
-            // from its response at the end.
-            best_let_go = start < extra && response.is_some();
+            best_let_go = goes;
             best = Some(RobustEvaluation {
                 value: e.objective,
                 occupancy: e.occupancy.clone(),
