@@ -1,6 +1,7 @@
 //! A 100,000-state Garnet (4 actions, 10 next states) solves, evaluates and certifies from the
-//! command line within 2 GiB of memory per process (issue: scale). Ignored in the quick suite
-//! (about a minute); the README's test command (`-- --include-ignored`) runs it.
+//! command line within 2 GiB of memory per process, and within 3 times the model's own size
+//! (issue: scale). Ignored in the quick suite (about three minutes); the README's test command
+//! (`-- --include-ignored`) runs it.
 
 #![cfg(unix)]
 
@@ -54,7 +55,7 @@ fn head(p: &std::path::Path) -> Head {
 }
 
 #[test]
-#[ignore = "about a minute: the README's test command runs it (--include-ignored)"]
+#[ignore = "about three minutes: the README's test command runs it (--include-ignored)"]
 fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
     let dir = tempfile::tempdir().unwrap();
     let problem = dir.path().join("garnet.toml");
@@ -131,6 +132,49 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
     let ve = head(&evaluated).values;
     let worst = max_diff(&vs, &ve);
     assert!(worst <= 2e-6, "evaluate differs from solve by {worst}");
+
+    // A convex utility too (state entropy, the uniform policy): successive linearization from
+    // 4 starts, each step an oracle call (robust policy evaluation) and a linearization.
+    let entropy = dir.path().join("entropy.toml");
+    std::fs::write(
+        &entropy,
+        std::fs::read_to_string(&problem).unwrap().replace(
+            "[solver]",
+            "[utility]\nkind = \"state-entropy\"\noccupancy = \"normalized\"\n\n[solver]",
+        ),
+    )
+    .unwrap();
+    let entropy_out = dir.path().join("entropy.json");
+    let uniform = dir.path().join("uniform.json");
+    let row = "[0.25,0.25,0.25,0.25]";
+    std::fs::write(
+        &uniform,
+        format!("{{\"policy\": [{}]}}", vec![row; 100_000].join(",")),
+    )
+    .unwrap();
+    let (code, peak) = run(&[
+        "--quiet",
+        "evaluate",
+        entropy.to_str().unwrap(),
+        "--policy",
+        uniform.to_str().unwrap(),
+        "--out",
+        entropy_out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "state-entropy evaluate");
+    eprintln!("state-entropy evaluate peaked at {peak:.0} MiB");
+    assert!(
+        peak < limit.min(small),
+        "state-entropy evaluate peaked at {peak:.0} MiB"
+    );
+    let e = head(&entropy_out);
+    // Σ d log d of a state distribution lies in [−ln S, 0].
+    assert!(
+        e.status == "converged" && (-(100_000f64.ln())..=0.0).contains(&e.worst_case),
+        "state entropy: {} {}",
+        e.status,
+        e.worst_case
+    );
 
     let (code, peak) = run(&[
         "--quiet",

@@ -224,3 +224,68 @@ fn auto_falls_back_to_lu_when_dense_gmres_stalls() {
 fn auto_falls_back_to_sparse_lu_when_sparse_gmres_stalls() {
     cycle_falls_back(false, "sparse-lu");
 }
+
+/// A linearization (the occupancy solve alone) gives `evaluate`'s `f`, `λ`, `r = ∇f` and
+/// expected costs on transitions bit for bit, and no values; the evaluation after it is whole
+/// again. State entropy on a Garnet; a linear cost with costs on transitions on a CRAAM model.
+#[test]
+fn a_linearization_is_the_evaluation_without_its_values() {
+    use rrl::utility::{OnTransitions, Utility};
+    use std::sync::Arc;
+    let text = "idstatefrom,idaction,idstateto,probability,reward\n\
+                0,0,0,0.3,1\n0,0,1,0.7,2\n0,1,2,0.5,0\n0,1,1,0.5,3\n\
+                1,0,2,0.6,1\n1,0,0,0.4,-1\n1,1,1,1.0,0.5\n\
+                2,0,0,0.2,2\n2,0,1,0.3,1\n2,0,2,0.5,0\n2,1,0,1.0,1\n";
+    let craam = rrl::model::craam::parse(text, 0.9).unwrap();
+    let tc = craam
+        .transition_cost()
+        .expect("costs on transitions")
+        .clone();
+    let cases: Vec<(rrl::model::Mdp, Arc<dyn Utility>)> = vec![
+        (
+            rrl::model::generators::garnet(300, 3, 5, 0.95, 4),
+            Arc::new(StateEntropy),
+        ),
+        (
+            craam.clone(),
+            Arc::new(OnTransitions::new(
+                Box::new(Linear::new(craam.cost().to_vec())),
+                tc,
+            )),
+        ),
+    ];
+    for (mdp, u) in &cases {
+        let shape = Shape::new(mdp.n_states(), mdp.n_actions());
+        let pi = random_policy(8, mdp.n_states(), mdp.n_actions());
+        let mut ev = Evaluator::new(shape, EvalSettings::default());
+        let full = ev
+            .evaluate(mdp.gamma(), mdp.initial(), mdp.kernel(), &pi, u.as_ref())
+            .unwrap()
+            .clone();
+        let mut other = Evaluator::new(shape, EvalSettings::default());
+        let lin = other
+            .linearize(mdp.gamma(), mdp.initial(), mdp.kernel(), &pi, u.as_ref())
+            .unwrap()
+            .clone();
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let name = u.name();
+        assert_eq!(full.objective.to_bits(), lin.objective.to_bits(), "{name}");
+        assert_eq!(bits(&full.occupancy), bits(&lin.occupancy), "{name}");
+        assert_eq!(bits(&full.pseudo_cost), bits(&lin.pseudo_cost), "{name}");
+        assert_eq!(
+            bits(&full.expected_cost),
+            bits(&lin.expected_cost),
+            "{name}"
+        );
+        assert!(lin.v.is_empty() && lin.q.is_empty(), "{name}");
+        if u.transition_cost().is_some() {
+            assert_eq!(lin.expected_cost.len(), shape.len(), "{name}");
+        }
+        assert!(full.v.len() == mdp.n_states() && full.q.len() == shape.len());
+        let again = other
+            .evaluate(mdp.gamma(), mdp.initial(), mdp.kernel(), &pi, u.as_ref())
+            .unwrap();
+        assert_eq!(bits(&again.v), bits(&full.v), "{name}");
+        assert_eq!(bits(&again.q), bits(&full.q), "{name}");
+    }
+}

@@ -199,6 +199,12 @@ impl Evaluator {
         }
     }
 
+    /// Frees the linear solver's Krylov vectors (up to `restart + 1` state-length vectors),
+    /// keeping [`Self::last`]. Results do not depend on it.
+    pub fn release_krylov(&mut self) {
+        self.linear.release_krylov();
+    }
+
     /// Frees what is kept for the next evaluation: the linear solver's Krylov vectors (up to
     /// `restart + 1` state-length vectors) and the last evaluation's arrays (occupancy,
     /// pseudo-cost, values, `Q`: [`Self::last`] is empty until the next evaluation, which
@@ -375,6 +381,37 @@ impl Evaluator {
         utility: &dyn Utility,
         floor: f64,
     ) -> Result<&Evaluation, EvalError> {
+        self.evaluate_parts(gamma, initial, p, vals, pi, utility, floor, true)
+    }
+
+    /// What a linearization of `f` at `λ_{π,ξ}` needs: `f`, `λ` and `r = ∇f` (plus the
+    /// expected costs on transitions), the same bits as [`Self::evaluate`]'s, from the
+    /// occupancy solve alone; [`Self::last`]'s `v` and `Q` are left empty.
+    pub fn linearize(
+        &mut self,
+        gamma: f64,
+        initial: &[f64],
+        kernel: &Kernel,
+        pi: &[f64],
+        utility: &dyn Utility,
+    ) -> Result<&Evaluation, EvalError> {
+        let (p, vals) = (kernel.pattern(), kernel.values());
+        self.evaluate_parts(gamma, initial, p, vals, pi, utility, BOUNDARY_FLOOR, false)
+    }
+
+    /// [`Self::evaluate_floored`], the value solve (`v`, `Q`) only if `values`.
+    #[allow(clippy::too_many_arguments)]
+    fn evaluate_parts(
+        &mut self,
+        gamma: f64,
+        initial: &[f64],
+        p: &Pattern,
+        vals: &[f64],
+        pi: &[f64],
+        utility: &dyn Utility,
+        floor: f64,
+        values: bool,
+    ) -> Result<&Evaluation, EvalError> {
         let shape = self.eval.shape;
         let (ns, na) = (shape.n_states, shape.n_actions);
         self.check(p, vals, initial, pi)?;
@@ -393,7 +430,7 @@ impl Evaluator {
             (&mut e.state_occupancy, ns),
             (&mut e.occupancy, shape.len()),
             (&mut e.pseudo_cost, shape.len()),
-            (&mut e.v, ns),
+            (&mut e.v, if values { ns } else { 0 }),
         ] {
             buf.resize(n, 0.0);
         }
@@ -450,6 +487,17 @@ impl Evaluator {
                 e.entry_key = None;
             }
         }
+        if !values {
+            e.v = Vec::new();
+            e.q = Vec::new();
+            e.report = SolveReport {
+                method: self.linear.method_name(),
+                iterations: it_d,
+                residual_occupancy: res_d,
+                residual_value: 0.0,
+            };
+            return finite(utility, &self.eval);
+        }
         for s in 0..ns {
             self.rhs[s] = (0..na)
                 .map(|a| pi[s * na + a] * e.pseudo_cost[s * na + a])
@@ -477,14 +525,19 @@ impl Evaluator {
                 *qi = r[r0 + i] + gamma * acc;
             }
         });
-        if !e.objective.is_finite() {
-            return Err(EvalError::Utility(UtilityError::Invalid {
-                utility: utility.name(),
-                message: format!("f(λ) = {} is not finite", e.objective),
-            }));
-        }
-        Ok(&self.eval)
+        finite(utility, &self.eval)
     }
+}
+
+/// The evaluation, or the error that its `f(λ)` is not finite.
+fn finite<'e>(utility: &dyn Utility, e: &'e Evaluation) -> Result<&'e Evaluation, EvalError> {
+    if !e.objective.is_finite() {
+        return Err(EvalError::Utility(UtilityError::Invalid {
+            utility: utility.name(),
+            message: format!("f(λ) = {} is not finite", e.objective),
+        }));
+    }
+    Ok(e)
 }
 
 /// `f(λ)`, or `f(max(λ, δ))` (and `true`) where `f` is not defined at `λ` and `floor > 0`.

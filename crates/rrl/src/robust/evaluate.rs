@@ -167,7 +167,7 @@ pub fn robust_evaluate(
             };
             (xi, Some(response))
         };
-        let mut e = ev.evaluate(mdp.gamma(), mdp.initial(), &xi, pi, utility)?;
+        let mut e = ev.linearize(mdp.gamma(), mdp.initial(), &xi, pi, utility)?;
         let mut f = e.objective;
         let mut trace = vec![f];
         let mut stopped = false;
@@ -206,7 +206,7 @@ pub fn robust_evaluate(
                 transition: true,
                 values,
             };
-            let en = ev.evaluate(mdp.gamma(), mdp.initial(), &cand, pi, utility)?;
+            let en = ev.linearize(mdp.gamma(), mdp.initial(), &cand, pi, utility)?;
             let fn_ = en.objective;
             if fn_ <= f + settings.tolerance * f.abs().max(1e-300) {
                 at_xi = fn_ > f;
@@ -232,12 +232,13 @@ pub fn robust_evaluate(
         // far), and comes back from its response at the end.
         let goes = start < extra && response.is_some();
         if let (true, Some(r)) = (xi_let_go && (!at_xi || !goes), &response) {
+            ev.release_krylov();
             xi = r.kernel(mdp, set, tc, pi);
         }
         let e = if at_xi {
             ev.last()
         } else {
-            ev.evaluate(mdp.gamma(), mdp.initial(), &xi, pi, utility)?
+            ev.linearize(mdp.gamma(), mdp.initial(), &xi, pi, utility)?
         };
         if best.as_ref().is_none_or(|b| e.objective > b.value) {
             best_let_go = goes;
@@ -253,6 +254,7 @@ pub fn robust_evaluate(
         }
     }
     let mut best = best.expect("at least the nominal start");
+    drop(ev);
     if let (true, Some(r)) = (best_let_go, &best.response) {
         best.kernel = r.kernel(mdp, set, utility.transition_cost(), pi);
     }
