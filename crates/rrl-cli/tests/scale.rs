@@ -134,7 +134,8 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
     assert!(worst <= 2e-6, "evaluate differs from solve by {worst}");
 
     // A convex utility too (state entropy, the uniform policy): successive linearization from
-    // 4 starts, each step an oracle call (robust policy evaluation) and a linearization.
+    // 4 starts, each step an oracle call (robust policy evaluation) and a linearization. It
+    // peaks at about 143 MiB.
     let entropy = dir.path().join("entropy.toml");
     std::fs::write(
         &entropy,
