@@ -1364,13 +1364,15 @@ fn wait_for<T>(handoff: &Handoff<T>) -> &Option<T> {
 /// One score-function gradient estimate of Algorithm 1 (an occupancy batch, then a
 /// gradient batch weighted by the pseudo-cost at its `λ̂`) on two threads: this thread draws
 /// the occupancy batch `calls[0]`, folds `λ̂` and hands it to `cost`, which returns `r̂` and
-/// the baseline; meanwhile `duo`'s helper draws the gradient batch `calls[1]` from its own
-/// copy of the alias tables and, once `r̂` is there, folds the gradient of `score`. Each side
-/// draws and folds what [`occupancy_estimate`] and [`policy_gradient_estimate`] or
-/// [`kernel_gradient_estimate`] do on one thread, so the results are the same bits; only `r̂`
-/// and the gradient cross between the threads. Returns `λ̂` and the gradient, each with the
-/// transitions sampled for it, or `cost`'s error. Meant for batches and models too small for
-/// the rayon pool.
+/// the baseline; meanwhile `duo`'s helper draws the gradient batch `calls[1]` (its later
+/// groups of trajectories first, which it hands over) from its own copy of the alias tables
+/// (or from shared ones, for a large kernel). Once `r̂` is there, the helper folds the first
+/// half of the batch's groups and this thread the later ones. The groups, accumulators and
+/// sums are those of [`occupancy_estimate`] and [`policy_gradient_estimate`] or
+/// [`kernel_gradient_estimate`] on one thread, so the results are the same bits; only `r̂`,
+/// the later trajectories and the helper's group sums cross between the threads. Returns `λ̂`
+/// and the gradient, each with the transitions sampled for it, or `cost`'s error. Meant for
+/// batches and models too small for the rayon pool.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn two_sided_gradient<E>(
     sampler: &mut Sampler<'_>,
