@@ -518,19 +518,42 @@ impl<'a> Algorithm1<'a> {
         let calls = [(call, b1), (call + 1, b2)];
         let duo =
             (self.duo.as_mut()).filter(|_| sample::small_batch(b1) && sample::small_batch(b2));
-        let mut grad = if let (Some(duo), false) = (duo, self.s.estimator == Estimator::ModelBased)
-        {
-            // Both batches at once, one on each thread (the same bits as below).
-            let (est, estimator, utility) = (&self.est, self.s.estimator, p.utility.as_ref());
-            let cost = |lam: &[f64]| {
-                let mut r_hat = vec![0.0; shape.len()];
-                sample::pseudo_cost_estimate(utility, shape, lam, est, &mut r_hat)?;
-                let baseline = match estimator {
-                    Estimator::Baseline => sample::scalar_baseline(lam, &r_hat),
-                    _ => 0.0,
-                };
-                Ok::<_, SolveError>((r_hat, baseline))
+        // `r̂` at the occupancy batch's `λ̂`, and the baseline the estimator subtracts.
+        let (est, estimator, utility) = (&self.est, self.s.estimator, p.utility.as_ref());
+        let cost = |lam: &[f64]| {
+            let mut r_hat = vec![0.0; shape.len()];
+            sample::pseudo_cost_estimate(utility, shape, lam, est, &mut r_hat)?;
+            let baseline = match estimator {
+                Estimator::Baseline => sample::scalar_baseline(lam, &r_hat),
+                _ => 0.0,
             };
+            Ok::<_, SolveError>((r_hat, baseline))
+        };
+        let mut grad = if estimator == Estimator::ModelBased {
+            if let Some(duo) = duo {
+                self.sampler.predraw(duo, seed, est, calls);
+            }
+            let (c1, n1) = sample::transition_counts(&mut self.sampler, seed, call, b1, &self.est);
+            let (c2, n2) =
+                sample::transition_counts(&mut self.sampler, seed, call + 1, b2, &self.est);
+            self.samples += n1 + n2;
+            let (gt, gx) = self.model_based.estimate(
+                p,
+                &mut self.ws,
+                &self.theta,
+                &self.xi,
+                &c1,
+                &c2,
+                self.s.jackknife,
+                self.s.floor,
+            )?;
+            if theta_side {
+                gt
+            } else {
+                gx
+            }
+        } else if let Some(duo) = duo {
+            // Both batches at once, one on each thread (the same bits as below).
             let score = if theta_side {
                 sample::ScoreOf::Policy {
                     policy: p.policy.as_ref(),
@@ -556,42 +579,10 @@ impl<'a> Algorithm1<'a> {
             self.sampler.recycle(lam);
             self.samples += n1 + n2;
             grad
-        } else if self.s.estimator == Estimator::ModelBased {
-            if let Some(duo) = self
-                .duo
-                .as_mut()
-                .filter(|_| sample::small_batch(b1) && sample::small_batch(b2))
-            {
-                self.sampler.predraw(duo, seed, &self.est, calls);
-            }
-            let (c1, n1) = sample::transition_counts(&mut self.sampler, seed, call, b1, &self.est);
-            let (c2, n2) =
-                sample::transition_counts(&mut self.sampler, seed, call + 1, b2, &self.est);
-            self.samples += n1 + n2;
-            let (gt, gx) = self.model_based.estimate(
-                p,
-                &mut self.ws,
-                &self.theta,
-                &self.xi,
-                &c1,
-                &c2,
-                self.s.jackknife,
-                self.s.floor,
-            )?;
-            if theta_side {
-                gt
-            } else {
-                gx
-            }
         } else {
             let (sampler, pi) = (&mut self.sampler, &self.pi);
-            let (lam, n1) = sample::occupancy_estimate(sampler, seed, call, b1, &self.est, shape);
-            let mut r_hat = vec![0.0; shape.len()];
-            sample::pseudo_cost_estimate(p.utility.as_ref(), shape, &lam, &self.est, &mut r_hat)?;
-            let baseline = match self.s.estimator {
-                Estimator::Baseline => sample::scalar_baseline(&lam, &r_hat),
-                _ => 0.0,
-            };
+            let (lam, n1) = sample::occupancy_estimate(sampler, seed, call, b1, est, shape);
+            let (r_hat, baseline) = cost(&lam)?;
             sampler.recycle(lam);
             let (grad, n2) = if theta_side {
                 sample::policy_gradient_estimate(
