@@ -157,24 +157,33 @@ fn fill_table(
 /// Rows up to this long build their tables with [`vose_small`].
 const SMALL_TABLE: usize = 64;
 
-/// Rows built side by side in [`vose_rows`].
+/// Rows built side by side in [`vose_rows`] by [`fill_rows`].
 const ROW_LANES: usize = 4;
 
-/// [`vose_small`] for [`ROW_LANES`] consecutive rows of `lens[i]` (at most [`SMALL_TABLE`])
-/// entries each, stored back to back in `w` and in the table slices: their pops and pushes
-/// taken in lockstep, so that one row's chain of dependent steps overlaps the others'. Each
-/// row's steps are its own, so its table is the one [`vose_small`] builds.
-fn vose_rows(w: &[f64], lens: [usize; ROW_LANES], threshold: &mut [f64], alias: &mut [u32]) {
-    let mut start = [0usize; ROW_LANES];
-    for i in 1..ROW_LANES {
+/// Vose's construction ([`vose`]) for `N` consecutive rows of `lens[i]` (at most
+/// [`SMALL_TABLE`]) entries each, stored back to back in `w` and in the table slices: the
+/// stacks on the stack and without data-dependent branches (whether an entry is small is a
+/// coin flip to the branch predictor), the rows' pops and pushes taken in lockstep so that one
+/// row's chain of dependent steps overlaps the others'. Each row's stacks, pops and pushes are
+/// [`vose`]'s, so its table is the same.
+fn vose_rows<const N: usize>(
+    w: &[f64],
+    lens: [usize; N],
+    threshold: &mut [f64],
+    alias: &mut [u32],
+) {
+    let mut start = [0usize; N];
+    for i in 1..N {
         start[i] = start[i - 1] + lens[i - 1];
     }
-    let mut p = [[0.0f64; SMALL_TABLE]; ROW_LANES];
-    let mut small = [[0u8; SMALL_TABLE + 1]; ROW_LANES];
-    let mut large = [[0u8; SMALL_TABLE + 1]; ROW_LANES];
-    let (mut ns, mut nl) = ([0usize; ROW_LANES], [0usize; ROW_LANES]);
-    for i in 0..ROW_LANES {
+    let mut p = [[0.0f64; SMALL_TABLE]; N];
+    // Each stack's top is at its length − 1; a slot past the top may hold anything.
+    let mut small = [[0u8; SMALL_TABLE + 1]; N];
+    let mut large = [[0u8; SMALL_TABLE + 1]; N];
+    let (mut ns, mut nl) = ([0usize; N], [0usize; N]);
+    for i in 0..N {
         let (n, wi) = (lens[i], &w[start[i]..start[i] + lens[i]]);
+        debug_assert!(n <= SMALL_TABLE);
         let total: f64 = wi.iter().sum();
         for (pj, x) in p[i].iter_mut().zip(wi) {
             *pj = x / total * n as f64;
@@ -189,7 +198,7 @@ fn vose_rows(w: &[f64], lens: [usize; ROW_LANES], threshold: &mut [f64], alias: 
     }
     loop {
         let mut busy = false;
-        for i in 0..ROW_LANES {
+        for i in 0..N {
             if ns[i] == 0 || nl[i] == 0 {
                 continue;
             }
@@ -200,6 +209,7 @@ fn vose_rows(w: &[f64], lens: [usize; ROW_LANES], threshold: &mut [f64], alias: 
             threshold[start[i] + sj] = p[i][sj];
             alias[start[i] + sj] = l as u32;
             p[i][l] -= 1.0 - p[i][sj];
+            // `l` moves from the large stack to the small one when it has dropped below 1.
             let moved = (p[i][l] < 1.0) as usize;
             small[i][ns[i]] = l as u8;
             ns[i] += moved;
@@ -209,7 +219,7 @@ fn vose_rows(w: &[f64], lens: [usize; ROW_LANES], threshold: &mut [f64], alias: 
             break;
         }
     }
-    for i in 0..ROW_LANES {
+    for i in 0..N {
         for &j in large[i][..nl[i]].iter().chain(&small[i][..ns[i]]) {
             threshold[start[i] + j as usize] = 1.0;
             alias[start[i] + j as usize] = j as u32;
@@ -217,44 +227,9 @@ fn vose_rows(w: &[f64], lens: [usize; ROW_LANES], threshold: &mut [f64], alias: 
     }
 }
 
-/// [`vose`] for a row of at most [`SMALL_TABLE`] entries, its stacks on the stack and without
-/// data-dependent branches (whether an entry is small is a coin flip to the branch predictor):
-/// the same stacks, pops and pushes, so the same table.
+/// [`vose_rows`] for one row of at most [`SMALL_TABLE`] entries.
 fn vose_small(w: &[f64], threshold: &mut [f64], alias: &mut [u32]) {
-    let n = w.len();
-    debug_assert!(n <= SMALL_TABLE);
-    let mut p = [0.0f64; SMALL_TABLE];
-    let total: f64 = w.iter().sum();
-    for (pi, x) in p.iter_mut().zip(w) {
-        *pi = x / total * n as f64;
-    }
-    // Each stack's top is at its length − 1; a slot past the top may hold anything.
-    let (mut small, mut large) = ([0u8; SMALL_TABLE + 1], [0u8; SMALL_TABLE + 1]);
-    let (mut ns, mut nl) = (0usize, 0usize);
-    for (i, &v) in p[..n].iter().enumerate() {
-        small[ns] = i as u8;
-        large[nl] = i as u8;
-        let is_small = (v < 1.0) as usize;
-        ns += is_small;
-        nl += 1 - is_small;
-    }
-    while ns > 0 && nl > 0 {
-        let s = small[ns - 1] as usize;
-        let l = large[nl - 1] as usize;
-        ns -= 1;
-        threshold[s] = p[s];
-        alias[s] = l as u32;
-        p[l] -= 1.0 - p[s];
-        // `l` moves from the large stack to the small one when it has dropped below 1.
-        let moved = (p[l] < 1.0) as usize;
-        small[ns] = l as u8;
-        ns += moved;
-        nl -= moved;
-    }
-    for &i in large[..nl].iter().chain(&small[..ns]) {
-        threshold[i as usize] = 1.0;
-        alias[i as usize] = i as u32;
-    }
+    vose_rows(w, [w.len()], threshold, alias);
 }
 
 /// Vose's construction with the stacks `small`, `large` and the scratch `p` (`w.len()` long).
