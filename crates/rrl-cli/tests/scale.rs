@@ -201,3 +201,58 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
         "certificate {lower} .. {upper}"
     );
 }
+
+/// State entropy at 10,000 states certifies by its Lagrangian dual (the conic program's
+/// factorization would fill in to a dense block): a valid bound below the worst case, within
+/// 3 times the model's memory (about 5.2 MiB: 400,000 transitions, 40,000 pairs).
+#[test]
+#[ignore = "about 20 seconds: the README's test command runs it (--include-ignored)"]
+fn garnet_10k_certifies_state_entropy_by_its_dual() {
+    let dir = tempfile::tempdir().unwrap();
+    let problem = dir.path().join("garnet.toml");
+    std::fs::write(
+        &problem,
+        "[mdp]\nsource = \"garnet\"\nstates = 10000\nactions = 4\nbranching = 10\nseed = 7\n\
+         gamma = 0.99\n\n[ambiguity]\nset = \"s-rect-l1\"\nradius = 0.1\nsupport = \"nominal\"\n\n\
+         [utility]\nkind = \"state-entropy\"\n\n[solver]\nalgorithm = \"algorithm1\"\n",
+    )
+    .unwrap();
+    let uniform = dir.path().join("uniform.json");
+    let row = "[0.25,0.25,0.25,0.25]";
+    std::fs::write(
+        &uniform,
+        format!("{{\"policy\": [{}]}}", vec![row; 10_000].join(",")),
+    )
+    .unwrap();
+    let out = dir.path().join("certify.json");
+    let (code, peak) = run(&[
+        "--quiet",
+        "certify",
+        problem.to_str().unwrap(),
+        "--policy",
+        uniform.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "certify");
+    eprintln!("state-entropy certify at 10k peaked at {peak:.0} MiB");
+    // The process's own floor (binary, threads, allocator) is about 9 MiB (a two-state
+    // model's certify); it peaks at about 24 MiB.
+    assert!(peak < 12.0 + 3.0 * 5.2, "peaked at {peak:.0} MiB");
+    let c = read_json(&out);
+    let (upper, lower) = (
+        c["worst_case"].as_f64().unwrap(),
+        c["lower_bound"].as_f64().unwrap(),
+    );
+    let message = c["message"].as_str().unwrap();
+    // Σ d log d with mass 1/(1 − γ) = 100 over 10,000 states is at least 100 ln(100/10,000)
+    // (Jensen) under every kernel, so every kernel's minimum is too: a bound far below that
+    // would be useless. This one is within 0.002 of it (the kernels nearly reach the uniform
+    // occupancy).
+    let floor = 100.0 * (100.0f64 / 10_000.0).ln();
+    assert!(
+        c["status"] == "converged" && floor - 0.01 <= lower && lower <= upper,
+        "{message}"
+    );
+    assert!(message.contains("lagrangian dual"), "{message}");
+}

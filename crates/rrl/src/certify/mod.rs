@@ -21,6 +21,20 @@ use crate::robust::{
 };
 use crate::utility::{ConicForm, ConstraintForm, Linear, Shape, Utility};
 
+mod dual;
+
+/// Models with more states than this get no conic program: its sparse factorization fills in
+/// (the occupancy constraints of a random model couple every state with every other), which
+/// at 2,000 states takes 100 s and 1.4 GB and at 100,000 would need a dense state-by-state
+/// block (80 GB). Above it a convex utility's bound comes from its Lagrangian dual (separable
+/// utilities) or Frank-Wolfe, both linear in the model's size per step.
+pub const CONIC_MAX_STATES: usize = 1_000;
+
+/// Exact evaluations (two linear solves each) that the dual bound of a model above
+/// [`CONIC_MAX_STATES`] may spend; Frank-Wolfe gets half as many iterations (an iteration
+/// costs two evaluations and a policy iteration).
+pub const SCALE_EVALUATIONS: usize = 100;
+
 /// Why a bound could not be computed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CertifyError {
@@ -95,7 +109,7 @@ impl Program {
         let neg = |v: Vec<(usize, f64)>| v.into_iter().map(|(j, c)| (j, -c)).collect();
         self.exp((vec![(t, 1.0)], 0.0), (neg(xs), 0.0), (neg(ys), y0));
     }
-    fn solve(self) -> Result<(Vec<f64>, f64, f64, SolverStatus), CertifyError> {
+    fn solve(self) -> Result<Solved, CertifyError> {
         let m = self.rows.len();
         let mut trip = std::collections::BTreeMap::<(usize, usize), f64>::new();
         let mut b = Vec::with_capacity(m);
@@ -136,12 +150,13 @@ impl Program {
             })?;
         solver.solve();
         let sol = &solver.solution;
-        Ok((
-            sol.x.clone(),
-            sol.obj_val + self.constant,
-            sol.obj_val_dual + self.constant,
-            sol.status,
-        ))
+        Ok(Solved {
+            x: sol.x.clone(),
+            primal: sol.obj_val + self.constant,
+            dual: sol.obj_val_dual + self.constant,
+            status: sol.status,
+            z: sol.z.clone(),
+        })
     }
 }
 
@@ -348,7 +363,11 @@ fn mdp_bound(
     }))
 }
 
-/// `min_π f(λ_{π,ξ})` for the kernel `kernel` (on any pattern).
+/// `min_π f(λ_{π,ξ})` for the kernel `kernel` (on any pattern): an exact MDP solve for a linear
+/// utility; up to [`CONIC_MAX_STATES`] states the conic program, above it the Lagrangian dual
+/// fed by mirror descent (separable utilities: state or state-action entropy, KL imitation,
+/// distance, each with linear terms) or else Frank-Wolfe, each within [`SCALE_EVALUATIONS`];
+/// Frank-Wolfe for a utility without a conic form.
 pub fn lower_bound(
     mdp: &Mdp,
     kernel: &Kernel,
@@ -371,6 +390,15 @@ pub fn lower_bound(
         },
         Err(form) => form,
     };
+    if mdp.n_states() > CONIC_MAX_STATES {
+        let len = mdp.n_states() * mdp.n_actions();
+        return match dual::Separable::of(&form, len) {
+            Some(sep) => {
+                dual::mirror_descent(mdp, kernel, utility, eval, &sep, 1e-8, SCALE_EVALUATIONS)
+            }
+            None => frank_wolfe(mdp, kernel, utility, eval, 1e-9, SCALE_EVALUATIONS / 2),
+        };
+    }
     conic_bound(mdp, kernel, utility, eval, &form)
 }
 
@@ -382,6 +410,51 @@ fn conic_bound(
     eval: &EvalSettings,
     form: &ConicForm,
 ) -> Result<LowerBound, CertifyError> {
+    let shape = Shape::new(mdp.n_states(), mdp.n_actions());
+    let g = mdp.gamma();
+    let solved = conic_program(mdp, kernel, eval, form)?;
+    let (x, primal_obj, dual_obj, status) = (solved.x, solved.primal, solved.dual, solved.status);
+    let method = match status {
+        SolverStatus::Solved => "conic (solved)",
+        SolverStatus::AlmostSolved => "conic (almost solved)",
+        other => {
+            return Err(CertifyError::Conic {
+                status: format!("{other:?}"),
+            })
+        }
+    };
+    let policy = policy_from(mdp, &x[..shape.len()]);
+    let mut ev = Evaluator::new(shape, eval.clone());
+    let e = ev.evaluate(g, mdp.initial(), kernel, &policy, utility)?;
+    Ok(LowerBound {
+        value: dual_obj.min(primal_obj).min(e.objective),
+        primal: e.objective,
+        policy,
+        occupancy: e.occupancy.clone(),
+        method: method.into(),
+        status: crate::solve::Status::Converged,
+    })
+}
+
+/// What clarabel returned for the occupancy program: the variables (`λ` first), the primal
+/// and dual objectives, the status and the multipliers of the rows (the flow rows first, one
+/// per state).
+struct Solved {
+    x: Vec<f64>,
+    primal: f64,
+    dual: f64,
+    status: SolverStatus,
+    #[cfg_attr(not(test), allow(dead_code))]
+    z: Vec<f64>,
+}
+
+/// The conic program of `min f(λ)` over the occupancy polytope of `kernel`, solved.
+fn conic_program(
+    mdp: &Mdp,
+    kernel: &Kernel,
+    eval: &EvalSettings,
+    form: &ConicForm,
+) -> Result<Solved, CertifyError> {
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let (ns, na) = (shape.n_states, shape.n_actions);
     let g = mdp.gamma();
@@ -417,27 +490,7 @@ fn conic_bound(
         }
     }
     add_form(&mut pr, form, 1.0, shape).map_err(|status| CertifyError::Conic { status })?;
-    let (x, primal_obj, dual_obj, status) = pr.solve()?;
-    let method = match status {
-        SolverStatus::Solved => "conic (solved)",
-        SolverStatus::AlmostSolved => "conic (almost solved)",
-        other => {
-            return Err(CertifyError::Conic {
-                status: format!("{other:?}"),
-            })
-        }
-    };
-    let policy = policy_from(mdp, &x[..ns * na]);
-    let mut ev = Evaluator::new(shape, eval.clone());
-    let e = ev.evaluate(g, mdp.initial(), kernel, &policy, utility)?;
-    Ok(LowerBound {
-        value: dual_obj.min(primal_obj).min(e.objective),
-        primal: e.objective,
-        policy,
-        occupancy: e.occupancy.clone(),
-        method: method.into(),
-        status: crate::solve::Status::Converged,
-    })
+    pr.solve()
 }
 
 /// Frank-Wolfe on the occupancy polytope of `kernel`: the linear oracle is an MDP solve with
@@ -560,6 +613,10 @@ pub struct Certificate {
     pub bound_policy: Vec<f64>,
     /// How each kernel's bound was computed, with its value.
     pub bounds: Vec<(String, f64)>,
+    /// How the best bound was computed (its entry of `bounds`) and whether its method reached
+    /// its accuracy: a bound that did not is still valid, only weaker than the kernel's
+    /// minimum.
+    pub bound_method: (String, crate::solve::Status),
     /// What makes the certificate unusable, if anything: a kernel outside the set or a gap
     /// negative beyond the solvers' tolerance (`GAP_TOLERANCE` relative). Callers report such a
     /// certificate as a failure, never as an answer.
@@ -599,6 +656,10 @@ enum Kept {
     Extra(usize),
 }
 
+/// The best bound so far: its value, its kernel, the best response to it, its label and its
+/// method's status.
+type Best = (f64, Kept, Vec<f64>, (String, crate::solve::Status));
+
 /// The lower bounds at candidate kernels, each kernel bounded in turn: the best one is kept
 /// (or how to find it again), the others go once their bound is known (a kernel-length array
 /// each), so that kernels may be let go while the others are bounded.
@@ -606,7 +667,7 @@ struct Candidates<'a> {
     mdp: &'a Mdp,
     utility: &'a dyn Utility,
     eval: &'a EvalSettings,
-    best: Option<(f64, Kept, Vec<f64>)>,
+    best: Option<Best>,
     bounds: Vec<(String, f64)>,
 }
 
@@ -623,10 +684,10 @@ impl Candidates<'_> {
         keep: impl FnOnce() -> Kept,
     ) -> Result<(), CertifyError> {
         let lb = lower_bound(self.mdp, k, self.utility, self.eval)?;
-        self.bounds
-            .push((format!("{name}: {}", lb.method), lb.value));
+        let label = format!("{name}: {}", lb.method);
+        self.bounds.push((label.clone(), lb.value));
         if self.best.as_ref().is_none_or(|b| lb.value > b.0) {
-            self.best = Some((lb.value, keep(), lb.policy));
+            self.best = Some((lb.value, keep(), lb.policy, (label, lb.status)));
         }
         Ok(())
     }
@@ -635,6 +696,7 @@ impl Candidates<'_> {
     fn repeat(&mut self, j: usize, name: &str) {
         let (label, value) = self.bounds[j].clone();
         self.bounds.push((format!("{name}: as {label}"), value));
+        // Not strictly better: the best stays where it is.
     }
 }
 
@@ -863,7 +925,8 @@ fn certify_at(
     }
     let Candidates { best, bounds, .. } = cands;
     let worst = worst.unwrap_or_else(|rebuild| rebuild());
-    let (lower, bound_kernel, bound_policy) = best.expect("at least the nominal kernel");
+    let (lower, bound_kernel, bound_policy, bound_method) =
+        best.expect("at least the nominal kernel");
     let bound_kernel = match bound_kernel {
         Kept::Kernel(k) => k,
         Kept::Worst => worst.clone(),
@@ -887,6 +950,7 @@ fn certify_at(
         bound_kernel,
         bound_policy,
         bounds,
+        bound_method,
         trouble,
     })
 }
@@ -929,5 +993,31 @@ mod tests {
                 assert!(dp.value <= dp.primal);
             }
         }
+    }
+
+    /// Above [`CONIC_MAX_STATES`] a convex utility's bound comes from its Lagrangian dual: a
+    /// valid bound on the conic program's optimum (solved here all the same), within the
+    /// bound's own gap of it.
+    #[test]
+    fn above_the_conic_limit_the_dual_bounds_the_conic_optimum() {
+        let mdp = generators::garnet(CONIC_MAX_STATES + 1, 2, 3, 0.9, 4);
+        let u = crate::utility::StateEntropy;
+        let eval = EvalSettings::default();
+        let lb = lower_bound(&mdp, mdp.kernel(), &u, &eval).unwrap();
+        assert!(lb.method.starts_with("lagrangian dual"), "{}", lb.method);
+        let form = form_at(&u, mdp.kernel()).unwrap();
+        let conic = conic_bound(&mdp, mdp.kernel(), &u, &eval, &form).unwrap();
+        let scale = conic.primal.abs().max(1.0);
+        assert!(
+            lb.value <= conic.primal + 1e-9 * scale
+                && lb.primal >= conic.value - 1e-9 * scale
+                && conic.value - lb.value <= lb.primal - lb.value + 1e-9 * scale,
+            "{}: dual {} / {}, conic {} / {}",
+            lb.method,
+            lb.value,
+            lb.primal,
+            conic.value,
+            conic.primal
+        );
     }
 }

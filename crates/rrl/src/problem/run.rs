@@ -647,6 +647,10 @@ struct Found {
     upper: f64,
     lower: f64,
     gap: f64,
+    /// How the best bound was computed (`kernel: method`).
+    method: String,
+    /// Whether that method stopped before its accuracy (its status).
+    loose: Option<Status>,
     trouble: Option<String>,
 }
 
@@ -656,6 +660,8 @@ impl From<crate::certify::Certificate> for Found {
             upper: c.upper,
             lower: c.lower,
             gap: c.gap,
+            loose: (c.bound_method.1 != Status::Converged).then_some(c.bound_method.1),
+            method: c.bound_method.0,
             trouble: c.trouble,
         }
     }
@@ -736,9 +742,15 @@ fn add_certificate(b: &Built, r: &mut Report, c: Found) {
         gap: c.gap,
     });
     r.message = format!(
-        "{}; certificate: worst case {upper:.9}, bound {lower:.9}, gap {:.3e}",
-        r.message, c.gap
+        "{}; certificate: worst case {upper:.9}, bound {lower:.9} ({}), gap {:.3e}",
+        r.message, c.method, c.gap
     );
+    if let Some(status) = c.loose {
+        r.message = format!(
+            "{}; the bound's method stopped before its own accuracy ({status:?}): the bound is valid, the gap wider than an exact bound's",
+            r.message
+        );
+    }
     if let Some(t) = c.trouble {
         r.status = Status::Failed;
         r.message = format!("{}; certificate failed: {t}", r.message);
