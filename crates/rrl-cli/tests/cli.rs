@@ -722,7 +722,7 @@ fn bench_scale_writes_its_table_and_figures() {
         .success();
     let rows = read_json(&out.join("scale.json"));
     let rows = rows.as_array().unwrap();
-    assert_eq!(rows.len(), 5 * 2);
+    assert_eq!(rows.len(), 6 * 2);
     for r in rows {
         let outcome = r["outcome"].as_str().unwrap();
         assert!(["ok", "timeout", "skipped"].contains(&outcome), "{r}");

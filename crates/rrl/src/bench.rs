@@ -192,6 +192,13 @@ pub fn scale_cases() -> Vec<ScaleCase> {
             algorithm: None,
         },
         ScaleCase {
+            name: "certify uniform, state entropy, s-rect-l1 0.1",
+            command: ScaleCommand::Certify,
+            ambiguity: SetKind::SRectL1,
+            utility: entropy(),
+            algorithm: None,
+        },
+        ScaleCase {
             name: "solve algorithm1 (paper defaults), state entropy",
             command: ScaleCommand::Solve,
             ambiguity: SetKind::SRectL1,
