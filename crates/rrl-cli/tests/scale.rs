@@ -50,6 +50,18 @@ struct KernelHead {
     format: String,
 }
 
+/// Writes the uniform policy over 4 actions for `states` states to `dir/uniform.json`.
+fn uniform_policy(dir: &std::path::Path, states: usize) -> std::path::PathBuf {
+    let path = dir.join("uniform.json");
+    let row = "[0.25,0.25,0.25,0.25]";
+    std::fs::write(
+        &path,
+        format!("{{\"policy\": [{}]}}", vec![row; states].join(",")),
+    )
+    .unwrap();
+    path
+}
+
 fn head(p: &std::path::Path) -> Head {
     serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
 }
@@ -146,13 +158,7 @@ fn garnet_100k_solves_evaluates_and_certifies_within_2_gib() {
     )
     .unwrap();
     let entropy_out = dir.path().join("entropy.json");
-    let uniform = dir.path().join("uniform.json");
-    let row = "[0.25,0.25,0.25,0.25]";
-    std::fs::write(
-        &uniform,
-        format!("{{\"policy\": [{}]}}", vec![row; 100_000].join(",")),
-    )
-    .unwrap();
+    let uniform = uniform_policy(dir.path(), 100_000);
     let (code, peak) = run(&[
         "--quiet",
         "evaluate",
@@ -217,13 +223,7 @@ fn garnet_10k_certifies_state_entropy_by_its_dual() {
          [utility]\nkind = \"state-entropy\"\n\n[solver]\nalgorithm = \"algorithm1\"\n",
     )
     .unwrap();
-    let uniform = dir.path().join("uniform.json");
-    let row = "[0.25,0.25,0.25,0.25]";
-    std::fs::write(
-        &uniform,
-        format!("{{\"policy\": [{}]}}", vec![row; 10_000].join(",")),
-    )
-    .unwrap();
+    let uniform = uniform_policy(dir.path(), 10_000);
     let out = dir.path().join("certify.json");
     let (code, peak) = run(&[
         "--quiet",

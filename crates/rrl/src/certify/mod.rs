@@ -412,8 +412,13 @@ fn conic_bound(
 ) -> Result<LowerBound, CertifyError> {
     let shape = Shape::new(mdp.n_states(), mdp.n_actions());
     let g = mdp.gamma();
-    let solved = conic_program(mdp, kernel, eval, form)?;
-    let (x, primal_obj, dual_obj, status) = (solved.x, solved.primal, solved.dual, solved.status);
+    let Solved {
+        x,
+        primal,
+        dual,
+        status,
+        ..
+    } = conic_program(mdp, kernel, eval, form)?;
     let method = match status {
         SolverStatus::Solved => "conic (solved)",
         SolverStatus::AlmostSolved => "conic (almost solved)",
@@ -427,7 +432,7 @@ fn conic_bound(
     let mut ev = Evaluator::new(shape, eval.clone());
     let e = ev.evaluate(g, mdp.initial(), kernel, &policy, utility)?;
     Ok(LowerBound {
-        value: dual_obj.min(primal_obj).min(e.objective),
+        value: dual.min(primal).min(e.objective),
         primal: e.objective,
         policy,
         occupancy: e.occupancy.clone(),
@@ -696,7 +701,6 @@ impl Candidates<'_> {
     fn repeat(&mut self, j: usize, name: &str) {
         let (label, value) = self.bounds[j].clone();
         self.bounds.push((format!("{name}: as {label}"), value));
-        // Not strictly better: the best stays where it is.
     }
 }
 

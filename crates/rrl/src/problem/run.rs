@@ -647,10 +647,8 @@ struct Found {
     upper: f64,
     lower: f64,
     gap: f64,
-    /// How the best bound was computed (`kernel: method`).
-    method: String,
-    /// Whether that method stopped before its accuracy (its status).
-    loose: Option<Status>,
+    /// How the best bound was computed (`kernel: method`) and how its method ended.
+    method: (String, Status),
     trouble: Option<String>,
 }
 
@@ -660,8 +658,7 @@ impl From<crate::certify::Certificate> for Found {
             upper: c.upper,
             lower: c.lower,
             gap: c.gap,
-            loose: (c.bound_method.1 != Status::Converged).then_some(c.bound_method.1),
-            method: c.bound_method.0,
+            method: c.bound_method,
             trouble: c.trouble,
         }
     }
@@ -743,9 +740,10 @@ fn add_certificate(b: &Built, r: &mut Report, c: Found) {
     });
     r.message = format!(
         "{}; certificate: worst case {upper:.9}, bound {lower:.9} ({}), gap {:.3e}",
-        r.message, c.method, c.gap
+        r.message, c.method.0, c.gap
     );
-    if let Some(status) = c.loose {
+    let status = c.method.1;
+    if status != Status::Converged {
         r.message = format!(
             "{}; the bound's method stopped before its own accuracy ({status:?}): the bound is valid, the gap wider than an exact bound's",
             r.message
