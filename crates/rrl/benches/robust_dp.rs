@@ -1,7 +1,8 @@
 //! Robust dynamic programming on the shared instances (`gen_garnet.py`, copied from
 //! `../shared/bench/`): γ = 0.99, support `nominal`, tolerance 1e-6, one thread, CSV parsing
 //! excluded (as in CRAAM2's figures). Each case prints its iterations, residual and guarantee
-//! once before timing.
+//! once before timing. `parse_dense_csv` times the parsing itself: the dense file's 1,000,000
+//! lines into a model.
 
 use std::path::PathBuf;
 use std::sync::OnceLock;
@@ -16,7 +17,8 @@ fn main() {
     divan::main();
 }
 
-fn instance(name: &str, args: [&str; 4]) -> Mdp {
+/// The path of a shared instance, written by `gen_garnet.py` on first use.
+fn instance_path(name: &str, args: [&str; 4]) -> PathBuf {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../target/bench-instances");
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join(format!("{name}.csv"));
@@ -30,7 +32,23 @@ fn instance(name: &str, args: [&str; 4]) -> Mdp {
             .expect("python3 runs gen_garnet.py");
         assert!(status.success());
     }
-    craam::parse(&std::fs::read_to_string(&path).unwrap(), 0.99).unwrap()
+    path
+}
+
+fn instance(name: &str, args: [&str; 4]) -> Mdp {
+    craam::parse(&read(name, args), 0.99).unwrap()
+}
+
+fn read(name: &str, args: [&str; 4]) -> String {
+    std::fs::read_to_string(instance_path(name, args)).unwrap()
+}
+
+/// Parsing the dense instance's 1,000,000 CSV lines into a model (the file already in memory),
+/// on the threads rayon is given (`RAYON_NUM_THREADS`).
+#[divan::bench(sample_count = 5, sample_size = 1)]
+fn parse_dense_csv(bencher: divan::Bencher) {
+    let text = read("dense", ["100", "100", "100", "1"]);
+    bencher.bench(|| craam::parse(divan::black_box(&text), 0.99).unwrap());
 }
 
 fn dense() -> &'static Mdp {

@@ -28,7 +28,7 @@ type Row = (usize, usize, usize, f64, f64);
 /// distribution. Large files are parsed in parallel, in chunks of whole lines.
 pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
     use rayon::prelude::*;
-    // Chunks of about PARSE_CHUNK bytes ending at line ends, with their first line numbers.
+    // Chunks of about PARSE_CHUNK bytes ending at line ends.
     let bytes = text.as_bytes();
     let mut chunks = Vec::new();
     let mut start = 0;
@@ -40,31 +40,36 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
         chunks.push(&text[start..end]);
         start = end;
     }
-    let firsts: Vec<usize> = chunks
-        .iter()
-        .scan(1, |line, c| {
-            let first = *line;
-            *line += c.bytes().filter(|&b| b == b'\n').count();
-            Some(first)
-        })
-        .collect();
-    let parts: Vec<Result<Vec<Row>, CraamError>> = chunks
+    let parts: Vec<Result<Chunk, (usize, String)>> = chunks
         .par_iter()
-        .zip(&firsts)
-        .map(|(c, &first)| parse_lines(c, first))
+        .enumerate()
+        .map(|(i, c)| parse_lines(c, i == 0))
         .collect();
-    let mut rows: Vec<Row> =
-        Vec::with_capacity(parts.iter().map(|p| p.as_ref().map_or(0, Vec::len)).sum());
-    for p in parts {
-        rows.extend(p?);
+    // A chunk's error names its own line: the lines of the chunks before it come first.
+    let mut parsed = Vec::with_capacity(parts.len());
+    let mut before = 0;
+    for part in parts {
+        match part {
+            Ok(chunk) => {
+                before += chunk.lines;
+                parsed.push(chunk);
+            }
+            Err((line, message)) => {
+                return Err(CraamError::Parse {
+                    line: before + line,
+                    message,
+                })
+            }
+        }
     }
-    if rows.is_empty() {
+    let n_rows: usize = parsed.iter().map(|c| c.rows.len()).sum();
+    if n_rows == 0 {
         return Err(CraamError::Empty);
     }
-    let max_state = rows.iter().map(|r| r.0.max(r.2)).max().unwrap_or(0);
-    let max_action = rows.iter().map(|r| r.1).max().unwrap_or(0);
+    let max_state = parsed.iter().map(|c| c.max_state).max().unwrap_or(0);
+    let max_action = parsed.iter().map(|c| c.max_action).max().unwrap_or(0);
     let (n_states, n_actions) = (max_state.saturating_add(1), max_action.saturating_add(1));
-    let built = MdpBuilder::with_capacity(n_states, n_actions, Sense::Reward, rows.len() as u64);
+    let built = MdpBuilder::with_capacity(n_states, n_actions, Sense::Reward, n_rows as u64);
     let mut b = match built {
         Ok(b) => b.gamma(gamma),
         Err(e) => {
@@ -90,9 +95,11 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
             });
         }
     };
-    // By value: the parsed rows are freed before the model is built.
-    for (s, a, t, p, r) in rows {
-        b.add_transition_with_cost(s, a, t, p, r);
+    // Chunk by chunk and by value: each chunk's rows are freed once they are in the builder.
+    for chunk in parsed {
+        for (s, a, t, p, r) in chunk.rows {
+            b.add_transition_with_cost(s, a, t, p, r);
+        }
     }
     Ok(b.build()?)
 }
@@ -100,69 +107,199 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
 /// Bytes per parallel parsing chunk.
 const PARSE_CHUNK: usize = 1 << 20;
 
-/// The rows of `text`, whose first line is line `first` of the file (1-based).
-fn parse_lines(text: &str, first: usize) -> Result<Vec<Row>, CraamError> {
+/// The rows of one chunk of whole lines, with its number of lines and its largest indices.
+struct Chunk {
+    rows: Vec<Row>,
+    lines: usize,
+    max_state: usize,
+    max_action: usize,
+}
+
+/// The rows of `text`, a chunk of whole lines (`first`: the file's first chunk, whose first
+/// line may be the header); an error gives its line within the chunk (1-based) and message.
+///
+/// Most lines take a byte-level path: five comma-separated fields, plain digits for the
+/// indices and plain decimals for the numbers. Anything else (the header, signs other than
+/// a number's minus, exponents, long mantissas, non-ASCII text, a malformed line) goes to
+/// [`parse_line`], which reads it with the standard library's parsers and words the errors;
+/// the fast path gives a row only where it equals what that one would give.
+fn parse_lines(text: &str, first: bool) -> Result<Chunk, (usize, String)> {
     let mut rows = Vec::with_capacity(text.len() / 24);
+    let mut lines = 0;
     for (i, raw) in text.lines().enumerate() {
-        let line = first + i;
-        let l = raw.trim();
-        if l.is_empty() {
-            continue;
+        lines = i + 1;
+        match fast_row(raw.as_bytes()) {
+            Some(row) if !(first && i == 0) => rows.push(row),
+            _ => parse_line(raw, first && i == 0, &mut rows).map_err(|m| (i + 1, m))?,
         }
-        let mut fields = [""; 5];
-        let mut count = 0;
-        for f in l.split(',') {
-            if count < 5 {
-                fields[count] = f.trim();
-            }
-            count += 1;
+    }
+    let max_state = rows.iter().map(|r| r.0.max(r.2)).max().unwrap_or(0);
+    let max_action = rows.iter().map(|r| r.1).max().unwrap_or(0);
+    Ok(Chunk {
+        rows,
+        lines,
+        max_state,
+        max_action,
+    })
+}
+
+/// Whitespace as `str::trim` sees it, for ASCII bytes.
+fn is_space(b: u8) -> bool {
+    matches!(b, b' ' | b'\t' | b'\n' | 0x0b | 0x0c | b'\r')
+}
+
+/// A line of five fields `s,a,t,p,r` with plain digits and decimals, read in one pass, or
+/// `None`.
+fn fast_row(line: &[u8]) -> Option<Row> {
+    let mut at = 0;
+    let s = fast_index(line, &mut at)?;
+    let a = fast_index(line, &mut at)?;
+    let t = fast_index(line, &mut at)?;
+    let p = fast_number(line, &mut at, false)?;
+    let r = fast_number(line, &mut at, true)?;
+    Some((s, a, t, p, r))
+}
+
+/// Skips whitespace.
+fn fast_space(line: &[u8], at: &mut usize) {
+    while line.get(*at).is_some_and(|&b| is_space(b)) {
+        *at += 1;
+    }
+}
+
+/// Skips whitespace, then the field's separator: a comma, or the line's end for the last.
+fn fast_end(line: &[u8], at: &mut usize, last: bool) -> Option<()> {
+    fast_space(line, at);
+    match line.get(*at) {
+        None if last => Some(()),
+        Some(b',') if !last => {
+            *at += 1;
+            Some(())
         }
-        if line == 1 && fields[..count.min(5)].iter().any(|f| f.starts_with("id")) {
-            if l.split(',').any(|f| f.trim() == "idoutcome") {
-                return Err(CraamError::Parse {
-                    line,
-                    message:
-                        "column idoutcome: outcome-based (robust) CRAAM files are not supported; \
-                              give plain MDP rows idstatefrom,idaction,idstateto,probability,reward"
-                            .into(),
-                });
-            }
-            continue;
+        _ => None,
+    }
+}
+
+/// The plain digits starting at `at` (19 at most) as an integer, and how many there are.
+fn fast_digits(line: &[u8], at: &mut usize) -> (u64, usize) {
+    let rest = line.get(*at..).unwrap_or_default();
+    let mut v: u64 = 0;
+    let mut n = 0;
+    for &b in rest.iter().take(19) {
+        let d = b.wrapping_sub(b'0');
+        if d > 9 {
+            break;
         }
-        if count != 5 {
-            return Err(CraamError::Parse {
-                line,
-                message: format!(
-                    "expected 5 fields (idstatefrom,idaction,idstateto,probability,reward), got {count}"
-                ),
-            });
+        // 19 digits stay below 2^64: no overflow to check.
+        v = v.wrapping_mul(10).wrapping_add(u64::from(d));
+        n += 1;
+    }
+    *at += n;
+    (v, n)
+}
+
+/// A field of plain digits (at most 18), as `usize::from_str` reads it.
+fn fast_index(line: &[u8], at: &mut usize) -> Option<usize> {
+    fast_space(line, at);
+    let (v, n) = fast_digits(line, at);
+    if n == 0 || n > 18 {
+        return None;
+    }
+    fast_end(line, at, false)?;
+    usize::try_from(v).ok()
+}
+
+/// A field `-?digits(.digits)?` whose digits make an integer `m ≤ 2^53` with at most 18 in
+/// all: `m / 10^k` is then one correctly rounded division of two exact doubles, the value
+/// `f64::from_str` gives (its own fast path).
+fn fast_number(line: &[u8], at: &mut usize, last: bool) -> Option<f64> {
+    const POW10: [f64; 19] = [
+        1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15, 1e16,
+        1e17, 1e18,
+    ];
+    fast_space(line, at);
+    let negative = line.get(*at) == Some(&b'-');
+    if negative {
+        *at += 1;
+    }
+    let (int, n_int) = fast_digits(line, at);
+    if n_int == 0 {
+        return None;
+    }
+    let (mut m, mut n_frac) = (int, 0);
+    if line.get(*at) == Some(&b'.') {
+        *at += 1;
+        let (frac, n) = fast_digits(line, at);
+        if n == 0 || n_int + n > 18 {
+            return None;
         }
-        let names = ["idstatefrom", "idaction", "idstateto"];
-        let mut ids = [0usize; 3];
-        for (j, name) in names.iter().enumerate() {
-            ids[j] = fields[j].parse().map_err(|_| CraamError::Parse {
-                line,
-                message: format!(
-                    "field {name}: {:?} is not a non-negative integer",
-                    fields[j]
-                ),
-            })?;
+        // At most 18 digits in all: below 10^18.
+        m = int.wrapping_mul(10u64.pow(n as u32)).wrapping_add(frac);
+        n_frac = n;
+    } else if n_int > 18 {
+        return None;
+    }
+    fast_end(line, at, last)?;
+    if m > 1 << 53 {
+        return None;
+    }
+    let v = m as f64 / POW10[n_frac];
+    Some(if negative { -v } else { v })
+}
+
+/// One line read by the standard library's parsers, with its errors worded; the header
+/// (`id…` on line 1) and blank lines add no row.
+fn parse_line(raw: &str, header: bool, rows: &mut Vec<Row>) -> Result<(), String> {
+    let l = raw.trim();
+    if l.is_empty() {
+        return Ok(());
+    }
+    let mut fields = [""; 5];
+    let mut count = 0;
+    for f in l.split(',') {
+        if count < 5 {
+            fields[count] = f.trim();
         }
-        let num = |j: usize, name: &str| -> Result<f64, CraamError> {
-            fields[j].parse::<f64>().map_err(|_| CraamError::Parse {
-                line,
-                message: format!("field {name}: {:?} is not a number", fields[j]),
-            })
-        };
-        rows.push((
-            ids[0],
-            ids[1],
-            ids[2],
-            num(3, "probability")?,
-            num(4, "reward")?,
+        count += 1;
+    }
+    if header && fields[..count.min(5)].iter().any(|f| f.starts_with("id")) {
+        if l.split(',').any(|f| f.trim() == "idoutcome") {
+            return Err(
+                "column idoutcome: outcome-based (robust) CRAAM files are not supported; \
+                 give plain MDP rows idstatefrom,idaction,idstateto,probability,reward"
+                    .into(),
+            );
+        }
+        return Ok(());
+    }
+    if count != 5 {
+        return Err(format!(
+            "expected 5 fields (idstatefrom,idaction,idstateto,probability,reward), got {count}"
         ));
     }
-    Ok(rows)
+    let names = ["idstatefrom", "idaction", "idstateto"];
+    let mut ids = [0usize; 3];
+    for (j, name) in names.iter().enumerate() {
+        ids[j] = fields[j].parse().map_err(|_| {
+            format!(
+                "field {name}: {:?} is not a non-negative integer",
+                fields[j]
+            )
+        })?;
+    }
+    let num = |j: usize, name: &str| -> Result<f64, String> {
+        fields[j]
+            .parse::<f64>()
+            .map_err(|_| format!("field {name}: {:?} is not a number", fields[j]))
+    };
+    rows.push((
+        ids[0],
+        ids[1],
+        ids[2],
+        num(3, "probability")?,
+        num(4, "reward")?,
+    ));
+    Ok(())
 }
 
 /// Writes a model as CRAAM CSV (every pattern entry, rewards in the reward sense; a cost model
@@ -188,4 +325,134 @@ pub fn write(mdp: &Mdp) -> String {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// What the standard library's path makes of one data line: a row, or an error.
+    fn slow(line: &str) -> Result<Option<Row>, String> {
+        let mut rows = Vec::new();
+        parse_line(line, false, &mut rows)?;
+        Ok(rows.pop())
+    }
+
+    fn same(a: Row, b: Row) -> bool {
+        (a.0, a.1, a.2, a.3.to_bits(), a.4.to_bits())
+            == (b.0, b.1, b.2, b.3.to_bits(), b.4.to_bits())
+    }
+
+    /// A field from pieces that the byte-level path accepts and pieces that it must leave to
+    /// the standard library (signs, exponents, long digit runs, stray bytes, non-ASCII).
+    fn field(rng: &mut ChaCha8Rng, index: bool) -> String {
+        let digits = |rng: &mut ChaCha8Rng, n: usize| -> String {
+            (0..n)
+                .map(|_| char::from(b'0' + rng.random_range(0..10u8)))
+                .collect()
+        };
+        let pieces = [
+            "", " ", "\t", "-", "+", ".", "e-3", "E2", "x", "é", "\u{a0}", "inf",
+        ];
+        let mut f = String::new();
+        if rng.random_bool(0.8) {
+            // Plain: digits, maybe a fraction, maybe a minus, maybe spaces around.
+            let space = [" ", "\t", ""];
+            f.push_str(space[rng.random_range(0..3)]);
+            if !index && rng.random_bool(0.2) {
+                f.push('-');
+            }
+            let n = rng.random_range(1..12);
+            f.push_str(&digits(rng, n));
+            if !index && rng.random_bool(0.6) {
+                f.push('.');
+                let n = rng.random_range(1..12);
+                f.push_str(&digits(rng, n));
+            }
+            f.push_str(space[rng.random_range(0..3)]);
+        } else {
+            for _ in 0..rng.random_range(0..4) {
+                if rng.random_bool(0.5) {
+                    f.push_str(pieces[rng.random_range(0..pieces.len())]);
+                } else {
+                    let n = rng.random_range(1..22);
+                    f.push_str(&digits(rng, n));
+                }
+            }
+        }
+        f
+    }
+
+    /// Every line the byte-level path reads, it reads bit for bit as `str::parse` does; the
+    /// lines it leaves alone include valid ones, which the slow path then reads.
+    #[test]
+    fn the_fast_path_reads_what_the_standard_parsers_read() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let (mut fast, mut total) = (0, 0);
+        for _ in 0..200_000 {
+            let fields: Vec<String> = (0..[4, 5, 5, 5, 5, 6][rng.random_range(0..6)])
+                .map(|i| field(&mut rng, i < 3))
+                .collect();
+            let line = fields.join(",");
+            total += 1;
+            if let Some(row) = fast_row(line.as_bytes()) {
+                fast += 1;
+                match slow(&line) {
+                    Ok(Some(want)) => {
+                        assert!(same(row, want), "{line:?}: {row:?} against {want:?}")
+                    }
+                    other => panic!("{line:?}: the fast path read {row:?}, the slow one {other:?}"),
+                }
+            }
+        }
+        assert!(
+            fast > total / 50,
+            "the fast path read {fast} of {total} lines"
+        );
+        // Edges: 2^53 and the integers around it, the longest mantissas, signs of zero, the
+        // whitespace `trim` removes, and forms only the slow path reads.
+        for number in [
+            "9007199254740992",
+            "9007199254740993",
+            "9007199254740991",
+            "0.9007199254740993",
+            "-0",
+            "-0.0",
+            "0.1",
+            "0.123456789012345678",
+            "123456789012345678",
+            "1234567890123456789",
+            "0.000000000000000001",
+            "1.",
+            ".5",
+            "1e5",
+            "+1",
+            "007",
+            "-",
+            "",
+            "1.2.3",
+            "1,",
+        ] {
+            for line in [
+                format!("0,0,0,{number},0"),
+                format!("0,0,0,1,{number}"),
+                format!(" 12 ,\t3,4 , 0.5 ,{number}\r"),
+                format!("{number},0,0,1,0"),
+            ] {
+                let want = slow(&line);
+                if let Some(row) = fast_row(line.as_bytes()) {
+                    assert!(
+                        matches!(want, Ok(Some(w)) if same(row, w)),
+                        "{line:?}: {row:?} against {want:?}"
+                    );
+                }
+            }
+        }
+        let negative_zero = fast_row(b"0,0,0,1,-0").expect("plain").4;
+        assert!(negative_zero == 0.0 && negative_zero.is_sign_negative());
+        assert!(fast_row(b"0,0,0,1,9007199254740993").is_none());
+        assert!(fast_row(b"0,0,0,1,0.1,").is_none());
+    }
 }
