@@ -203,8 +203,9 @@ pub fn convert(
         };
         match format_of(input) {
             Some(Format::Craam) => {
-                let text = output::read_input(input)?;
-                rrl::model::craam::parse(&text, need_gamma()?)
+                let f = std::fs::File::open(input)
+                    .map_err(|e| anyhow::anyhow!("reading {}: {e}", input.display()))?;
+                rrl::model::craam::read(f, need_gamma()?)
                     .with_context(|| input.display().to_string())?
             }
             Some(Format::Json) => {

@@ -1,7 +1,7 @@
 //! Robust dynamic programming on the shared instances (`gen_garnet.py`, copied from
 //! `../shared/bench/`): γ = 0.99, support `nominal`, tolerance 1e-6, one thread, CSV parsing
 //! excluded (as in CRAAM2's figures). Each case prints its iterations, residual and guarantee
-//! once before timing. `parse_dense_csv` times the parsing itself: the dense file's 1,000,000
+//! once before timing. `read_dense_csv` times the reading itself: the dense file's 1,000,000
 //! lines into a model.
 
 use std::path::PathBuf;
@@ -43,12 +43,12 @@ fn read(name: &str, args: [&str; 4]) -> String {
     std::fs::read_to_string(instance_path(name, args)).unwrap()
 }
 
-/// Parsing the dense instance's 1,000,000 CSV lines into a model (the file already in memory),
-/// on the threads rayon is given (`RAYON_NUM_THREADS`).
+/// Reading the dense instance's file (1,000,000 lines) into a model, as `rrl` reads a CRAAM
+/// path, on the threads rayon is given (`RAYON_NUM_THREADS`).
 #[divan::bench(sample_count = 5, sample_size = 1)]
-fn parse_dense_csv(bencher: divan::Bencher) {
-    let text = read("dense", ["100", "100", "100", "1"]);
-    bencher.bench(|| craam::parse(divan::black_box(&text), 0.99).unwrap());
+fn read_dense_csv(bencher: divan::Bencher) {
+    let path = instance_path("dense", ["100", "100", "100", "1"]);
+    bencher.bench(|| craam::read(std::fs::File::open(&path).unwrap(), 0.99).unwrap());
 }
 
 fn dense() -> &'static Mdp {

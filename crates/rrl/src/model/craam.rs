@@ -20,73 +20,149 @@ pub enum CraamError {
     #[error(transparent)]
     /// The rows do not make a valid model.
     Model(#[from] ModelError),
+    #[error("reading: {0}")]
+    /// The text could not be read.
+    Io(std::io::Error),
 }
 
-type Row = (usize, usize, usize, f64, f64);
+/// One transition line: indices `s, a, t` (each below 2^32, as every model's), probability and
+/// reward.
+#[derive(Clone, Copy, Debug)]
+struct Row {
+    s: u32,
+    a: u32,
+    t: u32,
+    p: f64,
+    r: f64,
+}
 
 /// Parses CRAAM CSV text into a reward-sense MDP with the given discount and uniform initial
-/// distribution. Large files are parsed in parallel, in chunks of whole lines.
+/// distribution: [`read`] on the text's bytes.
 pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
+    read(text.as_bytes(), gamma)
+}
+
+/// Reads a CRAAM CSV model from `reader` (a file: no need to buffer it) into a reward-sense MDP
+/// with the given discount and uniform initial distribution.
+///
+/// The text is read in blocks of 8 MiB, each parsed in parallel in chunks of whole lines; only
+/// the parsed rows are kept, never the whole text. Lines must be UTF-8; one longer than 512 MiB
+/// is refused.
+pub fn read(reader: impl std::io::Read, gamma: f64) -> Result<Mdp, CraamError> {
+    read_in_blocks(reader, gamma, READ_BLOCK)
+}
+
+/// [`read`] with blocks of `block` bytes.
+fn read_in_blocks(
+    mut reader: impl std::io::Read,
+    gamma: f64,
+    block_bytes: usize,
+) -> Result<Mdp, CraamError> {
     use rayon::prelude::*;
-    // Chunks of about PARSE_CHUNK bytes ending at line ends.
-    let bytes = text.as_bytes();
-    let mut chunks = Vec::new();
-    let mut start = 0;
-    while start < bytes.len() {
-        let mut end = (start + PARSE_CHUNK).min(bytes.len());
-        while end < bytes.len() && bytes[end - 1] != b'\n' {
-            end += 1;
-        }
-        chunks.push(&text[start..end]);
-        start = end;
-    }
-    let parts: Vec<Result<Chunk, (usize, String)>> = chunks
-        .par_iter()
-        .enumerate()
-        .map(|(i, c)| parse_lines(c, i == 0))
-        .collect();
-    // A chunk's error names its own line: the lines of the chunks before it come first.
-    let mut parsed = Vec::with_capacity(parts.len());
+    use std::io::Read;
+    let mut parsed: Vec<Chunk> = Vec::new();
+    // Lines in the chunks parsed so far: a chunk's error names its line in the whole file.
     let mut before = 0;
-    for part in parts {
-        match part {
-            Ok(chunk) => {
-                before += chunk.lines;
-                parsed.push(chunk);
+    let mut block: Vec<u8> = Vec::new();
+    loop {
+        // The unfinished line of the last block comes first.
+        let carried = block.len();
+        let got = (&mut reader)
+            .take(block_bytes as u64)
+            .read_to_end(&mut block)
+            .map_err(CraamError::Io)?;
+        let eof = got < block_bytes;
+        let end = if eof {
+            block.len()
+        } else {
+            block.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1)
+        };
+        if end == 0 && !eof && carried + got > 64 * block_bytes {
+            return Err(CraamError::Parse {
+                line: before + 1,
+                message: format!("no line end within {} bytes", carried + got),
+            });
+        }
+        // Chunks of about PARSE_CHUNK bytes ending at line ends.
+        let whole = &block[..end];
+        let chunk_bytes = PARSE_CHUNK.min(block_bytes);
+        let mut chunks = Vec::new();
+        let mut start = 0;
+        while start < whole.len() {
+            let mut stop = (start + chunk_bytes).min(whole.len());
+            while stop < whole.len() && whole[stop - 1] != b'\n' {
+                stop += 1;
             }
-            Err((line, message)) => {
-                return Err(CraamError::Parse {
-                    line: before + line,
-                    message,
-                })
+            chunks.push(&whole[start..stop]);
+            start = stop;
+        }
+        let first = parsed.is_empty() && before == 0;
+        let parts: Vec<Result<Chunk, (usize, String)>> = chunks
+            .par_iter()
+            .enumerate()
+            .map(|(i, c)| parse_lines(c, first && i == 0))
+            .collect();
+        for part in parts {
+            match part {
+                Ok(chunk) => {
+                    before += chunk.lines;
+                    parsed.push(chunk);
+                }
+                Err((line, message)) => {
+                    return Err(CraamError::Parse {
+                        line: before + line,
+                        message,
+                    })
+                }
             }
         }
+        block.drain(..end);
+        if eof {
+            break;
+        }
     }
+    drop(block);
+    build(parsed, gamma)
+}
+
+/// Bytes read per block by [`read`].
+const READ_BLOCK: usize = 8 << 20;
+
+/// Bytes per parallel parsing chunk.
+const PARSE_CHUNK: usize = 1 << 20;
+
+/// The model of the parsed chunks (in file order).
+fn build(parsed: Vec<Chunk>, gamma: f64) -> Result<Mdp, CraamError> {
     let n_rows: usize = parsed.iter().map(|c| c.rows.len()).sum();
     if n_rows == 0 {
         return Err(CraamError::Empty);
     }
-    let max_state = parsed.iter().map(|c| c.max_state).max().unwrap_or(0);
-    let max_action = parsed.iter().map(|c| c.max_action).max().unwrap_or(0);
-    let (n_states, n_actions) = (max_state.saturating_add(1), max_action.saturating_add(1));
+    let max_state = parsed.iter().map(|c| c.max_state.0).max().unwrap_or(0);
+    let max_action = parsed.iter().map(|c| c.max_action.0).max().unwrap_or(0);
+    let (n_states, n_actions) = (
+        (max_state as usize).saturating_add(1),
+        (max_action as usize).saturating_add(1),
+    );
     let built = MdpBuilder::with_capacity(n_states, n_actions, Sense::Reward, n_rows as u64);
     let mut b = match built {
         Ok(b) => b.gamma(gamma),
         Err(e) => {
-            // The sizes come from the largest indices: name the line that holds one.
-            let line = text
-                .lines()
-                .position(|l| {
-                    let ids: Vec<Option<usize>> = l
-                        .split(',')
-                        .take(3)
-                        .map(|f| f.trim().parse().ok())
-                        .collect();
-                    ids.first() == Some(&Some(max_state))
-                        || ids.get(2) == Some(&Some(max_state))
-                        || ids.get(1) == Some(&Some(max_action))
-                })
-                .map_or(0, |i| i + 1);
+            // The sizes come from the largest indices: name the first line that holds the
+            // larger of the two.
+            let mut before = 0;
+            let mut line = 0;
+            for c in &parsed {
+                let at = if max_state >= max_action {
+                    (c.max_state.0 == max_state).then_some(c.max_state.1)
+                } else {
+                    (c.max_action.0 == max_action).then_some(c.max_action.1)
+                };
+                if let Some(at) = at {
+                    line = before + at;
+                    break;
+                }
+                before += c.lines;
+            }
             return Err(CraamError::Parse {
                 line,
                 message: format!(
@@ -97,22 +173,21 @@ pub fn parse(text: &str, gamma: f64) -> Result<Mdp, CraamError> {
     };
     // Chunk by chunk and by value: each chunk's rows are freed once they are in the builder.
     for chunk in parsed {
-        for (s, a, t, p, r) in chunk.rows {
-            b.add_transition_with_cost(s, a, t, p, r);
+        for Row { s, a, t, p, r } in chunk.rows {
+            b.add_transition_with_cost(s as usize, a as usize, t as usize, p, r);
         }
     }
     Ok(b.build()?)
 }
 
-/// Bytes per parallel parsing chunk.
-const PARSE_CHUNK: usize = 1 << 20;
-
-/// The rows of one chunk of whole lines, with its number of lines and its largest indices.
+/// The rows of one chunk of whole lines, with its number of lines and its largest state
+/// (`s` or `t`) and action indices, each with the first line (in the chunk, 1-based) that
+/// holds it.
 struct Chunk {
     rows: Vec<Row>,
     lines: usize,
-    max_state: usize,
-    max_action: usize,
+    max_state: (u32, usize),
+    max_action: (u32, usize),
 }
 
 /// The rows of `text`, a chunk of whole lines (`first`: the file's first chunk, whose first
@@ -123,18 +198,45 @@ struct Chunk {
 /// a number's minus, exponents, long mantissas, non-ASCII text, a malformed line) goes to
 /// [`parse_line`], which reads it with the standard library's parsers and words the errors;
 /// the fast path gives a row only where it equals what that one would give.
-fn parse_lines(text: &str, first: bool) -> Result<Chunk, (usize, String)> {
+fn parse_lines(text: &[u8], first: bool) -> Result<Chunk, (usize, String)> {
+    // The lines up to the first one that is not UTF-8, and that one's number.
+    let (text, bad_line) = match std::str::from_utf8(text) {
+        Ok(t) => (t, None),
+        Err(e) => {
+            let start = text[..e.valid_up_to()]
+                .iter()
+                .rposition(|&b| b == b'\n')
+                .map_or(0, |i| i + 1);
+            let valid = std::str::from_utf8(&text[..start]).expect("valid up to here");
+            (
+                valid,
+                Some(1 + valid.bytes().filter(|&b| b == b'\n').count()),
+            )
+        }
+    };
     let mut rows = Vec::with_capacity(text.len() / 24);
     let mut lines = 0;
+    let (mut max_state, mut max_action) = ((0, 0), (0, 0));
     for (i, raw) in text.lines().enumerate() {
         lines = i + 1;
+        let before = rows.len();
         match fast_row(raw.as_bytes()) {
             Some(row) if !(first && i == 0) => rows.push(row),
             _ => parse_line(raw, first && i == 0, &mut rows).map_err(|m| (i + 1, m))?,
         }
+        if let Some(r) = rows.get(before) {
+            let state = r.s.max(r.t);
+            if state > max_state.0 || max_state.1 == 0 {
+                max_state = (state, i + 1);
+            }
+            if r.a > max_action.0 || max_action.1 == 0 {
+                max_action = (r.a, i + 1);
+            }
+        }
     }
-    let max_state = rows.iter().map(|r| r.0.max(r.2)).max().unwrap_or(0);
-    let max_action = rows.iter().map(|r| r.1).max().unwrap_or(0);
+    if let Some(line) = bad_line {
+        return Err((line, "not UTF-8 text".into()));
+    }
     Ok(Chunk {
         rows,
         lines,
@@ -157,7 +259,7 @@ fn fast_row(line: &[u8]) -> Option<Row> {
     let t = fast_index(line, &mut at)?;
     let p = fast_number(line, &mut at, false)?;
     let r = fast_number(line, &mut at, true)?;
-    Some((s, a, t, p, r))
+    Some(Row { s, a, t, p, r })
 }
 
 /// Skips whitespace.
@@ -198,15 +300,15 @@ fn fast_digits(line: &[u8], at: &mut usize) -> (u64, usize) {
     (v, n)
 }
 
-/// A field of plain digits (at most 18), as `usize::from_str` reads it.
-fn fast_index(line: &[u8], at: &mut usize) -> Option<usize> {
+/// A field of plain digits (at most 18) below 2^32, as `usize::from_str` reads it.
+fn fast_index(line: &[u8], at: &mut usize) -> Option<u32> {
     fast_space(line, at);
     let (v, n) = fast_digits(line, at);
     if n == 0 || n > 18 {
         return None;
     }
     fast_end(line, at, false)?;
-    usize::try_from(v).ok()
+    u32::try_from(v).ok()
 }
 
 /// A field `-?digits(.digits)?` whose digits make an integer `m ≤ 2^53` with at most 18 in
@@ -278,12 +380,18 @@ fn parse_line(raw: &str, header: bool, rows: &mut Vec<Row>) -> Result<(), String
         ));
     }
     let names = ["idstatefrom", "idaction", "idstateto"];
-    let mut ids = [0usize; 3];
+    let mut ids = [0u32; 3];
     for (j, name) in names.iter().enumerate() {
-        ids[j] = fields[j].parse().map_err(|_| {
+        let id: usize = fields[j].parse().map_err(|_| {
             format!(
                 "field {name}: {:?} is not a non-negative integer",
                 fields[j]
+            )
+        })?;
+        ids[j] = u32::try_from(id).map_err(|_| {
+            format!(
+                "field {name}: {id} is beyond the largest index a model can have ({})",
+                u32::MAX - 1
             )
         })?;
     }
@@ -292,13 +400,13 @@ fn parse_line(raw: &str, header: bool, rows: &mut Vec<Row>) -> Result<(), String
             .parse::<f64>()
             .map_err(|_| format!("field {name}: {:?} is not a number", fields[j]))
     };
-    rows.push((
-        ids[0],
-        ids[1],
-        ids[2],
-        num(3, "probability")?,
-        num(4, "reward")?,
-    ));
+    rows.push(Row {
+        s: ids[0],
+        a: ids[1],
+        t: ids[2],
+        p: num(3, "probability")?,
+        r: num(4, "reward")?,
+    });
     Ok(())
 }
 
@@ -341,8 +449,8 @@ mod tests {
     }
 
     fn same(a: Row, b: Row) -> bool {
-        (a.0, a.1, a.2, a.3.to_bits(), a.4.to_bits())
-            == (b.0, b.1, b.2, b.3.to_bits(), b.4.to_bits())
+        let bits = |r: Row| (r.s, r.a, r.t, r.p.to_bits(), r.r.to_bits());
+        bits(a) == bits(b)
     }
 
     /// A field from pieces that the byte-level path accepts and pieces that it must leave to
@@ -450,9 +558,98 @@ mod tests {
                 }
             }
         }
-        let negative_zero = fast_row(b"0,0,0,1,-0").expect("plain").4;
+        let negative_zero = fast_row(b"0,0,0,1,-0").expect("plain").r;
         assert!(negative_zero == 0.0 && negative_zero.is_sign_negative());
         assert!(fast_row(b"0,0,0,1,9007199254740993").is_none());
         assert!(fast_row(b"0,0,0,1,0.1,").is_none());
+    }
+
+    /// A reader that hands out at most `piece` bytes per call.
+    struct Trickle<'a> {
+        text: &'a [u8],
+        piece: usize,
+    }
+
+    impl std::io::Read for Trickle<'_> {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            let n = self.piece.min(buf.len()).min(self.text.len());
+            buf[..n].copy_from_slice(&self.text[..n]);
+            self.text = &self.text[n..];
+            Ok(n)
+        }
+    }
+
+    fn model_bits(m: &Mdp) -> (Vec<u32>, Vec<u64>, Vec<u64>, Vec<u64>) {
+        let k = m.kernel();
+        let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        (
+            k.pattern().cols().to_vec(),
+            bits(k.values()),
+            bits(m.cost()),
+            m.transition_cost().map_or(Vec::new(), |t| bits(t.values())),
+        )
+    }
+
+    /// Small blocks and a reader that returns a few bytes per call give the model, and the
+    /// errors' lines, of the text parsed at once.
+    #[test]
+    fn blocks_of_any_size_read_the_same_model_and_lines() {
+        let mut text = String::from("idstatefrom,idaction,idstateto,probability,reward\n");
+        for s in 0..300 {
+            for t in [s, (s * 7 + 1) % 300, (s + 2) % 300] {
+                text.push_str(&format!("{s},{},{t},{},{}\r\n", s % 3, 1.0 / 3.0, s + t));
+            }
+            if s % 50 == 0 {
+                text.push_str("\n  \n");
+            }
+        }
+        let whole = parse(&text, 0.9).unwrap();
+        for (block, piece) in [(64, 5), (100, 100), (1000, 7), (1 << 16, 1 << 16)] {
+            let m = read_in_blocks(
+                Trickle {
+                    text: text.as_bytes(),
+                    piece,
+                },
+                0.9,
+                block,
+            )
+            .unwrap();
+            assert_eq!(
+                model_bits(&m),
+                model_bits(&whole),
+                "block {block}, piece {piece}"
+            );
+        }
+        let lines: Vec<&str> = text.lines().collect();
+        let mut broken: Vec<Vec<u8>> = lines.iter().map(|l| l.as_bytes().to_vec()).collect();
+        broken[700] = b"1,0,\xff,0.5,1".to_vec();
+        broken[800] = b"1,0".to_vec();
+        let broken = broken.join(&b'\n');
+        for block in [64, 1000, 1 << 20] {
+            let e = read_in_blocks(&broken[..], 0.9, block).unwrap_err();
+            assert_eq!(e.to_string(), "line 701: not UTF-8 text", "block {block}");
+        }
+        let long = format!("0,0,0,1,0\n0,0,0,0,{}\n", "0".repeat(2000));
+        let e = read_in_blocks(long.as_bytes(), 0.9, 16).unwrap_err();
+        assert!(
+            e.to_string().starts_with("line 2: no line end within"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn indices_beyond_a_models_reach_are_refused_at_their_line() {
+        let e = parse("0,0,0,1,0\n4294967296,0,0,1,0\n", 0.9).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "line 2: field idstatefrom: 4294967296 is beyond the largest index a model can have \
+             (4294967294)"
+        );
+        let e = parse("0,0,0,1,0\n0,0,4294967295,1,0\n", 0.9).unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with("line 2: largest state index 4294967295, largest action index 0"),
+            "{e}"
+        );
     }
 }

@@ -274,9 +274,11 @@ impl ProblemSpec {
         let mut mdp = match &m.source {
             Source::Craam { path } => {
                 fixed_sense(Sense::Reward)?;
-                let (text, file) = read(path)?;
-                crate::model::craam::parse(&text, need_gamma()?)
-                    .map_err(|e| err("[mdp] path", format!("{}: {e}", file.display())))?
+                // Read block by block: the whole text is never held.
+                let file = base.join(path);
+                let at = |e: String| err("[mdp] path", format!("{}: {e}", file.display()));
+                let f = std::fs::File::open(&file).map_err(|e| at(e.to_string()))?;
+                crate::model::craam::read(f, need_gamma()?).map_err(|e| at(e.to_string()))?
             }
             Source::Json { path } => {
                 let (text, file) = read(path)?;
