@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 
 use rrl::io::problem;
 use rrl::io::result::Solution;
-use rrl::problem::{AlgorithmName, Built, JsonlLog, Limits, Observer, Report, Status};
+use rrl::problem::{AlgorithmName, Built, JsonlLog, Limits, Observer, ProblemSpec, Report, Status};
 
 use crate::{output, progress};
 
@@ -85,6 +85,16 @@ fn finish(
     Ok(exit_for(report.status))
 }
 
+/// The problem's model, with the problem's note (if any) printed before the set is built: a
+/// set far larger than its model takes a while.
+fn model_noted(spec: &ProblemSpec, file: &Path, quiet: bool) -> Result<rrl::model::Mdp> {
+    let mdp = spec.build_model()?;
+    if let (Some(note), false) = (spec.note_for(&mdp), quiet) {
+        eprintln!("note: {}: {note}", file.display());
+    }
+    Ok(mdp)
+}
+
 /// `rrl solve`.
 pub fn solve(
     file: &Path,
@@ -102,7 +112,7 @@ pub fn solve(
     if let Some(seed) = seed {
         spec.solver.seed = Some(seed);
     }
-    let built = spec.build()?;
+    let built = spec.build_on(model_noted(&spec, file, quiet)?)?;
     let mut bar = progress::Bar::new(quiet);
     let staged_log = log.map(output::Staged::new).transpose()?;
     let mut jsonl = match &staged_log {
@@ -142,14 +152,17 @@ pub fn policy_command(
     (certify, dense_kernel): (bool, bool),
     quiet: bool,
 ) -> Result<ExitCode> {
-    let built = problem::load(file)?.build()?;
-    // The policy file streams by (a result file may be 100 MB of kernel): only its policy stays.
+    let spec = problem::load(file)?;
+    let mdp = model_noted(&spec, file, quiet)?;
+    // The policy before the set (a bad file fails fast). The policy file streams by (a result
+    // file may be 100 MB of kernel): only its policy stays.
     let pi = {
         let file = std::fs::File::open(policy)
             .map_err(|e| anyhow::anyhow!("reading {}: {e}", policy.display()))?;
-        rrl::problem::read_policy_from(file, &built.mdp, &policy.display().to_string())
+        rrl::problem::read_policy_from(file, &mdp, &policy.display().to_string())
             .map_err(anyhow::Error::msg)?
     };
+    let built = spec.build_on(mdp)?;
     let report = if certify {
         rrl::problem::certify_policy(&built, pi)?
     } else {

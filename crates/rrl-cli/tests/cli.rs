@@ -876,3 +876,43 @@ fn typed_problem_rough_edges() {
     let a = rrl().args(["completions", "bash"]).assert().success();
     assert!(String::from_utf8_lossy(&a.get_output().stdout).contains("rrl"));
 }
+
+/// `support = "full"` on a sparse 10,000-state Garnet: the note names the size of nature's
+/// kernel before the set is built. The policy file is missing, so the run stops there (exit 2,
+/// before the 4·10^8-entry set is built); `--quiet` drops the note.
+#[test]
+fn full_support_on_a_sparse_model_is_noted_before_the_set_is_built() {
+    let dir = tempfile::tempdir().unwrap();
+    let problem = dir.path().join("full.toml");
+    std::fs::write(
+        &problem,
+        "[mdp]\nsource = \"garnet\"\nstates = 10000\nactions = 4\nbranching = 10\nseed = 1\n\
+         gamma = 0.99\n[ambiguity]\nset = \"s-rect-l1\"\nradius = 0.1\n",
+    )
+    .unwrap();
+    let missing = dir.path().join("missing.json");
+    let run = |quiet: bool| {
+        let mut c = Command::cargo_bin("rrl").unwrap();
+        if quiet {
+            c.arg("--quiet");
+        }
+        let out = c
+            .arg("evaluate")
+            .arg(&problem)
+            .arg("--policy")
+            .arg(&missing)
+            .assert()
+            .code(2);
+        String::from_utf8(out.get_output().stderr.clone()).unwrap()
+    };
+    let stderr = run(false);
+    let note = stderr.lines().next().unwrap_or_default();
+    assert!(
+        note.starts_with("note: ")
+            && note.contains("full.toml: [ambiguity] support = \"full\"")
+            && note.contains("400,000,000 entries"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("missing.json"), "{stderr}");
+    assert!(!run(true).contains("note:"));
+}

@@ -172,3 +172,35 @@ fn build_refuses_bad_values() {
     assert_eq!(e.field, "[mdp] gamma");
     assert_eq!(e.file, "problem");
 }
+
+/// `support = "full"` is noted where it makes nature's kernel at least 10^7 entries and ten
+/// times the model's: a sparse 10,000-state Garnet (4 × 10,000² = 4·10^8 against 4·10^5), not a
+/// small or dense model, not `support = "nominal"` or set `none`, and not a size that building
+/// refuses anyway.
+#[test]
+fn full_support_on_a_large_sparse_model_is_noted() {
+    let spec = |states: usize, branching: usize, extra: &str| {
+        let text = format!(
+            "[mdp]\nsource = \"garnet\"\nstates = {states}\nactions = 4\nbranching = {branching}\n\
+             seed = 1\ngamma = 0.9\n[ambiguity]\nset = \"s-rect-l1\"\nradius = 0.1\n{extra}"
+        );
+        from_toml(&text, "t.toml").unwrap()
+    };
+    let noted = |s: &rrl::problem::ProblemSpec| s.note_for(&s.build_model().unwrap());
+    let note = noted(&spec(10_000, 10, "")).expect("noted");
+    assert!(
+        note.contains("S·A·S = 400,000,000 entries, 1000× the model's 400,000"),
+        "{note}"
+    );
+    assert!(note.contains("support = \"nominal\""), "{note}");
+    assert_eq!(noted(&spec(10_000, 10, "support = \"nominal\"\n")), None);
+    // 1,000 states: 4·10^6 entries, under the threshold.
+    assert_eq!(noted(&spec(1_000, 10, "")), None);
+    // 1,600 states with every next state listed: the model is as large as nature's kernel.
+    assert_eq!(noted(&spec(1_600, 1_600, "")), None);
+    let mut none = spec(10_000, 10, "");
+    none.ambiguity.set = rrl::problem::SetKind::None;
+    assert_eq!(noted(&none), None);
+    // 200,000 states: 1.6·10^11 entries, which building refuses with its own error.
+    assert_eq!(noted(&spec(200_000, 10, "")), None);
+}

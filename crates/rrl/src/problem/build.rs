@@ -8,7 +8,7 @@ use std::sync::Arc;
 use super::spec::{
     Initial, MapSpec, Parameterization, ProblemSpec, SetKind, Source, TermSpec, UtilityKind,
 };
-use crate::ambiguity::{self, RectangularSet};
+use crate::ambiguity::{self, RectangularSet, Support};
 use crate::eval::{EvalSettings, Evaluator};
 use crate::model::{domains, generators, Mdp, Sense};
 use crate::policy::{Direct, LogLinear, PolicyParameterization, Softmax};
@@ -113,6 +113,36 @@ impl ProblemSpec {
     /// The model the `[mdp]` section describes.
     pub fn build_model(&self) -> Result<Mdp, ProblemError> {
         self.build_mdp()
+    }
+
+    /// What a user should know before the set is built on `mdp`, if anything: today, that
+    /// `support = "full"` (the default) lets nature reach every state from every pair, so its
+    /// kernel lists `S·A·S` entries, where that is at least [`FULL_SUPPORT_NOTE_ENTRIES`] and
+    /// ten times the model's own (a sparse model: a run then needs far more time and memory
+    /// than the model suggests). A pattern too large to build is not noted: building refuses
+    /// it with its own error.
+    pub fn note_for(&self, mdp: &Mdp) -> Option<String> {
+        let amb = &self.ambiguity;
+        if amb.support != Support::Full || amb.set == SetKind::None {
+            return None;
+        }
+        let (ns, na) = (mdp.n_states() as u64, mdp.n_actions() as u64);
+        let full = ns.saturating_mul(ns).saturating_mul(na);
+        let own = mdp.kernel().pattern().nnz() as u64;
+        if full < FULL_SUPPORT_NOTE_ENTRIES
+            || full < own.saturating_mul(10)
+            || crate::model::limits::check(ns, na, full).is_err()
+        {
+            return None;
+        }
+        Some(format!(
+            "[ambiguity] support = \"full\" (the default) lets nature move mass to every \
+             state, so its kernel lists S·A·S = {} entries, {}× the model's {}; \
+             support = \"nominal\" keeps nature to the next states the model lists",
+            thousands(full),
+            full / own.max(1),
+            thousands(own),
+        ))
     }
 
     /// [`Self::build`] on a model given as it is (one built in code or from arrays): the
@@ -616,4 +646,21 @@ fn flatten2(
         }
     }
     Ok(v.iter().flatten().copied().collect())
+}
+
+/// `support = "full"` is noted ([`ProblemSpec::note_for`]) from this many entries of nature's
+/// kernel.
+pub const FULL_SUPPORT_NOTE_ENTRIES: u64 = 10_000_000;
+
+/// `n` with thousands separated by commas.
+fn thousands(n: u64) -> String {
+    let digits = n.to_string();
+    let mut out = String::new();
+    for (i, c) in digits.chars().enumerate() {
+        if i > 0 && (digits.len() - i).is_multiple_of(3) {
+            out.push(',');
+        }
+        out.push(c);
+    }
+    out
 }
