@@ -359,11 +359,19 @@ pub struct Problem {
 
 impl Problem {
     fn built(&self, py: Python<'_>) -> PyResult<Built> {
-        let mut b = match &self.model {
-            Some(m) => self.spec.build_on(m.clone()),
-            None => self.spec.build(),
+        let mdp = match &self.model {
+            Some(m) => m.clone(),
+            None => self.spec.build_model().map_err(input_error)?,
+        };
+        // What the command line prints as a note (a set far larger than its model), before
+        // the set is built.
+        if let Some(note) = self.spec.note_for(&mdp) {
+            py.import("warnings")?.call_method1(
+                "warn",
+                (note, py.get_type::<pyo3::exceptions::PyUserWarning>()),
+            )?;
         }
-        .map_err(input_error)?;
+        let mut b = self.spec.build_on(mdp).map_err(input_error)?;
         if let Some((obj, convex)) = &self.utility {
             b.utility = Arc::new(PyUtility {
                 obj: obj.clone_ref(py),

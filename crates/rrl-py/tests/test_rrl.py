@@ -309,3 +309,19 @@ def test_ctrl_c_ends_a_long_solve_within_a_second():
     took = time.monotonic() - sent
     assert code == 7, proc.stdout.read()
     assert took < 1.0, took
+
+
+def test_full_support_on_a_large_sparse_model_warns_before_the_set_is_built():
+    # The command line's note, as a UserWarning. Turned into an error here, it stops the run
+    # before the 4e8-entry set is built.
+    import warnings
+    model = rrl.domains.garnet(states=10_000, actions=4, branching=10, seed=1, gamma=0.99)
+    problem = rrl.Problem(model, ambiguity=rrl.SRectL1(0.1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(UserWarning, match=r"400,000,000 entries, 1000× the model's 400,000"):
+            problem.evaluate(np.full((10_000, 4), 0.25))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        nominal = rrl.SRectL1(0.1, support="nominal")
+        rrl.Problem(model, ambiguity=nominal).evaluate(np.full((10_000, 4), 0.25))
