@@ -214,6 +214,32 @@ pub fn stage_figure(dest: &Path, draw: impl FnOnce(&Path) -> Result<()>) -> Resu
     Ok(s)
 }
 
+/// [`stage_figure`] for several files of one figure (its PNG and SVG), drawn at once, one
+/// thread each; staged in the order given, and the first error in that order is returned.
+pub fn stage_figures(
+    dests: &[PathBuf],
+    draw: impl Fn(&Path) -> Result<()> + Sync,
+) -> Result<Vec<Staged>> {
+    let draw = &draw;
+    std::thread::scope(|scope| {
+        let rest: Vec<_> = dests
+            .iter()
+            .skip(1)
+            .map(|d| scope.spawn(move || stage_figure(d, draw)))
+            .collect();
+        let first = dests.first().map(|d| stage_figure(d, draw));
+        let mut staged = Vec::with_capacity(dests.len());
+        staged.extend(first.transpose()?);
+        for h in rest {
+            staged.push(
+                h.join()
+                    .map_err(|_| anyhow::anyhow!("drawing a figure panicked"))??,
+            );
+        }
+        Ok(staged)
+    })
+}
+
 /// [`write_text`] without the final rename.
 pub fn stage_text(dest: &Path, text: &str) -> Result<Staged> {
     let s = Staged::new(dest)?;

@@ -38,9 +38,17 @@ macro_rules! on_backend {
             .to_ascii_lowercase();
         match ext.as_str() {
             "png" => {
-                let $root =
-                    ::plotters::prelude::BitMapBackend::new(path, (960, 600)).into_drawing_area();
-                $draw
+                // Drawn into a buffer, then encoded with a fixed filter and fast compression
+                // (plotters' own writer tries every filter on every row: most of the time).
+                let (w, h) = (960u32, 600u32);
+                let mut pixels = vec![0u8; 3 * w as usize * h as usize];
+                {
+                    let $root =
+                        ::plotters::prelude::BitMapBackend::with_buffer(&mut pixels, (w, h))
+                            .into_drawing_area();
+                    $draw?;
+                }
+                $crate::plot::write_png(path, &pixels, w, h)
             }
             "svg" => {
                 let $root =
@@ -55,6 +63,27 @@ macro_rules! on_backend {
     }};
 }
 pub(crate) use on_backend;
+
+/// Writes 8-bit RGB `pixels` (`w × h`, row by row) to `path` as a PNG: the `Paeth` filter on
+/// every row and fast compression. Choosing a filter per row, as plotters' own writer does,
+/// costs about twice the time for a file about 8% smaller.
+pub(crate) fn write_png(path: &Path, pixels: &[u8], w: u32, h: u32) -> Result<()> {
+    let file =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), w, h);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_compression(png::Compression::Fast);
+    encoder.set_filter(png::FilterType::Paeth);
+    encoder.set_adaptive_filter(png::AdaptiveFilterType::NonAdaptive);
+    let mut writer = encoder
+        .write_header()
+        .with_context(|| format!("writing {}", path.display()))?;
+    writer
+        .write_image_data(pixels)
+        .and_then(|()| writer.finish())
+        .with_context(|| format!("writing {}", path.display()))
+}
 
 fn draw<DB: DrawingBackend>(
     root: DrawingArea<DB, plotters::coord::Shift>,
@@ -321,4 +350,50 @@ pub fn read_log(path: &Path) -> Result<Vec<IterRecord>> {
                 .with_context(|| format!("{}: line {}: not a solver record", path.display(), i + 1))
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pixels(path: &Path) -> Vec<u8> {
+        let decoder = png::Decoder::new(std::fs::File::open(path).unwrap());
+        let mut reader = decoder.read_info().unwrap();
+        let mut buf = vec![0; reader.output_buffer_size()];
+        let info = reader.next_frame(&mut buf).unwrap();
+        assert_eq!((info.width, info.height), (960, 600));
+        buf.truncate(info.buffer_size());
+        buf
+    }
+
+    /// The figure's PNG holds the pixels plotters' own PNG writer gives for the same drawing.
+    #[test]
+    fn the_png_writer_keeps_plotters_pixels() {
+        let records: Vec<IterRecord> = (0..60)
+            .map(|i| IterRecord {
+                phase: if i < 30 { 1 } else { 2 },
+                iteration: i,
+                objective: -4.0 - 0.01 * i as f64,
+                grad_map_theta: 0.5 / (1.0 + i as f64),
+                grad_map_xi: 0.2 * (1.0 + (i as f64).sin().abs()),
+                residual: None,
+                samples: 1000 * i as u64,
+                seconds: 0.0,
+            })
+            .collect();
+        let dir = tempfile::tempdir().unwrap();
+        let (ours, own) = (dir.path().join("ours.png"), dir.path().join("own.png"));
+        plot_records(&records, "a title", &ours).unwrap();
+        draw(
+            BitMapBackend::new(&own, (960, 600)).into_drawing_area(),
+            &records,
+            "a title",
+        )
+        .unwrap();
+        let (a, b) = (pixels(&ours), pixels(&own));
+        assert_eq!(a.len(), 960 * 600 * 3);
+        assert!(a == b, "the pixels differ");
+        // Not a blank image: the curves and the text are drawn.
+        assert!(a.iter().filter(|&&v| v < 128).count() > 1000);
+    }
 }

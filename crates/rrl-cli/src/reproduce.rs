@@ -156,11 +156,9 @@ pub fn single(options: &Options, out: &Path, quiet: bool) -> Result<ExitCode> {
         &(serde_json::to_string_pretty(&summary)? + "\n"),
     )?);
     let title = preset.title(quick);
-    for ext in ["png", "svg"] {
-        let p = out.join(format!("figure.{ext}"));
-        files.push(output::stage_figure(&p, |tmp| {
-            plot::plot_records(&records, &title, tmp)
-        })?);
+    let figures = ["png", "svg"].map(|ext| out.join(format!("figure.{ext}")));
+    for f in output::stage_figures(&figures, |tmp| plot::plot_records(&records, &title, tmp))? {
+        files.push(f);
     }
     let names = ["log.jsonl", "summary.json", "figure.png", "figure.svg"].map(String::from);
     commit_folder(out, files, &names)?;
@@ -250,11 +248,9 @@ pub fn compare(options: &Options, out: &Path, quiet: bool) -> Result<ExitCode> {
     );
     let lines: Vec<(&str, &[IterRecord])> =
         runs.iter().map(|(n, _, r, _)| (*n, r.as_slice())).collect();
-    for ext in ["png", "svg"] {
-        let p = out.join(format!("figure.{ext}"));
-        files.push(output::stage_figure(&p, |tmp| {
-            plot::plot_compare(&lines, &title, tmp)
-        })?);
+    let figures = ["png", "svg"].map(|ext| out.join(format!("figure.{ext}")));
+    for f in output::stage_figures(&figures, |tmp| plot::plot_compare(&lines, &title, tmp))? {
+        files.push(f);
     }
     names.extend(["summary.json", "figure.png", "figure.svg"].map(String::from));
     commit_folder(out, files, &names)?;
