@@ -15,7 +15,7 @@ mod run;
 mod spec;
 
 pub use crate::solve::{History, IterRecord, JsonlLog, Limits, Observer, Status};
-pub use build::{source_name, Built, ProblemError};
+pub use build::{source_name, Built, ProblemError, FULL_SUPPORT_NOTE_ENTRIES};
 pub use report::{Certificate, Command, ObjectiveSense, Report, Settings};
 pub use run::{certify, certify_policy, evaluate, solve, RunError};
 pub use spec::{
