@@ -52,7 +52,7 @@ pub fn read(reader: impl std::io::Read, gamma: f64) -> Result<Mdp, CraamError> {
     read_in_blocks(reader, gamma, READ_BLOCK)
 }
 
-/// [`read`] with blocks of `block` bytes.
+/// [`read`] with blocks of `block_bytes` bytes.
 fn read_in_blocks(
     mut reader: impl std::io::Read,
     gamma: f64,
@@ -96,7 +96,8 @@ fn read_in_blocks(
             chunks.push(&whole[start..stop]);
             start = stop;
         }
-        let first = parsed.is_empty() && before == 0;
+        // Only the file's first line may be a header.
+        let first = parsed.is_empty();
         let parts: Vec<Result<Chunk, (usize, String)>> = chunks
             .par_iter()
             .enumerate()
@@ -152,13 +153,14 @@ fn build(parsed: Vec<Chunk>, gamma: f64) -> Result<Mdp, CraamError> {
             let mut before = 0;
             let mut line = 0;
             for c in &parsed {
-                let at = if max_state >= max_action {
-                    (c.max_state.0 == max_state).then_some(c.max_state.1)
+                let (value, at) = if max_state >= max_action {
+                    (max_state, c.max_state)
                 } else {
-                    (c.max_action.0 == max_action).then_some(c.max_action.1)
+                    (max_action, c.max_action)
                 };
-                if let Some(at) = at {
-                    line = before + at;
+                // A chunk without rows holds no index (line 0).
+                if at.0 == value && at.1 > 0 {
+                    line = before + at.1;
                     break;
                 }
                 before += c.lines;
