@@ -487,14 +487,23 @@ pub fn nominal_on_support(nominal: &Kernel, support: Support) -> Result<Kernel, 
         Support::Nominal => Ok(nominal.clone()),
         Support::Full => {
             let p = nominal.pattern();
-            let (ns, na) = (p.n_states() as u64, p.n_actions() as u64);
-            crate::model::limits::check(ns, na, ns.saturating_mul(ns).saturating_mul(na))
-                .map_err(|e| AmbiguityError::Size(format!(
-                    "support = \"full\" lists every next state of every pair: {e}; use support = \"nominal\""
-                )))?;
+            full_support_entries(p)?;
             Ok(nominal.on_pattern(Arc::new(Pattern::dense(p.n_states(), p.n_actions()))))
         }
     }
+}
+
+/// The entries (`S·A·S`) of the pattern `support = "full"` gives a model of pattern `nominal`,
+/// or the error of [`crate::model::limits`] when that is too large to build.
+pub fn full_support_entries(nominal: &Pattern) -> Result<u64, AmbiguityError> {
+    let (ns, na) = (nominal.n_states() as u64, nominal.n_actions() as u64);
+    let entries = ns.saturating_mul(ns).saturating_mul(na);
+    crate::model::limits::check(ns, na, entries).map_err(|e| {
+        AmbiguityError::Size(format!(
+            "support = \"full\" lists every next state of every pair: {e}; use support = \"nominal\""
+        ))
+    })?;
+    Ok(entries)
 }
 
 /// `ξ = ξ⁰`: no ambiguity.

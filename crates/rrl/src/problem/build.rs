@@ -126,13 +126,9 @@ impl ProblemSpec {
         if amb.support != Support::Full || amb.set == SetKind::None {
             return None;
         }
-        let (ns, na) = (mdp.n_states() as u64, mdp.n_actions() as u64);
-        let full = ns.saturating_mul(ns).saturating_mul(na);
         let own = mdp.kernel().pattern().nnz() as u64;
-        if full < FULL_SUPPORT_NOTE_ENTRIES
-            || full < own.saturating_mul(10)
-            || crate::model::limits::check(ns, na, full).is_err()
-        {
+        let full = ambiguity::full_support_entries(mdp.kernel().pattern()).ok()?;
+        if full < FULL_SUPPORT_NOTE_ENTRIES || full < own.saturating_mul(10) {
             return None;
         }
         Some(format!(
