@@ -12,8 +12,8 @@
 //! with `φ*` the convex conjugate of `φ` on `λ ≥ 0` (offered actions only). Every `v` gives
 //! `g(v) ≤ min f` (weak duality), so the bound is valid whatever the `v`; it is tight at the
 //! values `V^r` of the optimal policy for its own pseudo-cost `r = ∇f(λ*)`. Mirror descent
-//! (`π ← π e^{−η (Q^r − V^r)}`, normalized per state, `η` doubled after a step that lowers `f`
-//! and halved after one that does not) brings the policy there; each evaluation's `V^r` is a
+//! (`π ← π e^{−η (Q^r − V^r)}`, normalized per state, `η` multiplied by 1.25 after a step that
+//! lowers `f` and by 0.5 after one that does not) brings the policy there; each evaluation's `V^r` is a
 //! candidate `v`, and the gap `f(λ_π) − max g(v)` is the certificate of the bound.
 
 use crate::eval::{EvalSettings, Evaluator};

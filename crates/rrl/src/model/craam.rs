@@ -302,11 +302,12 @@ fn fast_digits(line: &[u8], at: &mut usize) -> (u64, usize) {
     (v, n)
 }
 
-/// A field of plain digits (at most 18) below 2^32, as `usize::from_str` reads it.
+/// A field of plain digits below 2^32, as `usize::from_str` reads it (a 20th digit stops
+/// [`fast_digits`] short of the field's end, and the line goes to the slow path).
 fn fast_index(line: &[u8], at: &mut usize) -> Option<u32> {
     fast_space(line, at);
     let (v, n) = fast_digits(line, at);
-    if n == 0 || n > 18 {
+    if n == 0 {
         return None;
     }
     fast_end(line, at, false)?;
