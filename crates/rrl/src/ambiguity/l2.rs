@@ -555,8 +555,12 @@ fn solve_path(
     }
     let (mut lo, mut hi) = (0.0f64, hi);
     let mut t = 0.5 * hi;
+    // `‖x(t) − x0‖²` while `sc.x` holds `x(t)` for the current `t` (the search usually ends
+    // on a point it has just evaluated, which need not be evaluated again).
+    let mut at_t = None;
     for _ in 0..200 {
         let (dd, qa, qb, qc) = eval(t, &mut sc.x, &mut sc.sort);
+        at_t = Some(dd);
         if (dd - k2).abs() <= 1e-13 * k2 {
             break;
         }
@@ -578,11 +582,15 @@ fn solve_path(
         } else {
             0.5 * (lo + hi)
         };
+        at_t = None;
         if hi - lo <= 4.0 * f64::EPSILON * hi {
             break;
         }
     }
-    let (dd, ..) = eval(t, &mut sc.x, &mut sc.sort);
+    let dd = match at_t {
+        Some(dd) => dd,
+        None => eval(t, &mut sc.x, &mut sc.sort).0,
+    };
     if dd > k2 * (1.0 + 1e-12) {
         // Never leave the ball through rounding: fall back to the feasible end of the bracket.
         eval(lo, &mut sc.x, &mut sc.sort);
