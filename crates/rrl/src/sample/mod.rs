@@ -85,11 +85,14 @@ impl AliasTables {
     /// Draws an index in `0..len` of the table starting at `base`, from one 64-bit word.
     #[inline(always)]
     pub fn draw(&self, base: usize, len: usize, u: u64) -> usize {
-        let i = (((u >> 32) * len as u64) >> 32) as usize;
+        // Rows have fewer than 2^32 entries (a pattern's indices are `u32`), so the product
+        // stays below 2^64 and `base + i` is an entry: neither can overflow.
+        let i = ((u >> 32).wrapping_mul(len as u64) >> 32) as usize;
         let frac = (u as u32) as f64 * (1.0 / 4_294_967_296.0);
         // `if frac < threshold { i } else { alias }` without a branch: the comparison is a coin
         // flip, and a mispredicted branch stalls every trajectory walked beside this one.
-        let (t, alias) = (self.threshold[base + i], self.alias[base + i] as usize);
+        let at = base.wrapping_add(i);
+        let (t, alias) = (self.threshold[at], self.alias[at] as usize);
         let keep = ((frac < t) as usize).wrapping_neg();
         alias ^ ((i ^ alias) & keep)
     }
@@ -352,7 +355,7 @@ impl<'a> LazyTables<'a> {
             );
             self.stamp[r] = self.generation;
         }
-        self.tables.draw(lo, hi - lo, u)
+        self.tables.draw(lo, hi.wrapping_sub(lo), u)
     }
 
     /// Builds every stale table (in parallel for large tables), so that draws need no `&mut`.
@@ -406,7 +409,7 @@ impl<'a> LazyTables<'a> {
     #[inline(always)]
     fn draw_built(&self, r: usize, lo: usize, hi: usize, u: u64) -> usize {
         debug_assert_eq!(self.stamp[r], self.generation);
-        self.tables.draw(lo, hi - lo, u)
+        self.tables.draw(lo, hi.wrapping_sub(lo), u)
     }
 }
 
@@ -659,15 +662,18 @@ fn walk_lanes<R: Rng>(
         s[i] = initial.draw(0, ns, rngs[i].next_u64());
     }
     // Lane `i`'s next step (a macro, not a closure: the lanes' steps must inline into one
-    // loop body for their lookups to overlap).
+    // loop body for their lookups to overlap). Its index sums cannot overflow (each is an
+    // entry of the pattern or one past it), so they wrap instead of paying an overflow
+    // check on every step in builds that check.
     macro_rules! step {
         ($i:expr) => {{
             let i = $i;
             let si = s[i];
-            let a = action(si, si * na, (si + 1) * na, rngs[i].next_u64());
-            let r = si * na + a;
-            let (lo, hi) = (ptr[r], ptr[r + 1]);
-            let k = lo + next(r, lo, hi, rngs[i].next_u64());
+            let row0 = si.wrapping_mul(na);
+            let a = action(si, row0, row0.wrapping_add(na), rngs[i].next_u64());
+            let r = row0.wrapping_add(a);
+            let (lo, hi) = (ptr[r], ptr[r.wrapping_add(1)]);
+            let k = lo.wrapping_add(next(r, lo, hi, rngs[i].next_u64()));
             outs[i].push(Step {
                 state: si as u32,
                 action: a as u32,
