@@ -344,18 +344,26 @@ impl<'a> LazyTables<'a> {
     #[inline(always)]
     fn draw(&mut self, r: usize, lo: usize, hi: usize, u: u64) -> usize {
         if self.stamp[r] != self.generation {
-            let (small, large, p) = &mut self.scratch;
-            fill_table(
-                &self.weights[lo..hi],
-                &mut self.tables.threshold[lo..hi],
-                &mut self.tables.alias[lo..hi],
-                small,
-                large,
-                p,
-            );
-            self.stamp[r] = self.generation;
+            self.build_row(r, lo, hi);
         }
         self.tables.draw(lo, hi.wrapping_sub(lo), u)
+    }
+
+    /// Builds row `r`'s table (entries `lo..hi`). Out of line, so that the draw around it
+    /// stays small enough to inline into the trajectory walk's loop.
+    #[cold]
+    #[inline(never)]
+    fn build_row(&mut self, r: usize, lo: usize, hi: usize) {
+        let (small, large, p) = &mut self.scratch;
+        fill_table(
+            &self.weights[lo..hi],
+            &mut self.tables.threshold[lo..hi],
+            &mut self.tables.alias[lo..hi],
+            small,
+            large,
+            p,
+        );
+        self.stamp[r] = self.generation;
     }
 
     /// Builds every stale table (in parallel for large tables), so that draws need no `&mut`.
