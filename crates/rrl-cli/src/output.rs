@@ -228,13 +228,19 @@ pub fn stage_figures(
             .map(|d| scope.spawn(move || stage_figure(d, draw)))
             .collect();
         let first = dests.first().map(|d| stage_figure(d, draw));
+        // Every thread is joined before an error returns: a panic left unjoined would make
+        // the scope itself panic.
+        let rest: Vec<Result<Staged>> = rest
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .map_err(|_| anyhow::anyhow!("drawing a figure panicked"))?
+            })
+            .collect();
         let mut staged = Vec::with_capacity(dests.len());
         staged.extend(first.transpose()?);
-        for h in rest {
-            staged.push(
-                h.join()
-                    .map_err(|_| anyhow::anyhow!("drawing a figure panicked"))??,
-            );
+        for r in rest {
+            staged.push(r?);
         }
         Ok(staged)
     })
@@ -320,4 +326,28 @@ pub fn read_input(path: &Path) -> Result<String> {
 /// Whether `path` names stdout (`-`).
 pub fn is_stdout(path: &Path) -> bool {
     path.as_os_str() == "-"
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// When one file of a figure fails and another's drawing panics, `stage_figures` returns
+    /// the first error (it does not panic) and leaves no staged file behind.
+    #[test]
+    fn a_failed_figure_returns_its_error_and_leaves_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let dests = ["figure.png", "figure.svg"].map(|n| dir.path().join(n));
+        let got = stage_figures(&dests, |p| {
+            if p.extension().is_some_and(|e| e == "png") {
+                anyhow::bail!("no png today")
+            }
+            panic!("the svg's drawing panicked")
+        });
+        let err = got.err().expect("an error");
+        let png = dests[0].display();
+        assert_eq!(format!("{err:#}"), format!("drawing {png}: no png today"));
+        let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+        assert!(left.is_empty(), "{left:?}");
+    }
 }
